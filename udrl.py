@@ -1,0 +1,968 @@
+"""Upside-Down Reinforcement Learning (UDRL) with interpretable behaviour functions.
+
+A reference implementation, for teaching, of "Upside-Down Reinforcement Learning for More
+Interpretable Optimal Control" (Cardenas-Cartagena, Falzari, Zullich, Sabatelli).
+
+UDRL turns reinforcement learning into supervised learning. The agent learns a *behaviour
+function* f(state, desired return d_r, desired horizon d_h) -> action from its own episodes:
+"in this state, to collect d_r reward in d_h steps, do this". Any classifier with
+scikit-learn's API can be f; the paper's point is that a random forest works about as well as
+a neural network and can say which inputs it relied on.
+
+The module reads in the order of the paper's Algorithm 1 (Appendix):
+
+    1. Settings                      the protocol's hyperparameters, one place
+    2. Episodes and the buffer       M: the highest-return episodes seen so far
+    3. SampleCommands                an exploratory command (d_r, d_h) from the best episodes
+    4. Train                         the supervised table, and refitting f on it
+    5. CollectEpisode                acting with f, epsilon-greedy, many episodes in lockstep
+    6. The learner registry          the six behaviour functions of the paper
+    7. The training loop             warm-up, then refit / sample / collect, repeated
+    8. Evaluation                    greedy episodes with one fixed command (paper Table 3)
+    9. Saving and loading            one file per trained agent
+   10. The command line              python udrl.py --env CartPole-v1 --learner rf
+
+Run `python udrl.py --help` for the flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import dataclasses
+import json
+import pickle
+import platform
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import sklearn
+import torch
+from sklearn.dummy import DummyClassifier
+from sklearn.ensemble import (
+    AdaBoostClassifier,
+    ExtraTreesClassifier,
+    GradientBoostingClassifier,
+    RandomForestClassifier,
+)
+from sklearn.neighbors import KNeighborsClassifier
+from threadpoolctl import threadpool_limits
+
+
+class UdrlError(Exception):
+    """A user's mistake (bad flag, unknown environment, bad file): shown as one line."""
+
+
+# =========================================================================================
+# 1. Settings
+# =========================================================================================
+
+
+@dataclass
+class Settings:
+    """Everything that defines a run. The defaults are the protocol behind the paper's numbers.
+
+    Each field's help text is also the help of its command-line flag.
+    """
+
+    env: str = field(default="CartPole-v1", metadata={"help": "Gymnasium environment id (discrete actions)"})
+    learner: str = field(default="rf", metadata={"help": "behaviour function (see the learner list)"})
+    seed: int = field(default=42, metadata={"help": "one seed makes the run exactly reproducible"})
+    iterations: int = field(
+        default=500,
+        metadata={"help": "refit / sample / collect rounds; the paper's '500 training episodes'"},
+    )
+    episodes_per_iter: int = field(
+        default=15, metadata={"help": "exploratory episodes collected (in lockstep) per iteration"}
+    )
+    warm_up: int | None = field(
+        default=None,
+        metadata={"help": "random episodes before the first fit (default 50; 260 for nn, as the authors)"},
+    )
+    buffer_size: int = field(default=700, metadata={"help": "replay buffer: how many highest-return episodes it keeps"})
+    last_few: int = field(default=75, metadata={"help": "best episodes in the buffer that commands are sampled from"})
+    epsilon: float = field(default=0.2, metadata={"help": "probability of a random action while training (0..1)"})
+    return_scale: float = field(default=0.02, metadata={"help": "d_r is multiplied by this before it enters f"})
+    horizon_scale: float = field(default=0.02, metadata={"help": "d_h is multiplied by this before it enters f"})
+    segments: str = field(
+        default="trailing",
+        metadata={"help": "training rows: 'trailing' (one per episode, Algorithm 1) or 'all' (every segment)"},
+    )
+    nn_steps: int = field(default=100, metadata={"help": "nn only: Adam steps per iteration"})
+    nn_batch: int = field(default=256, metadata={"help": "nn only: episodes per Adam step, one segment each"})
+    eval_episodes: int = field(default=100, metadata={"help": "greedy episodes in the final evaluation"})
+    eval_command: tuple[float, float] | None = field(
+        default=None, metadata={"help": "evaluate with this (d_r, d_h) instead of the paper's rule"}
+    )
+
+    def check(self) -> None:
+        """Raise UdrlError, naming the field and what is accepted, for a value out of range."""
+        for name in (
+            "iterations",
+            "episodes_per_iter",
+            "buffer_size",
+            "last_few",
+            "eval_episodes",
+            "nn_steps",
+            "nn_batch",
+        ):
+            if getattr(self, name) < 1:
+                raise UdrlError(
+                    f"--{name.replace('_', '-')} must be a positive whole number, got {getattr(self, name)}"
+                )
+        if self.warm_up is not None and self.warm_up < 1:
+            raise UdrlError(f"--warm-up must be a positive whole number, got {self.warm_up}")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise UdrlError(f"--epsilon must be between 0 and 1, got {self.epsilon}")
+        if self.segments not in ("trailing", "all"):
+            raise UdrlError(f"--segments must be 'trailing' or 'all', got {self.segments!r}")
+        self.learner = learner_name(self.learner)
+
+    @property
+    def warm_up_episodes(self) -> int:
+        """The authors' network samples batches of 256 episodes without replacement, so it
+        starts from 260 random episodes; every other learner starts from 50."""
+        if self.warm_up is not None:
+            return self.warm_up
+        return 260 if self.learner == "nn" else 50
+
+
+# =========================================================================================
+# 2. Episodes and the replay buffer M
+# =========================================================================================
+
+
+@dataclass
+class Episode:
+    """One episode: states[t], actions[t] and rewards[t] for t = 0 .. T-1.
+
+    states has shape (T, n_features) and holds copies: a state that were a view of an array
+    the environment later overwrites would turn every stored state into the last one, and
+    nothing would be learnt, without any error.
+    """
+
+    states: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    @property
+    def total_return(self) -> float:
+        return float(self.rewards.sum())
+
+
+class ReplayBuffer:
+    """The memory M of Algorithm 1: it keeps the `capacity` highest-return episodes.
+
+    Not first-in first-out: a new episode enters only if it beats the worst one kept, so the
+    buffer only ever improves. Among equal returns the older episode stays.
+    """
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.episodes: list[Episode] = []  # sorted, best first
+
+    def add(self, episode: Episode) -> None:
+        self.episodes.append(episode)
+        self.episodes.sort(key=lambda e: -e.total_return)  # stable: ties keep their order
+        del self.episodes[self.capacity :]
+
+    def best(self, k: int) -> list[Episode]:
+        """GetBestEpisodes(M, k) of Algorithm 1."""
+        return self.episodes[:k]
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+
+# =========================================================================================
+# 3. SampleCommands
+# =========================================================================================
+
+
+def sample_command(buffer: ReplayBuffer, last_few: int, rng: np.random.Generator) -> tuple[float, float]:
+    """SampleCommands(M) of Algorithm 1: an exploratory command for the next episodes.
+
+    Among the `last_few` best episodes in the buffer, d_h is their mean length and d_r is drawn
+    uniformly from [M, M + S], M and S being the mean and (population) standard deviation of
+    their returns. Asking for a little more than the best episodes achieved is what drives
+    improvement; as the buffer only improves, so do the commands.
+    """
+    best = buffer.best(last_few)
+    returns = np.array([e.total_return for e in best])
+    d_h = float(np.mean([len(e) for e in best]))
+    d_r = float(rng.uniform(returns.mean(), returns.mean() + returns.std()))
+    return d_r, d_h
+
+
+# =========================================================================================
+# 4. Train: the supervised table, and refitting f
+# =========================================================================================
+
+
+def trailing_segment(episode: Episode, rng: np.random.Generator) -> tuple[np.ndarray, float, int, int]:
+    """One training row from one episode, as Algorithm 1's Train makes it.
+
+    Pick t1 uniformly in {0, ..., T-1} and let the segment run to the end (t2 = T). The row says:
+    in state s_t1, the agent achieved d_r = r_t1 + ... + r_(T-1) in d_h = T - t1 steps by
+    starting with action a_t1. (The authors' code never picks t1 = T-1; this one does, so
+    that the last, often decisive, action of an episode can be learnt too.)
+    """
+    t1 = int(rng.integers(len(episode)))
+    return episode.states[t1], float(episode.rewards[t1:].sum()), len(episode) - t1, int(episode.actions[t1])
+
+
+def all_segments(episode: Episode) -> list[tuple[np.ndarray, float, int, int]]:
+    """Every segment (t1, t2) with 0 <= t1 < t2 <= T as a row: the complete behaviour table.
+
+    This is how the paper's Table 1 is made from the toy MDP of its Figure 1. There are
+    T (T + 1) / 2 rows per episode, so it suits small problems; Algorithm 1 uses trailing
+    segments only (t2 = T), which are the rows that end where the episode ended.
+    """
+    rows = []
+    for t1 in range(len(episode)):
+        for t2 in range(t1 + 1, len(episode) + 1):
+            rows.append((episode.states[t1], float(episode.rewards[t1:t2].sum()), t2 - t1, int(episode.actions[t1])))
+    return rows
+
+
+def behaviour_table(rows, return_scale: float, horizon_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (state, d_r, d_h, action) -> X = [state, d_r * return_scale, d_h * horizon_scale], y.
+
+    The scales bring the command to roughly the range of the state (the protocol's 0.02).
+    The same scaling is applied when acting (see `command_inputs`).
+    """
+    states = np.array([r[0] for r in rows], dtype=np.float64).reshape(len(rows), -1)
+    commands = np.array([[r[1] * return_scale, r[2] * horizon_scale] for r in rows]).reshape(len(rows), 2)
+    return np.hstack([states, commands]), np.array([r[3] for r in rows])
+
+
+def training_table(
+    episodes: list[Episode], settings: Settings, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The table for one refit: one trailing segment per buffered episode (<= buffer_size rows),
+    or every segment of every episode when settings.segments == 'all'."""
+    if settings.segments == "all":
+        rows = [row for e in episodes for row in all_segments(e)]
+    else:
+        rows = [trailing_segment(e, rng) for e in episodes]
+    return behaviour_table(rows, settings.return_scale, settings.horizon_scale)
+
+
+def fit_behaviour(model, buffer: ReplayBuffer, settings: Settings, rng: np.random.Generator):
+    """Train(episodes) and UpdateBehaviorFunction of Algorithm 1: returns the fitted f.
+
+    The scikit-learn learners are refit from scratch on a fresh table each iteration, as in
+    the authors' code. The network instead keeps its weights and takes `nn_steps` Adam steps,
+    each on `nn_batch` episodes drawn without replacement with one trailing segment each (the
+    authors' protocol; fewer while the buffer holds fewer episodes).
+
+    Edge case: a table with a single action (possible early, with few episodes) cannot be fit
+    by every classifier (gradient boosting refuses it), so f then always predicts that action.
+    """
+    if isinstance(model, TorchBehaviour):
+        batch = min(settings.nn_batch, len(buffer))
+        for _ in range(settings.nn_steps):
+            picked = rng.choice(len(buffer), size=batch, replace=False)
+            rows = [trailing_segment(buffer.episodes[i], rng) for i in picked]
+            model.partial_fit(*behaviour_table(rows, settings.return_scale, settings.horizon_scale))
+        return model
+    X, y = training_table(buffer.episodes, settings, rng)
+    if len(np.unique(y)) < 2:
+        return DummyClassifier(strategy="most_frequent").fit(X, y)
+    return model.fit(X, y)
+
+
+# =========================================================================================
+# 5. CollectEpisode, batched
+# =========================================================================================
+
+
+def make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
+    """gym.make with the errors a user can cause turned into one-line messages."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # CartPole-v0 is "out of date"
+            env = gym.make(env_id, render_mode=render_mode)
+    except gym.error.DependencyNotInstalled as e:
+        raise UdrlError(f"{env_id} needs Box2D, which is not installed: pip install 'gymnasium[box2d]' ({e})") from None
+    except gym.error.Error as e:
+        raise UdrlError(
+            f"unknown environment {env_id!r}: give a registered Gymnasium id with discrete actions, "
+            "e.g. CartPole-v1, Acrobot-v1, LunarLander-v3"
+        ) from e
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        raise UdrlError(
+            f"{env_id} has {type(env.action_space).__name__} actions; UDRL here needs a Discrete action "
+            "space (e.g. CartPole-v1, Acrobot-v1, LunarLander-v3)"
+        )
+    if not isinstance(env.observation_space, (gym.spaces.Box, gym.spaces.Discrete)):
+        raise UdrlError(f"{env_id} has {type(env.observation_space).__name__} observations; accepted: Box or Discrete")
+    return env
+
+
+def encode_state(space: gym.Space, obs) -> np.ndarray:
+    """An observation as a flat float vector, always a fresh copy: Box -> flattened,
+    Discrete -> one-hot."""
+    if isinstance(space, gym.spaces.Discrete):
+        one_hot = np.zeros(space.n, dtype=np.float32)
+        one_hot[int(obs) - space.start] = 1.0
+        return one_hot
+    return np.array(obs, dtype=np.float32).ravel()  # np.array copies
+
+
+def command_inputs(states: np.ndarray, d_r: np.ndarray, d_h: np.ndarray, settings: Settings) -> np.ndarray:
+    """The behaviour function's input rows [state, d_r * return_scale, d_h * horizon_scale]."""
+    return np.column_stack([states, d_r * settings.return_scale, d_h * settings.horizon_scale])
+
+
+def greedy_actions(policy, X: np.ndarray) -> np.ndarray:
+    """argmax of f's probabilities, mapped through classes_ to actions.
+
+    predict_proba's columns follow `classes_`, the actions seen in training: if action 1
+    never occurred, column 1 is action 2, and reading the column index as the action would
+    silently shift every action after the missing one.
+    """
+    return policy.classes_[np.argmax(policy.predict_proba(X), axis=1)]
+
+
+class Stopwatch:
+    """Adds up seconds per activity: `with watch("env"): ...`. Where the time of a run goes."""
+
+    def __init__(self):
+        self.seconds = collections.defaultdict(float)
+
+    def __call__(self, name: str):
+        self._name = name
+        return self
+
+    def __enter__(self):
+        self._start = time.perf_counter()
+
+    def __exit__(self, *exc):
+        self.seconds[self._name] += time.perf_counter() - self._start
+
+
+def collect_episodes(
+    envs: list[gym.Env],
+    policy,
+    command: tuple[float, float],
+    epsilon: float,
+    settings: Settings,
+    rng: np.random.Generator,
+    watch: Stopwatch,
+) -> tuple[list[Episode], int]:
+    """CollectEpisode(d_r, d_h) of Algorithm 1 for len(envs) episodes at once, in lockstep.
+
+    Each environment plays one episode. At every step the states of all still-running
+    episodes go to the behaviour function in ONE call (calling it once per environment would
+    cost len(envs) times as much: for a forest, a call costs milliseconds whatever the batch).
+    Each episode then acts epsilon-greedily: a random action with probability epsilon, else
+    f's most probable action. `policy=None` acts at random (the warm-up).
+
+    After each step the command is updated as in the paper: d_r <- d_r - r (the return still
+    to collect) and d_h <- max(d_h - 1, 1) (the horizon never reaches zero, so a late episode
+    still asks for "the rest in one step"). An episode ends when the environment says
+    terminated or truncated (time limit); it is not reset, so no step of a next episode leaks in.
+
+    Returns the episodes, in the order of envs, and the number of environment steps taken.
+    """
+    n = len(envs)
+    d_r = np.full(n, command[0], dtype=np.float64)
+    d_h = np.full(n, command[1], dtype=np.float64)
+    obs = [encode_state(env.observation_space, env.reset(seed=int(rng.integers(2**31)))[0]) for env in envs]
+    states, actions, rewards = ([[] for _ in range(n)] for _ in range(3))
+    running = list(range(n))
+    steps = 0
+    while running:
+        chosen = {}
+        explore = rng.random(len(running)) < epsilon
+        greedy = [i for j, i in enumerate(running) if not explore[j]] if policy is not None else []
+        if greedy:
+            X = command_inputs(np.array([obs[i] for i in greedy]), d_r[greedy], d_h[greedy], settings)
+            with watch("act"):
+                chosen = dict(zip(greedy, greedy_actions(policy, X), strict=True))
+        with watch("env"):
+            still_running = []
+            for i in running:
+                env = envs[i]
+                a = int(chosen[i]) if i in chosen else int(env.action_space.sample())
+                next_obs, r, terminated, truncated, _ = env.step(a)
+                states[i].append(obs[i])
+                actions[i].append(a)
+                rewards[i].append(float(r))
+                d_r[i] -= r
+                d_h[i] = max(d_h[i] - 1.0, 1.0)
+                obs[i] = encode_state(env.observation_space, next_obs)
+                if not (terminated or truncated):
+                    still_running.append(i)
+            steps += len(running)
+            running = still_running
+    episodes = [
+        Episode(np.array(states[i], dtype=np.float32), np.array(actions[i]), np.array(rewards[i])) for i in range(n)
+    ]
+    return episodes, steps
+
+
+def make_envs(env_id: str, n: int, rng: np.random.Generator) -> list[gym.Env]:
+    """n copies of the environment, each with its own seeded action space (for random actions)."""
+    envs = [make_env(env_id) for _ in range(n)]
+    for env in envs:
+        env.action_space.seed(int(rng.integers(2**31)))
+    return envs
+
+
+# =========================================================================================
+# 6. The learner registry
+# =========================================================================================
+
+
+class CommandNet(torch.nn.Module):
+    """The authors' network: a sigmoid embedding of the state times a sigmoid embedding of the
+    command (the multiplicative command interaction of Srivastava et al. 2019), then three
+    64-unit ReLU layers and one logit per action."""
+
+    def __init__(self, n_state: int, n_actions: int, hidden: int = 64):
+        super().__init__()
+        self.state_embedding = torch.nn.Sequential(torch.nn.Linear(n_state, hidden), torch.nn.Sigmoid())
+        self.command_embedding = torch.nn.Sequential(torch.nn.Linear(2, hidden), torch.nn.Sigmoid())
+        layers = []
+        for _ in range(3):
+            layers += [torch.nn.Linear(hidden, hidden), torch.nn.ReLU()]
+        self.head = torch.nn.Sequential(*layers, torch.nn.Linear(hidden, n_actions))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.state_embedding(x[:, :-2]) * self.command_embedding(x[:, -2:]))
+
+
+class TorchBehaviour:
+    """The `nn` behaviour function, with scikit-learn's partial_fit / predict_proba / classes_.
+
+    Unlike the scikit-learn learners it is not refit from scratch: each `partial_fit(X, y)`
+    takes ONE Adam step (lr 1e-3, cross-entropy on the logits) on the minibatch X, y, so the
+    weights carry over from one iteration to the next. The authors' code applies a softmax
+    before a cross-entropy loss, which softmaxes twice; this one does not. classes_ is every
+    action, whether it has been seen or not.
+    """
+
+    def __init__(self, n_actions: int, lr: float = 1e-3, random_state: int = 0):
+        self.n_actions = n_actions
+        self.lr = lr
+        self.random_state = random_state
+
+    def partial_fit(self, X: np.ndarray, y: np.ndarray) -> TorchBehaviour:
+        if not hasattr(self, "net_"):
+            torch.manual_seed(self.random_state)
+            self.net_ = CommandNet(X.shape[1] - 2, self.n_actions)
+            self.optimizer_ = torch.optim.Adam(self.net_.parameters(), lr=self.lr)
+            self.classes_ = np.arange(self.n_actions)
+        self.net_.train()
+        logits = self.net_(torch.as_tensor(X, dtype=torch.float32))
+        loss = torch.nn.functional.cross_entropy(logits, torch.as_tensor(np.searchsorted(self.classes_, y)))
+        self.optimizer_.zero_grad()
+        loss.backward()
+        self.optimizer_.step()
+        return self
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        self.net_.eval()
+        with torch.no_grad():
+            return torch.softmax(self.net_(torch.as_tensor(X, dtype=torch.float32)), dim=1).numpy()
+
+
+def new_learner(name: str, n_actions: int, settings: Settings, random_state: int):
+    """A fresh, unfitted behaviour function of the named kind.
+
+    scikit-learn's defaults throughout, as in the paper (100 trees, 50 boosting rounds, k = 5),
+    with `random_state` where the estimator has one (KNN has none: it is deterministic).
+    "XGBoost" in the paper is scikit-learn's GradientBoostingClassifier, not the xgboost package.
+    """
+    if name == "nn":
+        return TorchBehaviour(n_actions, random_state=random_state)
+    if name == "knn":
+        return KNeighborsClassifier()
+    return LEARNERS[name][0](random_state=random_state)
+
+
+LEARNERS = {  # name -> (class, what it is)
+    "nn": (TorchBehaviour, "neural network (PyTorch), weights carried over between iterations"),
+    "rf": (RandomForestClassifier, "random forest"),
+    "et": (ExtraTreesClassifier, "extremely randomized trees (extra-trees)"),
+    "adaboost": (AdaBoostClassifier, "AdaBoost with decision stumps"),
+    "gb": (GradientBoostingClassifier, "gradient boosting, the paper's 'XGBoost' (alias: xgboost)"),
+    "knn": (KNeighborsClassifier, "k-nearest neighbours, k = 5"),
+}
+ALIASES = {"xgboost": "gb"}
+
+
+def learner_name(name: str) -> str:
+    """A learner's registry name, aliases resolved; UdrlError for an unknown one."""
+    name = ALIASES.get(name.lower(), name.lower())
+    if name not in LEARNERS:
+        raise UdrlError(f"unknown learner {name!r}; accepted: {', '.join(LEARNERS)} (xgboost = gb)")
+    return name
+
+
+class FlatForest:
+    """A fitted random forest or extra-trees, flattened into NumPy arrays for fast acting.
+
+    scikit-learn's `predict_proba` walks the trees one at a time, a Python call per tree, so a
+    100-tree forest costs milliseconds per call however few rows it gets; inside the episode
+    loop that dwarfs the simulator. Here all trees are walked at once.
+
+    How a fitted tree is stored (`tree_` of each estimator): node i is either a split, "go
+    left if x[feature[i]] <= threshold[i], else right", with children children_left[i] and
+    children_right[i], or a leaf (children -1), whose value[i] holds the class fractions of
+    the training samples that ended there. The trees' nodes are concatenated into one array
+    per field, each tree's node numbers shifted by where the tree starts, and a leaf's
+    children are set to the leaf itself. Then one step moves every (row, tree) pair one level
+    down at once, and a pair already at a leaf stays put; after max_depth steps every pair is
+    at its leaf. The forest's probability is the mean of the trees' leaf values, which is
+    what scikit-learn computes, in the same order: the results are equal, not merely close.
+    """
+
+    def __init__(self, forest):
+        trees = [estimator.tree_ for estimator in forest.estimators_]
+        starts = np.cumsum([0] + [t.node_count for t in trees[:-1]])
+        children = []
+        for tree, start in zip(trees, starts, strict=True):
+            node = np.arange(tree.node_count)
+            leaf = tree.children_left == -1
+            left = np.where(leaf, node, tree.children_left)
+            right = np.where(leaf, node, tree.children_right)
+            children.append(np.column_stack([left, right]) + start)
+        self.children_ = np.concatenate(children).ravel()  # [left_0, right_0, left_1, ...]
+        self.feature_ = np.concatenate([np.maximum(t.feature, 0) for t in trees])  # leaves: any
+        self.threshold_ = np.concatenate([t.threshold for t in trees])
+        self.value_ = np.concatenate([t.value[:, 0, :] for t in trees])
+        self.is_leaf_ = np.concatenate([t.children_left == -1 for t in trees])
+        self.roots_ = starts
+        self.max_depth_ = max(t.max_depth for t in trees)
+        self.classes_ = forest.classes_
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        X = np.asarray(X, dtype=np.float32)  # trees compare in float32, as scikit-learn does
+        n_rows, n_features = X.shape
+        node = np.tile(self.roots_, (n_rows, 1))  # (rows, trees): where each row is in each tree
+        row_start = (np.arange(n_rows) * n_features)[:, None]
+        x = X.ravel()
+        for depth in range(1, self.max_depth_ + 1):
+            go_right = x.take(row_start + self.feature_.take(node)) > self.threshold_.take(node)
+            node = self.children_.take(2 * node + go_right)
+            if depth % 4 == 0 and self.is_leaf_.take(node).all():  # most paths end early
+                break
+        return self.value_.take(node, axis=0).sum(axis=1) / len(self.roots_)
+
+
+def fast_policy(model):
+    """What acts for a fitted behaviour function: a FlatForest for rf and et (same
+    probabilities, a fraction of the time), the model itself for everything else."""
+    if isinstance(model, (RandomForestClassifier, ExtraTreesClassifier)):
+        return FlatForest(model)
+    return model
+
+
+def limit_threads() -> None:
+    """One BLAS and one torch thread for this process. The small network trains far slower
+    when threads fight over busy cores, and parallel runs should each have one core."""
+    torch.set_num_threads(1)
+    threadpool_limits(1)
+
+
+# =========================================================================================
+# 7. The training loop
+# =========================================================================================
+
+
+@dataclass
+class Agent:
+    """A behaviour function and how it was made: what `train` fills in and `save_agent` keeps.
+
+    model:   the fitted behaviour function (scikit-learn API), None before the first fit
+    policy:  what acts: fast_policy(model), the same probabilities, faster
+    history: one dict per iteration (see CURVE_COLUMNS)
+    """
+
+    settings: Settings
+    model: object = None
+    policy: object = None
+    history: list = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)
+    env_steps: int = 0
+
+
+CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "desired_horizon", "env_steps", "seconds"]
+
+
+def train(agent: Agent, progress=None) -> Agent:
+    """Algorithm 1: warm-up, then `iterations` times: refit f, sample a command, collect.
+
+    Fills in agent.model, agent.policy and agent.history as it goes, so that an interrupted
+    run (Ctrl-C) still holds everything learnt so far. `progress(agent)` is called after each
+    iteration. The exploratory command is sampled once per iteration and shared by that
+    iteration's episodes, as in the authors' code.
+    """
+    s = agent.settings
+    rng = np.random.default_rng(s.seed)
+    torch.manual_seed(s.seed)
+    watch = Stopwatch()
+    agent.seconds = watch.seconds
+    start = time.perf_counter()
+    envs = make_envs(s.env, s.episodes_per_iter, rng)
+    n_actions = envs[0].action_space.n
+    buffer = ReplayBuffer(s.buffer_size)
+
+    warm_envs = make_envs(s.env, s.warm_up_episodes, rng)
+    episodes, steps = collect_episodes(warm_envs, None, (0.0, 1.0), 1.0, s, rng, watch)
+    agent.env_steps += steps
+    for episode in episodes:
+        buffer.add(episode)
+
+    model = new_learner(s.learner, n_actions, s, int(rng.integers(2**31)))
+    for iteration in range(1, s.iterations + 1):
+        if not isinstance(model, TorchBehaviour):
+            model = new_learner(s.learner, n_actions, s, int(rng.integers(2**31)))
+        with watch("fit"):
+            agent.model = fit_behaviour(model, buffer, s, rng)
+            agent.policy = fast_policy(agent.model)
+        command = sample_command(buffer, s.last_few, rng)
+        episodes, steps = collect_episodes(envs, agent.policy, command, s.epsilon, s, rng, watch)
+        agent.env_steps += steps
+        for episode in episodes:
+            buffer.add(episode)
+        returns = [e.total_return for e in episodes]
+        agent.history.append(
+            dict(
+                iteration=iteration,
+                return_mean=float(np.mean(returns)),
+                return_std=float(np.std(returns)),
+                desired_return=command[0],
+                desired_horizon=command[1],
+                env_steps=agent.env_steps,
+                seconds=time.perf_counter() - start,
+            )
+        )
+        if progress is not None:
+            progress(agent)
+    return agent
+
+
+# =========================================================================================
+# 8. Evaluation
+# =========================================================================================
+
+
+def evaluation_command(agent: Agent, last_episodes: int = 100) -> tuple[float, float]:
+    """The fixed command (d_r, d_h) of the final evaluation, by the paper's Table 3 rule.
+
+    CartPole: (max steps, max steps), the most the environment can give (200 for v0).
+    Otherwise: the most common starting command, rounded to whole numbers, of the last
+    `last_episodes` exploratory episodes, so that the agent is asked for something it was
+    asked for in training (the paper). Ties go to the most recent command.
+    settings.eval_command, if set, overrides both.
+    """
+    s = agent.settings
+    if s.eval_command is not None:
+        return tuple(float(v) for v in s.eval_command)
+    if s.env.startswith("CartPole"):
+        horizon = float(gym.spec(s.env).max_episode_steps)
+        return horizon, horizon
+    commands = []
+    for row in agent.history:
+        commands += [(round(row["desired_return"]), round(row["desired_horizon"]))] * s.episodes_per_iter
+    recent = commands[-last_episodes:]
+    counts = collections.Counter(recent)
+    best = max(counts.values())
+    latest = next(c for c in reversed(recent) if counts[c] == best)
+    return float(latest[0]), float(latest[1])
+
+
+def evaluate(agent: Agent, command: tuple[float, float], episodes: int, seed: int) -> np.ndarray:
+    """Greedy episodes (epsilon = 0) with one fixed command, all in lockstep; their returns."""
+    rng = np.random.default_rng(seed)
+    envs = make_envs(agent.settings.env, episodes, rng)
+    found, _ = collect_episodes(envs, agent.policy, command, 0.0, agent.settings, rng, Stopwatch())
+    for env in envs:
+        env.close()
+    return np.array([e.total_return for e in found])
+
+
+# =========================================================================================
+# 9. Saving and loading
+# =========================================================================================
+
+AGENT_FORMAT = "udrl-agent-1"
+
+
+def library_versions() -> dict:
+    return {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scikit-learn": sklearn.__version__,
+        "torch": torch.__version__,
+        "gymnasium": gym.__version__,
+    }
+
+
+def save_agent(agent: Agent, path: Path) -> None:
+    """One pickle file: the agent (behaviour function, settings, env id, history) and the
+    library versions it was made with."""
+    with open(path, "wb") as f:
+        pickle.dump({"format": AGENT_FORMAT, "versions": library_versions(), "agent": agent}, f)
+
+
+def load_agent(path: Path) -> Agent:
+    """Read a file written by save_agent. UdrlError if it is missing or is not one.
+
+    A pickle can run code while it is read: load only agents from a source you trust.
+    """
+    try:
+        with open(path, "rb") as f:
+            saved = pickle.load(f)
+    except FileNotFoundError:
+        raise UdrlError(f"--load: no such file: {path}") from None
+    except Exception:
+        raise UdrlError(f"--load: {path} is not a saved udrl agent (expected an agent.pkl written by --out)") from None
+    if not (isinstance(saved, dict) and saved.get("format") == AGENT_FORMAT and isinstance(saved.get("agent"), Agent)):
+        raise UdrlError(f"--load: {path} is not a saved udrl agent (expected an agent.pkl written by --out)")
+    if saved["versions"]["scikit-learn"] != sklearn.__version__:
+        print(
+            f"note: {path} was saved with scikit-learn {saved['versions']['scikit-learn']}, "
+            f"this is {sklearn.__version__}",
+            file=sys.stderr,
+        )
+    return saved["agent"]
+
+
+# =========================================================================================
+# 10. The command line
+# =========================================================================================
+
+
+def format_seconds(seconds: float) -> str:
+    minutes, seconds = divmod(round(seconds), 60)
+    return f"{minutes}m{seconds:02d}s" if minutes else f"{seconds}s"
+
+
+class ProgressLine:
+    """Prints `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`:
+    rewritten in place on a terminal, one line per 5% of the run otherwise (logs, CI)."""
+
+    def __init__(self, stream=sys.stderr):
+        self.stream = stream
+        self.in_place = stream.isatty()
+
+    def __call__(self, agent: Agent) -> None:
+        row, total = agent.history[-1], agent.settings.iterations
+        i = row["iteration"]
+        if not self.in_place and i % max(1, total // 20) and i != total:
+            return
+        rate = i / row["seconds"]
+        line = (
+            f"iteration {i}/{total} | return {row['return_mean']:.1f} | "
+            f"command ({row['desired_return']:.1f}, {row['desired_horizon']:.1f}) | "
+            f"{rate:.2f} it/s | ETA {format_seconds((total - i) / rate)}"
+        )
+        end = "" if self.in_place and i != total else "\n"
+        print(("\r\033[K" if self.in_place else "") + line, end=end, file=self.stream, flush=True)
+
+
+def write_curve(agent: Agent, path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CURVE_COLUMNS)
+        writer.writeheader()
+        writer.writerows(agent.history)
+
+
+def run_one(settings: Settings, out: Path | None, quiet: bool, save_model: bool = True) -> dict:
+    """Train, evaluate and report one (env, learner, seed); with `out`, write its files."""
+    agent = Agent(settings)
+    progress = None if quiet else ProgressLine()
+    start = time.perf_counter()
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    try:
+        train(agent, progress)
+    except KeyboardInterrupt:
+        if out is not None:
+            write_curve(agent, out / "curve.csv")
+            if agent.model is not None:
+                save_agent(agent, out / "agent.pkl")
+            print(
+                f"\ninterrupted after {len(agent.history)} iterations: curve so far in {out}/curve.csv", file=sys.stderr
+            )
+        else:
+            print(f"\ninterrupted after {len(agent.history)} iterations (use --out DIR to keep runs)", file=sys.stderr)
+        raise
+    train_seconds = time.perf_counter() - start
+    command = evaluation_command(agent)
+    eval_start = time.perf_counter()
+    returns = evaluate(agent, command, settings.eval_episodes, settings.seed + 1)
+    eval_seconds = time.perf_counter() - eval_start
+    result = dict(
+        env=settings.env,
+        learner=settings.learner,
+        seed=settings.seed,
+        settings=dataclasses.asdict(settings),
+        eval_command=list(command),
+        eval_returns=returns.tolist(),
+        eval_mean=float(returns.mean()),
+        eval_std=float(returns.std()),
+        env_steps=agent.env_steps,
+        fit_seconds=agent.seconds.get("fit", 0.0),
+        act_seconds=agent.seconds.get("act", 0.0),
+        env_seconds=agent.seconds.get("env", 0.0),
+        eval_seconds=eval_seconds,
+        train_seconds=train_seconds,
+        total_seconds=time.perf_counter() - start,
+        versions=library_versions(),
+    )
+    if out is not None:
+        write_curve(agent, out / "curve.csv")
+        if save_model:
+            save_agent(agent, out / "agent.pkl")
+        (out / "result.json").write_text(json.dumps(result, indent=1) + "\n")
+    if not quiet:
+        print(report(result))
+    return result
+
+
+def report(result: dict) -> str:
+    """The evaluation and where the time went, for a person to read."""
+    d_r, d_h = result["eval_command"]
+    lines = [
+        f"{result['env']} / {result['learner']} / seed {result['seed']}: "
+        f"evaluation {result['eval_mean']:.2f} +- {result['eval_std']:.2f} "
+        f"over {len(result['eval_returns'])} greedy episodes with command d_r={d_r:g}, d_h={d_h:g}"
+    ]
+    if "train_seconds" in result:
+        other = result["train_seconds"] - result["fit_seconds"] - result["act_seconds"] - result["env_seconds"]
+        lines.append(
+            f"time: {format_seconds(result['total_seconds'])} in all; training {result['train_seconds']:.1f}s = "
+            f"fitting {result['fit_seconds']:.1f}s + acting {result['act_seconds']:.1f}s + "
+            f"environment {result['env_seconds']:.1f}s + other {other:.1f}s; "
+            f"evaluation {result['eval_seconds']:.1f}s; {result['env_steps']} environment steps"
+        )
+    return "\n".join(lines)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, but a usage mistake is one line (and exit status 2), not the usage block."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {value}")
+    return value
+
+
+def probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number between 0 and 1, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number between 0 and 1, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    fields = {f.name: f for f in dataclasses.fields(Settings)}
+
+    def setting(parser, name, **kwargs):
+        f = fields[name]
+        default = f.default
+        help_text = f.metadata["help"] + ("" if default is None else f" (default: {default})")
+        parser.add_argument("--" + name.replace("_", "-"), default=default, help=help_text, **kwargs)
+
+    learners = "\n".join(f"  {name:9s} {what}" for name, (_, what) in LEARNERS.items())
+    parser = Parser(
+        prog="udrl.py",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Train an Upside-Down RL agent whose behaviour function f(state, d_r, d_h) -> action\n"
+        "is a classifier, then evaluate it greedily with one fixed command.",
+        epilog=f"learners:\n{learners}\n\n"
+        "examples:\n"
+        "  python udrl.py --env CartPole-v1 --learner rf\n"
+        "  python udrl.py --env CartPole-v0 --learner et --iterations 100 --out runs/et\n"
+        "  python udrl.py --load runs/et/agent.pkl --eval-command 150 150\n\n"
+        "The defaults are the protocol behind the paper's numbers: 50 random episodes, then 500\n"
+        "iterations of (refit f on the 700 best episodes, sample a command from the 75 best,\n"
+        "collect 15 episodes with epsilon = 0.2), then 100 greedy episodes.",
+    )
+    setting(parser, "env", metavar="ID")
+    setting(parser, "learner", metavar="NAME")
+    setting(parser, "seed", type=int)
+    setting(parser, "iterations", type=positive_int, metavar="N")
+    setting(parser, "episodes_per_iter", type=positive_int, metavar="N")
+    setting(parser, "warm_up", type=positive_int, metavar="N")
+    setting(parser, "buffer_size", type=positive_int, metavar="N")
+    setting(parser, "last_few", type=positive_int, metavar="N")
+    setting(parser, "epsilon", type=probability, metavar="P")
+    setting(parser, "segments", choices=["trailing", "all"])
+    setting(parser, "eval_episodes", type=positive_int, metavar="N")
+    setting(parser, "eval_command", type=float, nargs=2, metavar=("R", "H"))
+    parser.add_argument("--out", type=Path, metavar="DIR", help="write curve.csv, result.json and agent.pkl here")
+    parser.add_argument("--load", type=Path, metavar="FILE", help="evaluate a saved agent.pkl instead of training")
+    parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    limit_threads()
+    try:
+        if args.load is not None:
+            agent = load_agent(args.load)
+            if args.eval_command is not None:
+                agent.settings.eval_command = tuple(args.eval_command)
+            command = evaluation_command(agent)
+            returns = evaluate(agent, command, args.eval_episodes, agent.settings.seed + 1)
+            result = dict(
+                env=agent.settings.env,
+                learner=agent.settings.learner,
+                seed=agent.settings.seed,
+                eval_command=list(command),
+                eval_returns=returns.tolist(),
+                eval_mean=float(returns.mean()),
+                eval_std=float(returns.std()),
+            )
+            print(report(result))
+            return 0
+        settings = Settings(
+            **{f.name: getattr(args, f.name) for f in dataclasses.fields(Settings) if hasattr(args, f.name)}
+        )
+        if settings.eval_command is not None:
+            settings.eval_command = tuple(settings.eval_command)
+        settings.check()
+        make_env(settings.env).close()  # fail early, before any training, on a bad env
+        run_one(settings, args.out, args.quiet)
+    except UdrlError as e:
+        print(f"udrl.py: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    # Run main() of the module `udrl`, not of `__main__`: a pickled agent then names its classes
+    # udrl.Agent, udrl.FlatForest, ..., and loads in any program that can import udrl.
+    import udrl
+
+    sys.exit(udrl.main())
