@@ -743,7 +743,7 @@ def load_agent(path: Path) -> Agent:
 
 
 # =========================================================================================
-# 10. The command line
+# 10. One run, start to finish
 # =========================================================================================
 
 
@@ -854,6 +854,204 @@ def report(result: dict) -> str:
     return "\n".join(lines)
 
 
+# =========================================================================================
+# 11. The comparison: the paper's grid of environments x learners x seeds
+# =========================================================================================
+
+# The paper's Table 4: mean +- std of 100 greedy episodes (its LunarLander is v2, removed from
+# Gymnasium 1.x; v3 is the same task with bug fixes).
+PAPER_TABLE4 = {
+    "CartPole-v0": {
+        "nn": (199.93, 0.255),
+        "rf": (188.25, 13.82),
+        "et": (181.56, 31.63),
+        "adaboost": (168.61, 31.02),
+        "gb": (199.27, 4.06),
+        "knn": (85.11, 50.30),
+    },
+    "Acrobot-v1": {
+        "nn": (-75.00, 15.36),
+        "rf": (-100.05, 62.80),
+        "et": (-100.00, 93.72),
+        "adaboost": (-109.00, 63.70),
+        "gb": (-100.00, 34.71),
+        "knn": (-160.50, 36.66),
+    },
+    "LunarLander-v3": {
+        "nn": (-157.04, 71.26),
+        "rf": (-54.74, 96.22),
+        "et": (-127.79, 49.19),
+        "adaboost": (-108.26, 80.71),
+        "gb": (-76.96, 89.69),
+        "knn": (-128.47, 47.49),
+    },
+}
+
+
+def run_dir(out: Path, settings: Settings) -> Path:
+    return out / settings.env / settings.learner / f"seed{settings.seed}"
+
+
+def grid_cell(settings: Settings, out: Path, save_model: bool) -> dict:
+    """One (env, learner, seed) of the grid, in a worker process: one thread, quiet."""
+    limit_threads()
+    return run_one(settings, run_dir(out, settings), quiet=True, save_model=save_model)
+
+
+def run_grid(base: Settings, envs, learners, seeds, out: Path, jobs: int, save_models: bool, quiet: bool) -> None:
+    """Every (env, learner, seed) in `jobs` worker processes (joblib), then the summaries.
+
+    Resumable: a run whose result.json exists is kept and skipped, so an interrupted grid
+    continues where it stopped; a run cut off half-way starts again from its beginning.
+    joblib's backend decides where the workers run (processes here; a cluster backend such as
+    dask's could be plugged in with joblib.parallel_backend).
+    """
+    from joblib import Parallel, delayed
+
+    todo, kept = [], 0
+    for env in envs:
+        for learner in learners:
+            for seed in seeds:
+                settings = dataclasses.replace(base, env=env, learner=learner, seed=seed)
+                if (run_dir(out, settings) / "result.json").exists():
+                    kept += 1
+                else:
+                    todo.append(settings)
+    total = kept + len(todo)
+    if not quiet:
+        print(f"grid: {total} runs, {kept} already on disk, {len(todo)} to go, {jobs} at a time", file=sys.stderr)
+    start = time.perf_counter()
+    cells = (delayed(grid_cell)(settings, out, save_models) for settings in todo)
+    for done, result in enumerate(Parallel(n_jobs=jobs, return_as="generator_unordered")(cells), start=1):
+        if not quiet:
+            elapsed = time.perf_counter() - start
+            eta = elapsed / done * (len(todo) - done)
+            print(
+                f"runs {kept + done}/{total} | last: {result['env']} {result['learner']} seed {result['seed']} "
+                f"-> {result['eval_mean']:.2f} in {format_seconds(result['total_seconds'])} "
+                f"| ETA {format_seconds(eta)}",
+                file=sys.stderr,
+                flush=True,
+            )
+    summarize(out)
+    if not quiet:
+        print(f"wrote {out}/summary.csv, summary.md, and per environment <env>.csv and <env>.png", file=sys.stderr)
+
+
+def summarize(out: Path) -> None:
+    """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/):
+
+    summary.csv   per (env, learner): the evaluation over all seeds' episodes, each seed's mean
+    summary.md    the layout of the paper's Table 4, the paper's value beside ours
+    <env>.csv     per iteration, each learner's training return, mean and std over seeds
+    <env>.png     those training curves (the paper's Figure 3)
+    """
+    runs = collections.defaultdict(list)  # (env, learner) -> [(result, curve rows)]
+    for path in sorted(out.glob("*/*/seed*/result.json")):
+        result = json.loads(path.read_text())
+        with open(path.parent / "curve.csv") as f:
+            curve = list(csv.DictReader(f))
+        runs[result["env"], result["learner"]].append((result, curve))
+    if not runs:
+        raise UdrlError(f"--summarize: no runs under {out} (expected {out}/<env>/<learner>/seed<k>/result.json)")
+    paper_order = {env: i for i, env in enumerate(PAPER_TABLE4)}
+    envs = sorted({env for env, _ in runs}, key=lambda env: (paper_order.get(env, len(paper_order)), env))
+    learners = [name for name in LEARNERS if any(name == learner for _, learner in runs)]
+
+    rows = []
+    for (env, learner), found in runs.items():
+        found.sort(key=lambda rc: rc[0]["seed"])
+        returns = np.concatenate([r["eval_returns"] for r, _ in found])
+        rows.append(
+            {
+                "env": env,
+                "learner": learner,
+                "seeds": " ".join(str(r["seed"]) for r, _ in found),
+                "eval_mean": round(float(returns.mean()), 2),
+                "eval_std": round(float(returns.std()), 2),
+                "seed_means": " ".join(f"{r['eval_mean']:.2f}" for r, _ in found),
+                "eval_commands": " ".join(f"({r['eval_command'][0]:g},{r['eval_command'][1]:g})" for r, _ in found),
+                "mean_wall_seconds": round(float(np.mean([r["total_seconds"] for r, _ in found])), 1),
+                "paper_mean": PAPER_TABLE4.get(env, {}).get(learner, (None, None))[0],
+                "paper_std": PAPER_TABLE4.get(env, {}).get(learner, (None, None))[1],
+            }
+        )
+    with open(out / "summary.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+    cell = {(r["env"], r["learner"]): r for r in rows}
+    lines = [
+        "Evaluation: mean +- std over all seeds' greedy episodes; in brackets the paper's Table 4.",
+        "",
+        "| learner | " + " | ".join(envs) + " |",
+        "|---" * (len(envs) + 1) + "|",
+    ]
+    for learner in learners:
+        cells = []
+        for env in envs:
+            r = cell.get((env, learner))
+            if r is None:
+                cells.append("not run")
+                continue
+            text = f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f} ({len(r['seeds'].split())} seeds)"
+            if r["paper_mean"] is not None:
+                text += f" [{r['paper_mean']:.2f} +- {r['paper_std']:.2f}]"
+            cells.append(text)
+        lines.append(f"| {learner} | " + " | ".join(cells) + " |")
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+
+    for env in envs:
+        curves = {}
+        for learner in learners:
+            found = runs.get((env, learner))
+            if found:
+                length = min(len(c) for _, c in found)  # runs still growing are cut to the shortest
+                curves[learner] = np.array([[float(row["return_mean"]) for row in c[:length]] for _, c in found])
+        length = min(len(c[0]) for c in curves.values())
+        with open(out / f"{env}.csv", "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["iteration"] + [f"{name}_{stat}" for name in curves for stat in ("mean", "std")])
+            for i in range(length):
+                values = []
+                for c in curves.values():
+                    values += [round(float(c[:, i].mean()), 3), round(float(c[:, i].std()), 3)]
+                writer.writerow([i + 1, *values])
+        plot_curves(env, curves, out / f"{env}.png")
+
+
+def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
+    """Training return per iteration, mean over seeds (smoothed over `smooth` iterations),
+    with a band of +- one std over seeds: the paper's Figure 3."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, c in curves.items():
+        mean, std = c.mean(axis=0), c.std(axis=0)
+        kernel = np.ones(min(smooth, len(mean))) / min(smooth, len(mean))
+        smoothed = np.convolve(mean, kernel, mode="valid")
+        x = np.arange(1, len(mean) + 1)
+        (line,) = ax.plot(x[len(x) - len(smoothed) :], smoothed, label=f"{name} ({len(c)} seeds)")
+        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.12, linewidth=0)
+    ax.set_title(f"{env}: training return (epsilon-greedy episodes)")
+    ax.set_xlabel("iteration (15 episodes each)")
+    ax.set_ylabel(f"return, mean over seeds ({smooth}-iteration moving average)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# =========================================================================================
+# 12. The command line
+# =========================================================================================
+
+
 class Parser(argparse.ArgumentParser):
     """argparse, but a usage mistake is one line (and exit status 2), not the usage block."""
 
@@ -888,6 +1086,8 @@ def build_parser() -> argparse.ArgumentParser:
         f = fields[name]
         default = f.default
         help_text = f.metadata["help"] + ("" if default is None else f" (default: {default})")
+        if kwargs.get("nargs") == "+":  # several values: a grid
+            default = [default]
         parser.add_argument("--" + name.replace("_", "-"), default=default, help=help_text, **kwargs)
 
     learners = "\n".join(f"  {name:9s} {what}" for name, (_, what) in LEARNERS.items())
@@ -900,13 +1100,16 @@ def build_parser() -> argparse.ArgumentParser:
         "examples:\n"
         "  python udrl.py --env CartPole-v1 --learner rf\n"
         "  python udrl.py --env CartPole-v0 --learner et --iterations 100 --out runs/et\n"
-        "  python udrl.py --load runs/et/agent.pkl --eval-command 150 150\n\n"
+        "  python udrl.py --load runs/et/agent.pkl --eval-command 150 150\n"
+        "  python udrl.py --env CartPole-v0 Acrobot-v1 LunarLander-v3 --learner all --seeds 5 \\\n"
+        "                 --jobs 2 --out results       # the paper's comparison (resumable)\n"
+        "  python udrl.py --summarize results          # rebuild its tables and plots\n\n"
         "The defaults are the protocol behind the paper's numbers: 50 random episodes, then 500\n"
         "iterations of (refit f on the 700 best episodes, sample a command from the 75 best,\n"
         "collect 15 episodes with epsilon = 0.2), then 100 greedy episodes.",
     )
-    setting(parser, "env", metavar="ID")
-    setting(parser, "learner", metavar="NAME")
+    setting(parser, "env", metavar="ID", nargs="+")
+    setting(parser, "learner", metavar="NAME", nargs="+")
     setting(parser, "seed", type=int)
     setting(parser, "iterations", type=positive_int, metavar="N")
     setting(parser, "episodes_per_iter", type=positive_int, metavar="N")
@@ -920,44 +1123,74 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, metavar="DIR", help="write curve.csv, result.json and agent.pkl here")
     parser.add_argument("--load", type=Path, metavar="FILE", help="evaluate a saved agent.pkl instead of training")
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    grid = parser.add_argument_group(
+        "the comparison grid",
+        "Several --env or --learner values, 'all' learners, or --seeds run every combination, each "
+        "in DIR/<env>/<learner>/seed<k>/, then write DIR/summary.csv, summary.md, <env>.csv, <env>.png.",
+    )
+    grid.add_argument("--seeds", type=positive_int, metavar="N", help="run seeds --seed, --seed+1, ... (paper: 5)")
+    grid.add_argument("--jobs", type=positive_int, default=1, metavar="N", help="runs at a time (default: 1)")
+    grid.add_argument("--save-agents", action="store_true", help="also write each run's agent.pkl")
+    grid.add_argument("--summarize", type=Path, metavar="DIR", help="only rebuild the summaries of DIR from disk")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line; returns the exit status (2 for a user's mistake, 130 for Ctrl-C)."""
     args = build_parser().parse_args(argv)
     limit_threads()
     try:
-        if args.load is not None:
-            agent = load_agent(args.load)
-            if args.eval_command is not None:
-                agent.settings.eval_command = tuple(args.eval_command)
-            command = evaluation_command(agent)
-            returns = evaluate(agent, command, args.eval_episodes, agent.settings.seed + 1)
-            result = dict(
-                env=agent.settings.env,
-                learner=agent.settings.learner,
-                seed=agent.settings.seed,
-                eval_command=list(command),
-                eval_returns=returns.tolist(),
-                eval_mean=float(returns.mean()),
-                eval_std=float(returns.std()),
-            )
-            print(report(result))
+        if args.summarize is not None:
+            summarize(args.summarize)
+            print(f"wrote {args.summarize}/summary.csv, summary.md and the curves")
             return 0
-        settings = Settings(
-            **{f.name: getattr(args, f.name) for f in dataclasses.fields(Settings) if hasattr(args, f.name)}
-        )
-        if settings.eval_command is not None:
-            settings.eval_command = tuple(settings.eval_command)
+        if args.load is not None:
+            evaluate_saved(args.load, args.eval_command, args.eval_episodes)
+            return 0
+        learners = list(LEARNERS) if "all" in args.learner else list(dict.fromkeys(map(learner_name, args.learner)))
+        values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings) if hasattr(args, f.name)}
+        values.update(env=args.env[0], learner=learners[0])
+        if args.eval_command is not None:
+            values["eval_command"] = tuple(args.eval_command)
+        settings = Settings(**values)
         settings.check()
-        make_env(settings.env).close()  # fail early, before any training, on a bad env
-        run_one(settings, args.out, args.quiet)
+        for env_id in args.env:
+            make_env(env_id).close()  # fail early, before any training, on a bad env
+        if len(args.env) == 1 and len(learners) == 1 and args.seeds is None:
+            run_one(settings, args.out, args.quiet)
+            return 0
+        if args.out is None:
+            raise UdrlError("a grid (several envs, learners or --seeds) needs --out DIR for its runs")
+        seeds = range(settings.seed, settings.seed + (args.seeds or 1))
+        run_grid(settings, args.env, learners, seeds, args.out, args.jobs, args.save_agents, args.quiet)
     except UdrlError as e:
         print(f"udrl.py: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
     return 0
+
+
+def evaluate_saved(path: Path, eval_command, episodes: int) -> None:
+    """--load: evaluate a saved agent and print the result."""
+    agent = load_agent(path)
+    if eval_command is not None:
+        agent.settings.eval_command = tuple(eval_command)
+    command = evaluation_command(agent)
+    returns = evaluate(agent, command, episodes, agent.settings.seed + 1)
+    print(
+        report(
+            {
+                "env": agent.settings.env,
+                "learner": agent.settings.learner,
+                "seed": agent.settings.seed,
+                "eval_command": list(command),
+                "eval_returns": returns.tolist(),
+                "eval_mean": float(returns.mean()),
+                "eval_std": float(returns.std()),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":
