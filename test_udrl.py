@@ -10,7 +10,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from sklearn.ensemble import ExtraTreesClassifier, RandomForestClassifier
+from sklearn.ensemble import AdaBoostClassifier, ExtraTreesClassifier, RandomForestClassifier
 
 import udrl
 
@@ -254,23 +254,28 @@ def test_xgboost_is_an_alias_of_gradient_boosting_and_unknown_learners_are_refus
 # --- Fast inference for forests ----------------------------------------------------------
 
 
-@pytest.mark.parametrize("forest", [RandomForestClassifier, ExtraTreesClassifier])
+ENSEMBLES = [RandomForestClassifier, ExtraTreesClassifier, AdaBoostClassifier]
+
+
+@pytest.mark.parametrize("ensemble", ENSEMBLES)
 @pytest.mark.parametrize("n_classes", [2, 3, 4])
-def test_flat_forest_probabilities_equal_scikit_learns_on_random_data(forest, n_classes):
+def test_flat_ensemble_probabilities_equal_scikit_learns_on_random_data(ensemble, n_classes):
     rng = np.random.default_rng(n_classes)
     X, y = rng.normal(size=(300, 6)), rng.integers(n_classes, size=300)
-    model = forest(n_estimators=30, random_state=0).fit(X, y)
+    model = ensemble(n_estimators=30, random_state=0).fit(X, y)
     queries = rng.normal(size=(500, 6)) * 1.5
-    np.testing.assert_array_equal(udrl.FlatForest(model).predict_proba(queries), model.predict_proba(queries))
+    fast = udrl.fast_policy(model)
+    assert isinstance(fast, udrl.FlatForest)
+    np.testing.assert_array_equal(fast.predict_proba(queries), model.predict_proba(queries))
 
 
 @pytest.mark.parametrize("env_id", ["CartPole-v0", "Acrobot-v1", "LunarLander-v3"])
-@pytest.mark.parametrize("forest", [RandomForestClassifier, ExtraTreesClassifier])
-def test_flat_forest_probabilities_equal_scikit_learns_on_udrl_tables(env_id, forest):
+@pytest.mark.parametrize("ensemble", ENSEMBLES)
+def test_flat_ensemble_probabilities_equal_scikit_learns_on_udrl_tables(env_id, ensemble):
     buffer = random_buffer(env_id, n=40)
     X, y = udrl.training_table(buffer.episodes, udrl.Settings(), np.random.default_rng(0))
-    model = forest(random_state=0).fit(X, y)
-    fast = udrl.FlatForest(model)
+    model = ensemble(random_state=0).fit(X, y)
+    fast = udrl.fast_policy(model)
     assert len(fast.classes_) == {"CartPole-v0": 2, "Acrobot-v1": 3, "LunarLander-v3": 4}[env_id]
     queries, _ = udrl.training_table(
         random_buffer(env_id, n=40, seed=1).episodes, udrl.Settings(), np.random.default_rng(1)
@@ -284,6 +289,14 @@ def test_flat_forest_handles_trees_that_are_a_single_leaf():
     fast = udrl.FlatForest(model)
     assert fast.max_depth_ == 0
     np.testing.assert_array_equal(fast.predict_proba(np.ones((3, 3))), model.predict_proba(np.ones((3, 3))))
+
+
+def test_flat_adaboost_handles_boosting_that_stopped_early():
+    X = np.array([[0.0], [1.0], [2.0], [3.0]])
+    model = AdaBoostClassifier(random_state=0).fit(X, [0, 0, 1, 1])  # one stump is perfect: it stops
+    assert len(model.estimators_) == 1
+    queries = np.array([[0.5], [2.5], [1.5]])
+    np.testing.assert_array_equal(udrl.FlatAdaBoost(model).predict_proba(queries), model.predict_proba(queries))
 
 
 # --- 7. The training loop, 8. evaluation, 9. saving --------------------------------------
@@ -431,3 +444,42 @@ def test_help_names_every_flag_and_the_learners():
     for flag in ("--last-few", "--epsilon", "--eval-episodes", "--eval-command", "--out", "--load", "--quiet"):
         assert flag in done.stdout
     assert "alias: xgboost" in done.stdout
+
+
+# --- Benchmark (not a test: pytest -m bench -s prints it) ---------------------------------
+
+
+@pytest.mark.bench
+def test_benchmark_acting_against_physics_on_cartpole():
+    """Per learner, on CartPole-v0 after 20 iterations of training: milliseconds per lockstep
+    step of 15 environments for scikit-learn's predict_proba, for the fast path, and for the
+    environments' own steps; medians over every lockstep step of 10 batches of episodes."""
+    udrl.limit_threads()
+    print("\nlearner   sklearn ms/step   fast ms/step   env ms/step   sklearn/env   fast/env")
+    for name in udrl.LEARNERS:
+        agent = udrl.train(udrl.Agent(udrl.Settings(env="CartPole-v0", learner=name, iterations=20, seed=0)))
+        fast, timings = udrl.fast_policy(agent.model), {"sklearn": [], "fast": [], "env": []}
+        rng = np.random.default_rng(1)
+        envs = udrl.make_envs("CartPole-v0", 15, rng)
+        for _ in range(10):
+            obs = [env.reset(seed=int(rng.integers(2**31)))[0] for env in envs]
+            running, d = list(range(15)), np.full(15, 200.0)
+            while running:
+                X = udrl.command_inputs(np.array([obs[i] for i in running]), d[running], d[running], agent.settings)
+                for label, policy in (("sklearn", agent.model), ("fast", fast)):
+                    start = time.perf_counter()
+                    actions = udrl.greedy_actions(policy, X)
+                    timings[label].append(time.perf_counter() - start)
+                start = time.perf_counter()
+                still = []
+                for i, a in zip(running, actions, strict=True):
+                    obs[i], _, terminated, truncated, _ = envs[i].step(int(a))
+                    if not (terminated or truncated):
+                        still.append(i)
+                timings["env"].append(time.perf_counter() - start)
+                running = still
+        ms = {k: 1000 * float(np.median(v)) for k, v in timings.items()}
+        print(
+            f"{name:9s} {ms['sklearn']:15.3f} {ms['fast']:14.3f} {ms['env']:13.3f} "
+            f"{ms['sklearn'] / ms['env']:13.1f} {ms['fast'] / ms['env']:10.1f}"
+        )

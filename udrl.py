@@ -548,7 +548,8 @@ class FlatForest:
         self.max_depth_ = max(t.max_depth for t in trees)
         self.classes_ = forest.classes_
 
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+    def leaves(self, X: np.ndarray) -> np.ndarray:
+        """The leaf that each row of X reaches in each tree: shape (rows, trees)."""
         X = np.asarray(X, dtype=np.float32)  # trees compare in float32, as scikit-learn does
         n_rows, n_features = X.shape
         node = np.tile(self.roots_, (n_rows, 1))  # (rows, trees): where each row is in each tree
@@ -559,14 +560,50 @@ class FlatForest:
             node = self.children_.take(2 * node + go_right)
             if depth % 4 == 0 and self.is_leaf_.take(node).all():  # most paths end early
                 break
-        return self.value_.take(node, axis=0).sum(axis=1) / len(self.roots_)
+        return node
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        return self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_)
+
+
+class FlatAdaBoost(FlatForest):
+    """A fitted AdaBoost (SAMME) classifier on the same flat arrays.
+
+    Its trees are stumps; each votes with its weight w for the class its leaf predicts and
+    with -w / (K - 1) for the K - 1 others; the weighted votes, divided by the total weight,
+    go through a softmax (Zhu et al. 2009, eq. 15). That is scikit-learn's arithmetic, in
+    its order, so the probabilities are equal to its own.
+    """
+
+    def __init__(self, model: AdaBoostClassifier):
+        super().__init__(model)
+        self.leaf_class_ = np.argmax(self.value_, axis=1)
+        self.weights_ = model.estimator_weights_[: len(self.roots_)]
+        self.total_weight_ = model.estimator_weights_.sum()
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        K = len(self.classes_)
+        votes_for = self.leaf_class_.take(self.leaves(X))[:, :, None] == np.arange(K)  # (rows, trees, K)
+        votes = np.where(votes_for, self.weights_[:, None], (-1 / (K - 1) * self.weights_)[:, None])
+        decision = votes.sum(axis=1) / self.total_weight_
+        if K == 2:
+            decision[:, 0] *= -1
+            margin = decision.sum(axis=1)
+            decision = np.vstack([-margin, margin]).T / 2
+        else:
+            decision /= K - 1
+        decision = np.exp(decision - decision.max(axis=1, keepdims=True))
+        return decision / decision.sum(axis=1, keepdims=True)
 
 
 def fast_policy(model):
-    """What acts for a fitted behaviour function: a FlatForest for rf and et (same
-    probabilities, a fraction of the time), the model itself for everything else."""
+    """What acts for a fitted behaviour function: the flat version of rf, et and adaboost
+    (the same probabilities in a fraction of the time), the model itself for the others
+    (measured: gradient boosting, knn and the network cost well under a millisecond a call)."""
     if isinstance(model, (RandomForestClassifier, ExtraTreesClassifier)):
         return FlatForest(model)
+    if isinstance(model, AdaBoostClassifier) and len(model.classes_) > 1:
+        return FlatAdaBoost(model)
     return model
 
 
