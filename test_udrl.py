@@ -10,7 +10,13 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from sklearn.ensemble import AdaBoostClassifier, ExtraTreesClassifier, RandomForestClassifier
+from sklearn.ensemble import (
+    AdaBoostClassifier,
+    ExtraTreesClassifier,
+    GradientBoostingClassifier,
+    RandomForestClassifier,
+)
+from sklearn.tree import DecisionTreeClassifier
 
 import udrl
 
@@ -348,12 +354,18 @@ def test_a_saved_agent_loads_and_evaluates_exactly_as_before(tmp_path):
     assert udrl.evaluate(loaded, (200, 200), 5, seed=3).tolist() == before.tolist()
 
 
-def test_rf_learns_cartpole_well_above_random_play():
+@pytest.fixture(scope="module")
+def trained_cartpole():
+    """rf after 30 iterations on CartPole-v0 (seed 3), with its 50-episode evaluation."""
+    agent = udrl.train(udrl.Agent(udrl.Settings(env="CartPole-v0", iterations=30, eval_episodes=50, seed=3)))
+    return agent, udrl.evaluate(agent, udrl.evaluation_command(agent), 50, seed=4)
+
+
+def test_rf_learns_cartpole_well_above_random_play(trained_cartpole):
     """Random play scores about 22 on CartPole-v0; 30 iterations of the protocol pass 100.
     (Measured: seed 3 scores 138.9; at this budget other seeds range from 29 to 139.)"""
-    settings = udrl.Settings(env="CartPole-v0", iterations=30, eval_episodes=50, seed=3)
-    result = udrl.run_one(settings, None, quiet=True)
-    assert result["eval_mean"] >= 100
+    _, returns = trained_cartpole
+    assert returns.mean() >= 100
 
 
 def test_progress_line_shows_iteration_return_command_rate_and_eta():
@@ -364,6 +376,87 @@ def test_progress_line_shows_iteration_return_command_rate_and_eta():
     out = io.StringIO()
     udrl.ProgressLine(out)(agent)
     assert out.getvalue() == "iteration 10/20 | return 54.2 | command (60.0, 55.5) | 2.00 it/s | ETA 5s\n"
+
+
+# --- 9. Why did it act, and does it obey? ------------------------------------------------
+
+
+@pytest.mark.parametrize("ensemble", [RandomForestClassifier, ExtraTreesClassifier, GradientBoostingClassifier])
+def test_path_importance_averaged_over_a_trees_training_samples_is_its_unnormalised_mdi(ensemble):
+    buffer = random_buffer("Acrobot-v1", n=60)
+    X, y = udrl.training_table(buffer.episodes, udrl.Settings(), np.random.default_rng(0))
+    model = ensemble(n_estimators=20, random_state=0).fit(X, y)
+    for k, tree in enumerate(udrl.ensemble_trees(model)):
+        # a forest's tree saw a bootstrap sample: each row weighted by how often it was drawn
+        weight = (
+            np.bincount(model.estimators_samples_[k], minlength=len(X)) if ensemble is RandomForestClassifier else None
+        )
+        weight = np.ones(len(X)) if weight is None else weight
+        drops = udrl.path_drops(tree, X)
+        mdi = tree.tree_.compute_feature_importances(normalize=False)
+        np.testing.assert_allclose(weight @ drops / weight.sum(), mdi, atol=1e-12)
+        assert mdi.sum() > 0
+
+
+def test_path_importance_is_the_mean_and_std_over_trees_of_each_rows_path_drops():
+    X = np.array([[0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [1.0, 1.0]])
+    y = np.array([0, 0, 1, 1])  # feature 0 decides
+    model = RandomForestClassifier(n_estimators=4, bootstrap=False, random_state=0).fit(X, y)
+    mean, std = udrl.path_importance(model, X)
+    # every tree splits once, on feature 0, from Gini 0.5 to two pure children: a drop of 0.5
+    np.testing.assert_allclose(mean, [[0.5, 0.0]] * 4)
+    np.testing.assert_allclose(std, np.zeros((4, 2)))
+
+
+@pytest.mark.parametrize("name", ["nn", "knn"])
+def test_path_importance_refuses_learners_without_trees_and_points_to_permutation_importance(name):
+    model = udrl.new_learner(name, 2, udrl.Settings(), 0)
+    with pytest.raises(udrl.UdrlError, match=r"needs a tree ensemble .* permutation importance works"):
+        udrl.path_importance(model, np.zeros((1, 6)))
+
+
+def test_feature_names_are_the_papers_for_its_environments_and_generic_otherwise():
+    assert udrl.feature_names("CartPole-v0", 4) == ["x", "x_dot", "theta", "theta_dot", "d_r", "d_h"]
+    assert udrl.feature_names("LunarLander-v3", 8)[:2] == ["x", "y"]
+    assert len(udrl.feature_names("Acrobot-v1", 6)) == 8
+    assert udrl.feature_names("FrozenLake-v1", 3) == ["s0", "s1", "s2", "d_r", "d_h"]
+
+
+def test_episode_inputs_rebuild_the_commands_that_f_was_given_while_acting():
+    recorder = CommandRecorder()
+    rng = np.random.default_rng(0)
+    envs = udrl.make_envs("CartPole-v0", 1, rng)
+    settings = udrl.Settings()
+    (e,), _ = udrl.collect_episodes(envs, recorder, (12.0, 4.0), 0.0, settings, rng, udrl.Stopwatch())
+    X = udrl.episode_inputs(e, (12.0, 4.0), settings)
+    np.testing.assert_allclose(X[:, -2:] / 0.02, np.vstack(recorder.commands))
+    np.testing.assert_array_equal(X[:, :4], e.states)
+
+
+def test_permutation_importance_credits_only_the_input_that_decides_the_action():
+    agent = udrl.Agent(udrl.Settings(env="CartPole-v0"))
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(400, 6))
+    agent.model = agent.policy = DecisionTreeClassifier(random_state=0).fit(X, (X[:, 2] > 0).astype(int))  # theta
+    mean, std = udrl.permutation_importances(agent, episodes=5, repeats=3)
+    assert mean[2] > 0.2
+    assert np.all(mean[[0, 1, 3, 4, 5]] == 0) and np.all(std[[0, 1, 3, 4, 5]] == 0)
+
+
+@pytest.mark.parametrize("name", list(udrl.LEARNERS))
+def test_permutation_importance_gives_one_value_per_input_for_every_learner(name):
+    agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=2)))
+    mean, std = udrl.permutation_importances(agent, episodes=3, repeats=2)
+    assert mean.shape == std.shape == (6,)
+    assert np.all(np.isfinite(mean)) and np.all(std >= 0)
+
+
+def test_a_trained_agent_obeys_its_command_asking_for_less_gets_less(trained_cartpole):
+    agent, _ = trained_cartpole
+    low, high = udrl.command_sweep(agent, [50, 200], [50, 200], episodes=20)
+    # measured: 44.1 +- 7.1 for (50, 50) and 163.5 +- 55.2 for (200, 200)
+    assert low["desired_return"] == 50 and high["desired_return"] == 200
+    assert low["achieved_mean"] < 60 and high["achieved_mean"] > 2 * low["achieved_mean"]
 
 
 # --- 10. The command line ----------------------------------------------------------------
@@ -434,6 +527,23 @@ def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
     rows = (tmp_path / "curve.csv").read_text().splitlines()
     assert len(rows) >= 21  # header + at least the 20 iterations already reported
     assert (tmp_path / "agent.pkl").exists() and not (tmp_path / "result.json").exists()
+
+
+def test_explain_writes_per_state_and_permutation_importance_and_ranks_the_inputs(tmp_path):
+    done = run_cli("--env", "CartPole-v0", "--learner", "et", *TINY_FLAGS, "--out", str(tmp_path), "--explain")
+    assert done.returncode == 0, done.stderr
+    assert "inputs by per-state importance" in done.stdout and "inputs by permutation importance" in done.stdout
+    assert " 1. " in done.stdout and "theta_dot" in done.stdout
+    rows = (tmp_path / "importance.csv").read_text().splitlines()
+    assert rows[0].startswith("step,x,x_dot,theta,theta_dot,d_r,d_h,action,x_mean,x_std,")
+    assert rows[1].split(",")[5:7] == ["200.0", "200.0"]  # the evaluation command, unscaled
+    assert len(rows) > 8  # one per step of the episode
+    assert (tmp_path / "permutation.csv").read_text().splitlines()[0] == "input,accuracy_drop_mean,accuracy_drop_std"
+
+
+def test_explain_without_out_is_refused():
+    done = run_cli("--explain")
+    assert done.returncode == 2 and "--explain needs --out DIR" in done.stderr
 
 
 def test_help_names_every_flag_and_the_learners():

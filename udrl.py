@@ -42,8 +42,10 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import scipy.sparse
 import sklearn
 import torch
+from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.dummy import DummyClassifier
 from sklearn.ensemble import (
     AdaBoostClassifier,
@@ -51,6 +53,7 @@ from sklearn.ensemble import (
     GradientBoostingClassifier,
     RandomForestClassifier,
 )
+from sklearn.inspection import permutation_importance
 from sklearn.neighbors import KNeighborsClassifier
 from threadpoolctl import threadpool_limits
 
@@ -443,7 +446,7 @@ class CommandNet(torch.nn.Module):
         return self.head(self.state_embedding(x[:, :-2]) * self.command_embedding(x[:, -2:]))
 
 
-class TorchBehaviour:
+class TorchBehaviour(ClassifierMixin, BaseEstimator):
     """The `nn` behaviour function, with scikit-learn's partial_fit / predict_proba / classes_.
 
     Unlike the scikit-learn learners it is not refit from scratch: each `partial_fit(X, y)`
@@ -471,6 +474,18 @@ class TorchBehaviour:
         loss.backward()
         self.optimizer_.step()
         return self
+
+    def fit(self, X: np.ndarray, y: np.ndarray, batch_size: int = 256) -> TorchBehaviour:
+        """scikit-learn's fit, for tools that expect it: a fresh network, then one partial_fit
+        per minibatch of `batch_size` rows. UDRL's training loop uses partial_fit only."""
+        for name in ("net_", "optimizer_", "classes_"):
+            self.__dict__.pop(name, None)
+        for start in range(0, len(X), batch_size):
+            self.partial_fit(X[start : start + batch_size], y[start : start + batch_size])
+        return self
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        return greedy_actions(self, X)
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         self.net_.eval()
@@ -733,7 +748,175 @@ def evaluate(agent: Agent, command: tuple[float, float], episodes: int, seed: in
 
 
 # =========================================================================================
-# 9. Saving and loading
+# 9. Why did it act, and does it obey?
+# =========================================================================================
+
+FEATURE_NAMES = {  # the observation order of each Gymnasium environment; the paper's symbols
+    "CartPole": ["x", "x_dot", "theta", "theta_dot"],
+    "Acrobot": ["cos_theta1", "sin_theta1", "cos_theta2", "sin_theta2", "theta1_dot", "theta2_dot"],
+    "LunarLander": ["x", "y", "vx", "vy", "angle", "angular_velocity", "left_contact", "right_contact"],
+}
+
+
+def feature_names(env_id: str, n_state: int) -> list[str]:
+    """The names of f's inputs: the state's (s0, s1, ... for an unknown env), then d_r, d_h."""
+    names = FEATURE_NAMES.get(env_id.split("-")[0])
+    if names is None or len(names) != n_state:
+        names = [f"s{i}" for i in range(n_state)]
+    return [*names, "d_r", "d_h"]
+
+
+def episode_inputs(episode: Episode, command: tuple[float, float], settings: Settings) -> np.ndarray:
+    """The inputs f was given at each step of an episode played with `command`: the state and
+    the command as updated after every step (d_r minus the rewards so far, d_h counting down
+    to 1), scaled as in training."""
+    collected = np.concatenate([[0.0], np.cumsum(episode.rewards)[:-1]])
+    d_h = np.maximum(command[1] - np.arange(len(episode)), 1.0)
+    return command_inputs(episode.states, command[0] - collected, d_h, settings)
+
+
+def ensemble_trees(model) -> list:
+    """The decision trees inside a fitted tree ensemble, in order."""
+    if isinstance(model, (RandomForestClassifier, ExtraTreesClassifier, AdaBoostClassifier)):
+        return list(model.estimators_)
+    if isinstance(model, GradientBoostingClassifier):
+        return list(model.estimators_.ravel())  # n_stages x (1 or n_classes) regression trees
+    raise UdrlError(
+        f"per-state importance needs a tree ensemble (rf, et, gb, adaboost), not {type(model).__name__}; "
+        "permutation importance works for every learner"
+    )
+
+
+def path_drops(tree, X: np.ndarray) -> np.ndarray:
+    """Per row of X, the impurity drops along its decision path in one tree: (rows, features).
+
+    Each split node n on the row's path credits its feature with impurity(n) - impurity(c),
+    c being the child the row enters. Written as a product: decision_path(X) is the 0/1
+    matrix "row visits node"; `credit` puts, at each non-root node c, the drop from c's
+    parent in the column of the parent's split feature. A leaf credits nothing.
+    """
+    t = tree.tree_
+    splits = np.flatnonzero(t.children_left != -1)
+    parent = np.full(t.node_count, -1)
+    parent[t.children_left[splits]] = splits
+    parent[t.children_right[splits]] = splits
+    child = np.flatnonzero(parent >= 0)
+    drop = t.impurity[parent[child]] - t.impurity[child]
+    credit = scipy.sparse.csr_matrix((drop, (child, t.feature[parent[child]])), shape=(t.node_count, t.n_features))
+    return (tree.decision_path(np.asarray(X, dtype=np.float32)) @ credit).toarray()
+
+
+def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-state feature importance of a tree ensemble: which inputs f used for each row of X.
+
+    For each tree, the row's path drops (see path_drops); returned are their mean and standard
+    deviation over the trees, each of shape (rows, features). Averaged over a tree's own
+    training samples, weighted as the tree saw them, the path drops are exactly that tree's
+    mean decrease in impurity (scikit-learn's feature_importances_ before normalisation), so
+    this is MDI "for one state". Drops can be negative: a child can be less pure than its parent.
+
+    The paper (Figures 4-6) sums the drops over trees; the mean over trees has the same
+    ranking and, with the std, shows how much the trees agree. For gradient boosting the
+    impurity is the regression trees' (friedman) MSE of the gradients, not Gini; for AdaBoost
+    the stumps' Gini under that round's sample weights.
+    """
+    drops = np.stack([path_drops(tree, X) for tree in ensemble_trees(model)])
+    return drops.mean(axis=0), drops.std(axis=0)
+
+
+def held_out_table(agent: Agent, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A UDRL table that f was not trained on: fresh epsilon-greedy episodes with the
+    evaluation command, every trailing segment of each (state, return-to-go, steps-to-go)
+    labelled with the action taken."""
+    rng = np.random.default_rng(seed)
+    envs = make_envs(agent.settings.env, episodes, rng)
+    found, _ = collect_episodes(
+        envs, agent.policy, evaluation_command(agent), agent.settings.epsilon, agent.settings, rng, Stopwatch()
+    )
+    rows = []
+    for e in found:
+        returns_to_go = np.cumsum(e.rewards[::-1])[::-1]
+        rows += [(e.states[t], returns_to_go[t], len(e) - t, e.actions[t]) for t in range(len(e))]
+    return behaviour_table(rows, agent.settings.return_scale, agent.settings.horizon_scale)
+
+
+def permutation_importances(agent: Agent, episodes: int = 20, repeats: int = 10, seed: int = 0):
+    """Model-agnostic importance for any learner (scikit-learn's permutation_importance): how
+    much f's accuracy on a held-out UDRL table drops when one input column is shuffled.
+    Returns (mean, std) over the repeats, one value per input."""
+    X, y = held_out_table(agent, episodes, seed)
+    found = permutation_importance(agent.model, X, y, scoring="accuracy", n_repeats=repeats, random_state=seed)
+    return found.importances_mean, found.importances_std
+
+
+def command_sweep(agent: Agent, returns, horizon, episodes: int = 20, seed: int = 0) -> list[dict]:
+    """Does the agent obey its command? Greedy episodes for each desired return in `returns`
+    (with `horizon`, one value or one per return), and what they achieved: UDRL's central
+    promise is that asking for less gets less."""
+    horizons = np.broadcast_to(np.asarray(horizon, dtype=float), (len(returns),))
+    rows = []
+    for d_r, d_h in zip(returns, horizons, strict=True):
+        achieved = evaluate(agent, (float(d_r), float(d_h)), episodes, seed)
+        rows.append(
+            {
+                "desired_return": float(d_r),
+                "desired_horizon": float(d_h),
+                "achieved_mean": float(achieved.mean()),
+                "achieved_std": float(achieved.std()),
+            }
+        )
+    return rows
+
+
+def explain(agent: Agent, out: Path) -> str:
+    """--explain: play one greedy evaluation episode and write, for each step, the state, the
+    action and each input's per-state importance to out/importance.csv (tree ensembles), and
+    each input's permutation importance to out/permutation.csv (every learner). Returns the
+    global rankings, for a person to read."""
+    s = agent.settings
+    command = evaluation_command(agent)
+    rng = np.random.default_rng(s.seed + 2)
+    (episode,), _ = collect_episodes(make_envs(s.env, 1, rng), agent.policy, command, 0.0, s, rng, Stopwatch())
+    X = episode_inputs(episode, command, s)
+    names = feature_names(s.env, X.shape[1] - 2)
+    lines = []
+    try:
+        mean, std = path_importance(agent.model, X)
+    except UdrlError as e:
+        lines.append(f"no per-state importance: {e}")
+    else:
+        with open(out / "importance.csv", "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["step", *names, "action"] + [f"{n}_{stat}" for n in names for stat in ("mean", "std")])
+            unscaled = X / np.array([1.0] * (len(names) - 2) + [s.return_scale, s.horizon_scale])
+            for t in range(len(X)):
+                values = [round(float(v), 6) for pair in zip(mean[t], std[t], strict=True) for v in pair]
+                writer.writerow([t, *np.round(unscaled[t], 6), int(episode.actions[t]), *values])
+        lines.append(
+            f"inputs by per-state importance, averaged over the {len(X)} steps of one greedy episode "
+            f"(return {episode.total_return:g}; {out}/importance.csv):"
+        )
+        lines += [
+            f"  {rank:2d}. {names[i]:18s} {mean[:, i].mean():+.4f}"
+            for rank, i in enumerate(np.argsort(-mean.mean(axis=0)), 1)
+        ]
+    p_mean, p_std = permutation_importances(agent, seed=s.seed + 3)
+    with open(out / "permutation.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["input", "accuracy_drop_mean", "accuracy_drop_std"])
+        writer.writerows(
+            [n, round(float(m), 6), round(float(d), 6)] for n, m, d in zip(names, p_mean, p_std, strict=True)
+        )
+    lines.append(f"inputs by permutation importance (accuracy drop on a held-out UDRL table; {out}/permutation.csv):")
+    lines += [
+        f"  {rank:2d}. {names[i]:18s} {p_mean[i]:+.4f} +- {p_std[i]:.4f}"
+        for rank, i in enumerate(np.argsort(-p_mean), 1)
+    ]
+    return "\n".join(lines)
+
+
+# =========================================================================================
+# 10. Saving and loading
 # =========================================================================================
 
 AGENT_FORMAT = "udrl-agent-1"
@@ -780,7 +963,7 @@ def load_agent(path: Path) -> Agent:
 
 
 # =========================================================================================
-# 10. One run, start to finish
+# 11. One run, start to finish
 # =========================================================================================
 
 
@@ -819,8 +1002,9 @@ def write_curve(agent: Agent, path: Path) -> None:
         writer.writerows(agent.history)
 
 
-def run_one(settings: Settings, out: Path | None, quiet: bool, save_model: bool = True) -> dict:
-    """Train, evaluate and report one (env, learner, seed); with `out`, write its files."""
+def run_one(settings: Settings, out: Path | None, quiet: bool, save_model: bool = True, explained=False) -> dict:
+    """Train, evaluate and report one (env, learner, seed); with `out`, write its files
+    (and, if `explained`, the importances: see explain)."""
     agent = Agent(settings)
     progress = None if quiet else ProgressLine()
     start = time.perf_counter()
@@ -869,6 +1053,10 @@ def run_one(settings: Settings, out: Path | None, quiet: bool, save_model: bool 
         (out / "result.json").write_text(json.dumps(result, indent=1) + "\n")
     if not quiet:
         print(report(result))
+    if explained:
+        text = explain(agent, out)
+        if not quiet:
+            print(text)
     return result
 
 
@@ -892,7 +1080,7 @@ def report(result: dict) -> str:
 
 
 # =========================================================================================
-# 11. The comparison: the paper's grid of environments x learners x seeds
+# 12. The comparison: the paper's grid of environments x learners x seeds
 # =========================================================================================
 
 # The paper's Table 4: mean +- std of 100 greedy episodes (its LunarLander is v2, removed from
@@ -1085,7 +1273,7 @@ def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
 
 
 # =========================================================================================
-# 12. The command line
+# 13. The command line
 # =========================================================================================
 
 
@@ -1160,6 +1348,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, metavar="DIR", help="write curve.csv, result.json and agent.pkl here")
     parser.add_argument("--load", type=Path, metavar="FILE", help="evaluate a saved agent.pkl instead of training")
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    parser.add_argument(
+        "--explain",
+        action="store_true",
+        help="with --out: per-state importance along one greedy episode (DIR/importance.csv, tree learners) and "
+        "permutation importance (DIR/permutation.csv, all learners), with the inputs ranked",
+    )
     grid = parser.add_argument_group(
         "the comparison grid",
         "Several --env or --learner values, 'all' learners, or --seeds run every combination, each "
@@ -1181,8 +1375,10 @@ def main(argv: list[str] | None = None) -> int:
             summarize(args.summarize)
             print(f"wrote {args.summarize}/summary.csv, summary.md and the curves")
             return 0
+        if args.explain and args.out is None:
+            raise UdrlError("--explain needs --out DIR for its importance.csv and permutation.csv")
         if args.load is not None:
-            evaluate_saved(args.load, args.eval_command, args.eval_episodes)
+            evaluate_saved(args.load, args.eval_command, args.eval_episodes, args.out if args.explain else None)
             return 0
         learners = list(LEARNERS) if "all" in args.learner else list(dict.fromkeys(map(learner_name, args.learner)))
         values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings) if hasattr(args, f.name)}
@@ -1194,7 +1390,7 @@ def main(argv: list[str] | None = None) -> int:
         for env_id in args.env:
             make_env(env_id).close()  # fail early, before any training, on a bad env
         if len(args.env) == 1 and len(learners) == 1 and args.seeds is None:
-            run_one(settings, args.out, args.quiet)
+            run_one(settings, args.out, args.quiet, explained=args.explain)
             return 0
         if args.out is None:
             raise UdrlError("a grid (several envs, learners or --seeds) needs --out DIR for its runs")
@@ -1208,8 +1404,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def evaluate_saved(path: Path, eval_command, episodes: int) -> None:
-    """--load: evaluate a saved agent and print the result."""
+def evaluate_saved(path: Path, eval_command, episodes: int, explain_to: Path | None = None) -> None:
+    """--load: evaluate a saved agent and print the result (and explain it into `explain_to`)."""
     agent = load_agent(path)
     if eval_command is not None:
         agent.settings.eval_command = tuple(eval_command)
@@ -1228,6 +1424,9 @@ def evaluate_saved(path: Path, eval_command, episodes: int) -> None:
             }
         )
     )
+    if explain_to is not None:
+        explain_to.mkdir(parents=True, exist_ok=True)
+        print(explain(agent, explain_to))
 
 
 if __name__ == "__main__":
