@@ -74,8 +74,10 @@ class Settings:
     Each field's help text is also the help of its command-line flag.
     """
 
-    env: str = field(default="CartPole-v1", metadata={"help": "Gymnasium environment id (discrete actions)"})
-    learner: str = field(default="rf", metadata={"help": "behaviour function (see the learner list)"})
+    env: str = field(
+        default="CartPole-v0", metadata={"help": "Gymnasium environment id(s), discrete actions; the paper's is v0"}
+    )
+    learner: str = field(default="rf", metadata={"help": "behaviour function(s): a name below, or 'all'"})
     seed: int = field(default=42, metadata={"help": "one seed makes the run exactly reproducible"})
     iterations: int = field(
         default=500,
