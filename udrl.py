@@ -978,9 +978,9 @@ class ProgressLine:
     """Prints `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`:
     rewritten in place on a terminal, one line per 5% of the run otherwise (logs, CI)."""
 
-    def __init__(self, stream=sys.stderr):
+    def __init__(self, stream=sys.stderr, in_place: bool | None = None):
         self.stream = stream
-        self.in_place = stream.isatty()
+        self.in_place = stream.isatty() if in_place is None else in_place  # a notebook honours \r too
 
     def __call__(self, agent: Agent) -> None:
         row, total = agent.history[-1], agent.settings.iterations
@@ -1222,7 +1222,8 @@ def summarize(out: Path) -> None:
             if r is None:
                 cells.append("not run")
                 continue
-            text = f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f} ({len(r['seeds'].split())} seeds)"
+            n_seeds = len(r["seeds"].split())
+            text = f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f} ({n_seeds} seed{'s' if n_seeds > 1 else ''})"
             if r["paper_mean"] is not None:
                 text += f" [{r['paper_mean']:.2f} +- {r['paper_std']:.2f}]"
             cells.append(text)
