@@ -371,7 +371,7 @@ def test_rf_learns_cartpole_well_above_random_play(trained_cartpole):
 def test_progress_line_shows_iteration_return_command_rate_and_eta():
     import io
 
-    agent = udrl.Agent(udrl.Settings(iterations=20))
+    agent = udrl.Agent(udrl.Settings(iterations=20))  # off a terminal: a line every 2 iterations
     agent.history = [dict(iteration=10, return_mean=54.25, desired_return=60.0, desired_horizon=55.5, seconds=5.0)]
     out = io.StringIO()
     udrl.ProgressLine(out)(agent)
@@ -518,14 +518,14 @@ def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
         cwd=HERE,
     )
     first = process.stderr.readline()  # the first progress line: training is under way
-    assert first.startswith("iteration 20/400")
+    assert first.startswith("iteration 40/400")
     time.sleep(0.5)
     process.send_signal(signal.SIGINT)
     rest = process.communicate(timeout=60)[1]
     assert process.returncode == 130
     assert "Traceback" not in rest and f"curve so far in {tmp_path}/curve.csv" in rest
     rows = (tmp_path / "curve.csv").read_text().splitlines()
-    assert len(rows) >= 21  # header + at least the 20 iterations already reported
+    assert len(rows) >= 41  # header + at least the 40 iterations already reported
     assert (tmp_path / "agent.pkl").exists() and not (tmp_path / "result.json").exists()
 
 
@@ -554,6 +554,70 @@ def test_help_names_every_flag_and_the_learners():
     for flag in ("--last-few", "--epsilon", "--eval-episodes", "--eval-command", "--out", "--load", "--quiet"):
         assert flag in done.stdout
     assert "alias: xgboost" in done.stdout
+
+
+# --- 12. The comparison grid -------------------------------------------------------------
+
+
+def test_the_grid_runs_every_combination_and_skips_runs_already_on_disk(tmp_path):
+    base = tiny(iterations=2)
+    udrl.run_grid(base, ["CartPole-v0"], ["rf", "knn"], [1, 2], tmp_path, jobs=2, save_models=False, quiet=True)
+    results = sorted(tmp_path.glob("*/*/seed*/result.json"))
+    assert [str(p.relative_to(tmp_path).parent) for p in results] == [
+        "CartPole-v0/knn/seed1",
+        "CartPole-v0/knn/seed2",
+        "CartPole-v0/rf/seed1",
+        "CartPole-v0/rf/seed2",
+    ]
+    assert not list(tmp_path.glob("*/*/seed*/agent.pkl"))
+    kept = {p: p.stat().st_mtime_ns for p in results}
+    (tmp_path / "CartPole-v0/rf/seed2/result.json").unlink()  # as if interrupted during that run
+    udrl.run_grid(base, ["CartPole-v0"], ["rf", "knn"], [1, 2], tmp_path, jobs=1, save_models=False, quiet=True)
+    again = {p: p.stat().st_mtime_ns for p in sorted(tmp_path.glob("*/*/seed*/result.json"))}
+    assert [p for p in again if again[p] != kept.get(p)] == [tmp_path / "CartPole-v0/rf/seed2/result.json"]
+
+
+def test_summaries_pool_the_seeds_and_put_the_papers_value_beside_ours(tmp_path):
+    import matplotlib
+
+    backend = matplotlib.get_backend()
+    udrl.run_grid(tiny(iterations=3), ["CartPole-v0"], ["rf"], [1, 2], tmp_path, jobs=1, save_models=False, quiet=True)
+    row = (tmp_path / "summary.csv").read_text().splitlines()[1].split(",")
+    results = [json.loads((tmp_path / f"CartPole-v0/rf/seed{k}/result.json").read_text()) for k in (1, 2)]
+    pooled = np.array(results[0]["eval_returns"] + results[1]["eval_returns"])
+    assert row[:3] == ["CartPole-v0", "rf", "1 2"]
+    assert float(row[3]) == pytest.approx(pooled.mean(), abs=0.005)
+    assert "[188.25 +- 13.82]" in (tmp_path / "summary.md").read_text()
+    curve = (tmp_path / "CartPole-v0.csv").read_text().splitlines()
+    assert curve[0] == "iteration,rf_mean,rf_std" and len(curve) == 4
+    assert (tmp_path / "CartPole-v0.png").read_bytes()[:4] == b"\x89PNG"
+    assert matplotlib.get_backend() == backend  # no global state changed behind the caller's back
+
+
+def test_a_grid_needs_out_and_summarize_needs_runs(tmp_path):
+    done = run_cli("--learner", "rf", "knn")
+    assert done.returncode == 2 and "needs --out DIR" in done.stderr
+    done = run_cli("--summarize", str(tmp_path))
+    assert done.returncode == 2 and f"no runs under {tmp_path}" in done.stderr
+
+
+# --- The tutorial ------------------------------------------------------------------------
+
+
+def test_the_tutorial_runs_top_to_bottom_with_a_quick_budget(monkeypatch):
+    import nbclient
+    import nbformat
+
+    monkeypatch.setenv("UDRL_TUTORIAL_QUICK", "1")  # the kernel inherits it: tiny budgets
+    notebook = nbformat.read(HERE / "tutorial.ipynb", as_version=4)
+    nbclient.NotebookClient(
+        notebook, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(HERE)}}
+    ).execute()
+    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    text = "".join(o.get("text", "") for o in outputs)
+    assert "f(s0, 2, 1), f(s0, 1, 1), f(s0, 1, 2), f(s1, -1, 1) = a1, a2, a1, a3" in text
+    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 8
 
 
 # --- Benchmark (not a test: pytest -m bench -s prints it) ---------------------------------

@@ -32,6 +32,7 @@ import collections
 import csv
 import dataclasses
 import json
+import math
 import pickle
 import platform
 import sys
@@ -976,16 +977,16 @@ def format_seconds(seconds: float) -> str:
 
 class ProgressLine:
     """Prints `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`:
-    rewritten in place on a terminal, one line per 5% of the run otherwise (logs, CI)."""
+    rewritten in place on a terminal, one line per 10% of the run otherwise (logs, notebooks)."""
 
-    def __init__(self, stream=sys.stderr, in_place: bool | None = None):
+    def __init__(self, stream=sys.stderr):
         self.stream = stream
-        self.in_place = stream.isatty() if in_place is None else in_place  # a notebook honours \r too
+        self.in_place = stream.isatty()
 
     def __call__(self, agent: Agent) -> None:
         row, total = agent.history[-1], agent.settings.iterations
         i = row["iteration"]
-        if not self.in_place and i % max(1, total // 20) and i != total:
+        if not self.in_place and i % math.ceil(total / 10) and i != total:
             return
         rate = i / row["seconds"]
         line = (
@@ -1252,12 +1253,10 @@ def summarize(out: Path) -> None:
 def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
     """Training return per iteration, mean over seeds (smoothed over `smooth` iterations),
     with a band of +- one std over seeds: the paper's Figure 3."""
-    import matplotlib
+    from matplotlib.figure import Figure  # a bare Figure: no pyplot state, no backend switched
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     for name, c in curves.items():
         mean, std = c.mean(axis=0), c.std(axis=0)
         kernel = np.ones(min(smooth, len(mean))) / min(smooth, len(mean))
@@ -1272,7 +1271,6 @@ def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 # =========================================================================================
