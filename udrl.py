@@ -9,18 +9,21 @@ function* f(state, desired return d_r, desired horizon d_h) -> action from its o
 scikit-learn's API can be f; the paper's point is that a random forest works about as well as
 a neural network and can say which inputs it relied on.
 
-The module reads in the order of the paper's Algorithm 1 (Appendix):
+The module reads in the order of the paper's Algorithm 1 (Appendix), then what surrounds it:
 
     1. Settings                      the protocol's hyperparameters, one place
     2. Episodes and the buffer       M: the highest-return episodes seen so far
     3. SampleCommands                an exploratory command (d_r, d_h) from the best episodes
     4. Train                         the supervised table, and refitting f on it
     5. CollectEpisode                acting with f, epsilon-greedy, many episodes in lockstep
-    6. The learner registry          the six behaviour functions of the paper
+    6. The learner registry          the six behaviour functions, and fast tree inference
     7. The training loop             warm-up, then refit / sample / collect, repeated
     8. Evaluation                    greedy episodes with one fixed command (paper Table 3)
-    9. Saving and loading            one file per trained agent
-   10. The command line              python udrl.py --env CartPole-v1 --learner rf
+    9. Why did it act?               per-state importance, and does the agent obey its command
+   10. Saving and loading            one file per trained agent
+   11. One run, start to finish      train, evaluate, report, write the run's files
+   12. The comparison               the paper's grid of environments x learners x seeds
+   13. The command line              python udrl.py --env CartPole-v1 --learner rf
 
 Run `python udrl.py --help` for the flags.
 """
@@ -148,8 +151,8 @@ class Settings:
 class Episode:
     """One episode: states[t], actions[t] and rewards[t] for t = 0 .. T-1.
 
-    states has shape (T, n_features) and holds copies: a state that were a view of an array
-    the environment later overwrites would turn every stored state into the last one, and
+    states has shape (T, n_features) and holds copies. If a state were a view of an array
+    that the environment later overwrites, every stored state would become the last one, and
     nothing would be learnt, without any error.
     """
 
@@ -372,7 +375,8 @@ def collect_episodes(
     episodes go to the behaviour function in ONE call (calling it once per environment would
     cost len(envs) times as much: for a forest, a call costs milliseconds whatever the batch).
     Each episode then acts epsilon-greedily: a random action with probability epsilon, else
-    f's most probable action. `policy=None` acts at random (the warm-up).
+    f's most probable action (so only the episodes that act greedily this step are sent to f).
+    `policy=None` acts at random (the warm-up).
 
     After each step the command is updated as in the paper: d_r <- d_r - r (the return still
     to collect) and d_h <- max(d_h - 1, 1) (the horizon never reaches zero, so a late episode
@@ -683,7 +687,7 @@ def train(agent: Agent, progress=None) -> Agent:
 
     model = new_learner(s.learner, n_actions, s, int(rng.integers(2**31)))
     for iteration in range(1, s.iterations + 1):
-        if not isinstance(model, TorchBehaviour):
+        if not isinstance(model, TorchBehaviour):  # the network keeps learning; the others start anew
             model = new_learner(s.learner, n_actions, s, int(rng.integers(2**31)))
         with watch("fit"):
             agent.model = fit_behaviour(model, buffer, s, rng)
@@ -1262,11 +1266,12 @@ def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
         kernel = np.ones(min(smooth, len(mean))) / min(smooth, len(mean))
         smoothed = np.convolve(mean, kernel, mode="valid")
         x = np.arange(1, len(mean) + 1)
-        (line,) = ax.plot(x[len(x) - len(smoothed) :], smoothed, label=f"{name} ({len(c)} seeds)")
+        seeds = f"{len(c)} seed" + ("s" if len(c) > 1 else "")
+        (line,) = ax.plot(x[len(x) - len(smoothed) :], smoothed, label=f"{name} ({seeds})")
         ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.12, linewidth=0)
-    ax.set_title(f"{env}: training return (epsilon-greedy episodes)")
-    ax.set_xlabel("iteration (15 episodes each)")
-    ax.set_ylabel(f"return, mean over seeds ({smooth}-iteration moving average)")
+    ax.set_title(f"{env}: training return, mean over seeds")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(f"return ({smooth}-iteration moving average)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
