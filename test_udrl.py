@@ -516,6 +516,8 @@ def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
         cwd=HERE,
+        # a shell's background job starts with SIGINT ignored, and a child would inherit that
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     first = process.stderr.readline()  # the first progress line: training is under way
     assert first.startswith("iteration 40/400")
