@@ -1173,7 +1173,8 @@ def run_grid(base: Settings, envs, learners, seeds, out: Path, jobs: int, save_m
 def summarize(out: Path) -> None:
     """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/):
 
-    summary.csv   per (env, learner): the evaluation over all seeds' episodes, each seed's mean
+    summary.csv   per (env, learner): the evaluation over all seeds' episodes, each seed's mean,
+                  and the median of the seeds' means (the statistic the authors reported)
     summary.md    the layout of the paper's Table 4, the paper's value beside ours
     <env>.csv     per iteration, each learner's training return, mean and std over seeds
     <env>.png     those training curves (the paper's Figure 3)
@@ -1202,6 +1203,7 @@ def summarize(out: Path) -> None:
                 "eval_mean": round(float(returns.mean()), 2),
                 "eval_std": round(float(returns.std()), 2),
                 "seed_means": " ".join(f"{r['eval_mean']:.2f}" for r, _ in found),
+                "median_of_seed_means": round(float(np.median([r["eval_mean"] for r, _ in found])), 2),  # the authors
                 "eval_commands": " ".join(f"({r['eval_command'][0]:g},{r['eval_command'][1]:g})" for r, _ in found),
                 "mean_wall_seconds": round(float(np.mean([r["total_seconds"] for r, _ in found])), 1),
                 "paper_mean": PAPER_TABLE4.get(env, {}).get(learner, (None, None))[0],
