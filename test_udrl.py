@@ -543,9 +543,12 @@ def test_explain_writes_per_state_and_permutation_importance_and_ranks_the_input
     assert (tmp_path / "permutation.csv").read_text().splitlines()[0] == "input,accuracy_drop_mean,accuracy_drop_std"
 
 
-def test_explain_without_out_is_refused():
+def test_explain_without_out_or_with_a_grid_is_refused(tmp_path):
     done = run_cli("--explain")
     assert done.returncode == 2 and "--explain needs --out DIR" in done.stderr
+    done = run_cli("--explain", "--seeds", "2", "--out", str(tmp_path))
+    assert done.returncode == 2 and "--explain explains one run" in done.stderr
+    assert not list(tmp_path.iterdir())  # refused before anything ran
 
 
 def test_help_names_every_flag_and_the_learners():

@@ -1402,6 +1402,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.out is None:
             raise UdrlError("a grid (several envs, learners or --seeds) needs --out DIR for its runs")
+        if args.explain:
+            raise UdrlError("--explain explains one run: give one --env and one --learner, without --seeds")
         seeds = range(settings.seed, settings.seed + (args.seeds or 1))
         run_grid(settings, args.env, learners, seeds, args.out, args.jobs, args.save_agents, args.quiet)
     except UdrlError as e:
