@@ -1036,14 +1036,8 @@ def run_one(settings: Settings, out: Path | None, quiet: bool, save_model: bool 
     returns = evaluate(agent, command, settings.eval_episodes, settings.seed + 1)
     eval_seconds = time.perf_counter() - eval_start
     result = dict(
-        env=settings.env,
-        learner=settings.learner,
-        seed=settings.seed,
+        **evaluation_summary(settings, command, returns),
         settings=dataclasses.asdict(settings),
-        eval_command=list(command),
-        eval_returns=returns.tolist(),
-        eval_mean=float(returns.mean()),
-        eval_std=float(returns.std()),
         env_steps=agent.env_steps,
         fit_seconds=agent.seconds.get("fit", 0.0),
         act_seconds=agent.seconds.get("act", 0.0),
@@ -1065,6 +1059,19 @@ def run_one(settings: Settings, out: Path | None, quiet: bool, save_model: bool 
         if not quiet:
             print(text)
     return result
+
+
+def evaluation_summary(settings: Settings, command, returns: np.ndarray) -> dict:
+    """What an evaluation found: the run's identity, the command and every return."""
+    return {
+        "env": settings.env,
+        "learner": settings.learner,
+        "seed": settings.seed,
+        "eval_command": list(command),
+        "eval_returns": returns.tolist(),
+        "eval_mean": float(returns.mean()),
+        "eval_std": float(returns.std()),
+    }
 
 
 def report(result: dict) -> str:
@@ -1421,19 +1428,7 @@ def evaluate_saved(path: Path, eval_command, episodes: int, explain_to: Path | N
         agent.settings.eval_command = tuple(eval_command)
     command = evaluation_command(agent)
     returns = evaluate(agent, command, episodes, agent.settings.seed + 1)
-    print(
-        report(
-            {
-                "env": agent.settings.env,
-                "learner": agent.settings.learner,
-                "seed": agent.settings.seed,
-                "eval_command": list(command),
-                "eval_returns": returns.tolist(),
-                "eval_mean": float(returns.mean()),
-                "eval_std": float(returns.std()),
-            }
-        )
-    )
+    print(report(evaluation_summary(agent.settings, command, returns)))
     if explain_to is not None:
         explain_to.mkdir(parents=True, exist_ok=True)
         print(explain(agent, explain_to))
