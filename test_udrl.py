@@ -70,6 +70,9 @@ def test_default_settings_are_the_papers_protocol():
     assert (s.epsilon, s.return_scale, s.horizon_scale, s.eval_episodes) == (0.2, 0.02, 0.02, 100)
     assert s.warm_up_episodes == 50
     assert udrl.Settings(learner="nn").warm_up_episodes == 260
+    assert s.exploration_rule == "epsilon"
+    assert udrl.Settings(learner="nn").exploration_rule == "sample"
+    assert udrl.Settings(learner="nn", exploration="epsilon").exploration_rule == "epsilon"
 
 
 # --- 2. The replay buffer ----------------------------------------------------------------
@@ -213,6 +216,22 @@ def test_greedy_actions_map_probability_columns_through_classes_when_an_action_i
     y = np.array([0, 0, 2, 2])  # action 1 never seen: predict_proba has 2 columns, for 0 and 2
     model = RandomForestClassifier(random_state=0).fit(X, y)
     assert udrl.greedy_actions(model, np.array([[1.05], [0.05]])).tolist() == [2, 0]
+
+
+class FixedPolicy:
+    """A behaviour function that has seen actions 0 and 2 only and gives them 0.7 and 0.3."""
+
+    classes_ = np.array([0, 2])
+
+    def predict_proba(self, X):
+        return np.tile([0.7, 0.3], (len(X), 1))
+
+
+def test_sampled_actions_follow_the_probabilities_and_map_columns_through_classes():
+    drawn = udrl.sampled_actions(FixedPolicy(), np.zeros((30_000, 1)), np.random.default_rng(0))
+    assert set(drawn.tolist()) == {0, 2}
+    assert abs(np.mean(drawn == 0) - 0.7) < 0.01
+    assert udrl.greedy_actions(FixedPolicy(), np.zeros((3, 1))).tolist() == [0, 0, 0]
 
 
 # --- 6. The learner registry -------------------------------------------------------------

@@ -97,6 +97,13 @@ class Settings:
     buffer_size: int = field(default=700, metadata={"help": "replay buffer: how many highest-return episodes it keeps"})
     last_few: int = field(default=75, metadata={"help": "best episodes in the buffer that commands are sampled from"})
     epsilon: float = field(default=0.2, metadata={"help": "probability of a random action while training (0..1)"})
+    exploration: str | None = field(
+        default=None,
+        metadata={
+            "help": "'epsilon' (random action with probability --epsilon) or 'sample' (draw from f's "
+            "probabilities); default 'sample' for nn, as the authors' code, 'epsilon' for the rest"
+        },
+    )
     return_scale: float = field(default=0.02, metadata={"help": "d_r is multiplied by this before it enters f"})
     horizon_scale: float = field(default=0.02, metadata={"help": "d_h is multiplied by this before it enters f"})
     segments: str = field(
@@ -129,6 +136,8 @@ class Settings:
             raise UdrlError(f"--warm-up must be a positive whole number, got {self.warm_up}")
         if not 0.0 <= self.epsilon <= 1.0:
             raise UdrlError(f"--epsilon must be between 0 and 1, got {self.epsilon}")
+        if self.exploration not in (None, "epsilon", "sample"):
+            raise UdrlError(f"--exploration must be 'epsilon' or 'sample', got {self.exploration!r}")
         if self.segments not in ("trailing", "all"):
             raise UdrlError(f"--segments must be 'trailing' or 'all', got {self.segments!r}")
         self.learner = learner_name(self.learner)
@@ -140,6 +149,15 @@ class Settings:
         if self.warm_up is not None:
             return self.warm_up
         return 260 if self.learner == "nn" else 50
+
+    @property
+    def exploration_rule(self) -> str:
+        """How training episodes explore. The paper's text says epsilon-greedy for every
+        learner; the authors' code, which produced its numbers, samples the network's actions
+        from its softmax and is epsilon-greedy for the others. The defaults follow the code."""
+        if self.exploration is not None:
+            return self.exploration
+        return "sample" if self.learner == "nn" else "epsilon"
 
 
 # =========================================================================================
@@ -343,6 +361,19 @@ def greedy_actions(policy, X: np.ndarray) -> np.ndarray:
     return policy.classes_[np.argmax(policy.predict_proba(X), axis=1)]
 
 
+def sampled_actions(policy, X: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One action per row drawn from f's probabilities, mapped through classes_ (the
+    exploration of the authors' network: no epsilon, the policy's own uncertainty explores).
+
+    Inverse-CDF sampling: the first column whose running sum passes a uniform draw. Rounding
+    can leave the last running sum a hair below 1; a draw above it takes the last column.
+    """
+    p = policy.predict_proba(X)
+    u = rng.random(len(p))[:, None]
+    column = np.minimum((np.cumsum(p, axis=1) < u).sum(axis=1), p.shape[1] - 1)
+    return policy.classes_[column]
+
+
 class Stopwatch:
     """Adds up seconds per activity: `with watch("env"): ...`. Where the time of a run goes."""
 
@@ -368,6 +399,7 @@ def collect_episodes(
     settings: Settings,
     rng: np.random.Generator,
     watch: Stopwatch,
+    sample: bool = False,
 ) -> tuple[list[Episode], int]:
     """CollectEpisode(d_r, d_h) of Algorithm 1 for len(envs) episodes at once, in lockstep.
 
@@ -376,7 +408,8 @@ def collect_episodes(
     cost len(envs) times as much: for a forest, a call costs milliseconds whatever the batch).
     Each episode then acts epsilon-greedily: a random action with probability epsilon, else
     f's most probable action (so only the episodes that act greedily this step are sent to f).
-    `policy=None` acts at random (the warm-up).
+    With `sample=True` every episode instead draws its action from f's probabilities and
+    epsilon is not used. `policy=None` acts at random (the warm-up).
 
     After each step the command is updated as in the paper: d_r <- d_r - r (the return still
     to collect) and d_h <- max(d_h - 1, 1) (the horizon never reaches zero, so a late episode
@@ -394,12 +427,16 @@ def collect_episodes(
     steps = 0
     while running:
         chosen = {}
-        explore = rng.random(len(running)) < epsilon
-        greedy = [i for j, i in enumerate(running) if not explore[j]] if policy is not None else []
-        if greedy:
-            X = command_inputs(np.array([obs[i] for i in greedy]), d_r[greedy], d_h[greedy], settings)
+        if policy is not None and sample:
+            asked = running
+        else:
+            explore = rng.random(len(running)) < epsilon
+            asked = [i for j, i in enumerate(running) if not explore[j]] if policy is not None else []
+        if asked:
+            X = command_inputs(np.array([obs[i] for i in asked]), d_r[asked], d_h[asked], settings)
             with watch("act"):
-                chosen = dict(zip(greedy, greedy_actions(policy, X), strict=True))
+                found = sampled_actions(policy, X, rng) if sample else greedy_actions(policy, X)
+                chosen = dict(zip(asked, found, strict=True))
         with watch("env"):
             still_running = []
             for i in running:
@@ -693,7 +730,8 @@ def train(agent: Agent, progress=None) -> Agent:
             agent.model = fit_behaviour(model, buffer, s, rng)
             agent.policy = fast_policy(agent.model)
         command = sample_command(buffer, s.last_few, rng)
-        episodes, steps = collect_episodes(envs, agent.policy, command, s.epsilon, s, rng, watch)
+        sample = s.exploration_rule == "sample"
+        episodes, steps = collect_episodes(envs, agent.policy, command, s.epsilon, s, rng, watch, sample)
         agent.env_steps += steps
         for episode in episodes:
             buffer.add(episode)
@@ -1357,6 +1395,7 @@ def build_parser() -> argparse.ArgumentParser:
     setting(parser, "buffer_size", type=positive_int, metavar="N")
     setting(parser, "last_few", type=positive_int, metavar="N")
     setting(parser, "epsilon", type=probability, metavar="P")
+    setting(parser, "exploration", choices=["epsilon", "sample"])
     setting(parser, "segments", choices=["trailing", "all"])
     setting(parser, "eval_episodes", type=positive_int, metavar="N")
     setting(parser, "eval_command", type=float, nargs=2, metavar=("R", "H"))
