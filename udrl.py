@@ -15,7 +15,7 @@ The module reads in the order of the paper's Algorithm 1 (Appendix), then what s
     2. Episodes and the buffer       M: the highest-return episodes seen so far
     3. SampleCommands                an exploratory command (d_r, d_h) from the best episodes
     4. Train                         the supervised table, and refitting f on it
-    5. CollectEpisode                acting with f, epsilon-greedy, many episodes in lockstep
+    5. CollectEpisode                acting with f (epsilon-greedy or sampled), episodes in lockstep
     6. The learner registry          the six behaviour functions, and fast tree inference
     7. The training loop             warm-up, then refit / sample / collect, repeated
     8. Evaluation                    greedy episodes with one fixed command (paper Table 3)
@@ -1384,7 +1384,8 @@ def build_parser() -> argparse.ArgumentParser:
         "  python udrl.py --summarize results          # rebuild its tables and plots\n\n"
         "The defaults are the protocol behind the paper's numbers: 50 random episodes, then 500\n"
         "iterations of (refit f on the 700 best episodes, sample a command from the 75 best,\n"
-        "collect 15 episodes with epsilon = 0.2), then 100 greedy episodes.",
+        "collect 15 episodes with epsilon = 0.2, or sampling the network's softmax), then 100 greedy\n"
+        "episodes.",
     )
     setting(parser, "env", metavar="ID", nargs="+")
     setting(parser, "learner", metavar="NAME", nargs="+")
