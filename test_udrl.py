@@ -507,6 +507,7 @@ BAD_INPUTS = {
     "zero iterations": (["--iterations", "0"], "--iterations: expected a positive whole number, got 0"),
     "negative buffer": (["--buffer-size", "-5"], "--buffer-size: expected a positive whole number, got -5"),
     "epsilon too big": (["--epsilon", "1.5"], "--epsilon: expected a number between 0 and 1, got 1.5"),
+    "unknown exploration": (["--exploration", "greedy"], "invalid choice: 'greedy' (choose from 'epsilon', 'sample')"),
     "missing agent file": (["--load", "no/such/agent.pkl"], "no such file: no/such/agent.pkl"),
     "not an agent": (["--load", "requirements.txt"], "requirements.txt is not a saved udrl agent"),
 }
