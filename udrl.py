@@ -723,6 +723,7 @@ def train(agent: Agent, progress=None) -> Agent:
         buffer.add(episode)
 
     model = new_learner(s.learner, n_actions, s, int(rng.integers(2**31)))
+    sample = s.exploration_rule == "sample"
     for iteration in range(1, s.iterations + 1):
         if not isinstance(model, TorchBehaviour):  # the network keeps learning; the others start anew
             model = new_learner(s.learner, n_actions, s, int(rng.integers(2**31)))
@@ -730,7 +731,6 @@ def train(agent: Agent, progress=None) -> Agent:
             agent.model = fit_behaviour(model, buffer, s, rng)
             agent.policy = fast_policy(agent.model)
         command = sample_command(buffer, s.last_few, rng)
-        sample = s.exploration_rule == "sample"
         episodes, steps = collect_episodes(envs, agent.policy, command, s.epsilon, s, rng, watch, sample)
         agent.env_steps += steps
         for episode in episodes:
