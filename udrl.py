@@ -872,7 +872,11 @@ def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def held_out_table(agent: Agent, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """A UDRL table that f was not trained on: fresh epsilon-greedy episodes with the
     evaluation command, every trailing segment of each (state, return-to-go, steps-to-go)
-    labelled with the action taken."""
+    labelled with the action taken.
+
+    The probe explores epsilon-greedily for every learner, nn included, whatever rule
+    training used: it is a fixed way of visiting states near the greedy policy's own, so
+    that the importances of different learners are measured on the same kind of table."""
     rng = np.random.default_rng(seed)
     envs = make_envs(agent.settings.env, episodes, rng)
     found, _ = collect_episodes(
