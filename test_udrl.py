@@ -1,5 +1,6 @@
 """The specification of udrl.py: each test states one behaviour in its name."""
 
+import csv
 import json
 import signal
 import subprocess
@@ -617,6 +618,26 @@ def test_summaries_pool_the_seeds_and_put_the_papers_value_beside_ours(tmp_path)
     assert curve[0] == "iteration,rf_mean,rf_std" and len(curve) == 4
     assert (tmp_path / "CartPole-v0.png").read_bytes()[:4] == b"\x89PNG"
     assert matplotlib.get_backend() == backend  # no global state changed behind the caller's back
+
+
+def test_summaries_also_give_the_median_of_the_seeds_means_and_medians(tmp_path):
+    episodes = {42: [10.0, 20.0, 90.0], 43: [100.0, 100.0, 100.0], 44: [0.0, 30.0, 30.0]}
+    for seed, returns in episodes.items():
+        run = tmp_path / "CartPole-v0" / "knn" / f"seed{seed}"
+        run.mkdir(parents=True)
+        result = dict(env="CartPole-v0", learner="knn", seed=seed, eval_command=[200.0, 200.0], total_seconds=1.0)
+        result.update(eval_returns=returns, eval_mean=float(np.mean(returns)))
+        (run / "result.json").write_text(json.dumps(result))
+        (run / "curve.csv").write_text("iteration,return_mean\n1,10.0\n2,20.0\n")
+    udrl.summarize(tmp_path)
+    with open(tmp_path / "summary.csv") as f:
+        (row,) = list(csv.DictReader(f))
+    assert row["seed_means"] == "40.00 100.00 20.00"
+    assert float(row["eval_mean"]) == pytest.approx(480 / 9, abs=0.005)  # pooled over all 9 episodes
+    assert float(row["median_of_seed_means"]) == 40.0
+    assert float(row["median_of_seed_medians"]) == 30.0  # medians 20, 100, 30
+    table = (tmp_path / "summary.md").read_text()
+    assert "| knn | 53.33 +- " in table and "| knn | 40.00 (3 seeds) [85.11 +- 50.30] |" in table
 
 
 def test_a_grid_needs_out_and_summarize_needs_runs(tmp_path):

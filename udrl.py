@@ -703,8 +703,12 @@ def train(agent: Agent, progress=None) -> Agent:
 
     Fills in agent.model, agent.policy and agent.history as it goes, so that an interrupted
     run (Ctrl-C) still holds everything learnt so far. `progress(agent)` is called after each
-    iteration. The exploratory command is sampled once per iteration and shared by that
-    iteration's episodes, as in the authors' code.
+    iteration.
+
+    Departure from the authors' code: there a command is sampled before each episode, from a
+    buffer that already holds the episodes before it. Here the command is sampled once per
+    iteration and shared by that iteration's episodes, so that they can run in lockstep
+    (collect_episodes); d_r is drawn once instead of 15 times from the same range.
     """
     s = agent.settings
     rng = np.random.default_rng(s.seed)
@@ -1223,8 +1227,10 @@ def summarize(out: Path) -> None:
     """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/):
 
     summary.csv   per (env, learner): the evaluation over all seeds' episodes, each seed's mean,
-                  and the median of the seeds' means (the statistic the authors reported)
-    summary.md    the layout of the paper's Table 4, the paper's value beside ours
+                  the median of the seeds' means (the statistic the authors reported) and the
+                  median of the seeds' medians (their inference script prints a seed's median)
+    summary.md    the layout of the paper's Table 4, the paper's value beside ours: once pooled
+                  over all episodes, once as the median of the seeds' means
     <env>.csv     per iteration, each learner's training return, mean and std over seeds
     <env>.png     those training curves (the paper's Figure 3)
     """
@@ -1253,6 +1259,7 @@ def summarize(out: Path) -> None:
                 "eval_std": round(float(returns.std()), 2),
                 "seed_means": " ".join(f"{r['eval_mean']:.2f}" for r, _ in found),
                 "median_of_seed_means": round(float(np.median([r["eval_mean"] for r, _ in found])), 2),  # the authors
+                "median_of_seed_medians": round(float(np.median([np.median(r["eval_returns"]) for r, _ in found])), 2),
                 "eval_commands": " ".join(f"({r['eval_command'][0]:g},{r['eval_command'][1]:g})" for r, _ in found),
                 "mean_wall_seconds": round(float(np.mean([r["total_seconds"] for r, _ in found])), 1),
                 "paper_mean": PAPER_TABLE4.get(env, {}).get(learner, (None, None))[0],
@@ -1265,26 +1272,33 @@ def summarize(out: Path) -> None:
         writer.writerows(rows)
 
     cell = {(r["env"], r["learner"]): r for r in rows}
-    lines = [
+
+    def table(title: str, ours) -> list[str]:
+        lines = [title, "", "| learner | " + " | ".join(envs) + " |", "|---" * (len(envs) + 1) + "|"]
+        for learner in learners:
+            cells = []
+            for env in envs:
+                r = cell.get((env, learner))
+                if r is None:
+                    cells.append("not run")
+                    continue
+                n_seeds = len(r["seeds"].split())
+                text = f"{ours(r)} ({n_seeds} seed{'s' if n_seeds > 1 else ''})"
+                if r["paper_mean"] is not None:
+                    text += f" [{r['paper_mean']:.2f} +- {r['paper_std']:.2f}]"
+                cells.append(text)
+            lines.append(f"| {learner} | " + " | ".join(cells) + " |")
+        return lines
+
+    pooled = table(
         "Evaluation: mean +- std over all seeds' greedy episodes; in brackets the paper's Table 4.",
-        "",
-        "| learner | " + " | ".join(envs) + " |",
-        "|---" * (len(envs) + 1) + "|",
-    ]
-    for learner in learners:
-        cells = []
-        for env in envs:
-            r = cell.get((env, learner))
-            if r is None:
-                cells.append("not run")
-                continue
-            n_seeds = len(r["seeds"].split())
-            text = f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f} ({n_seeds} seed{'s' if n_seeds > 1 else ''})"
-            if r["paper_mean"] is not None:
-                text += f" [{r['paper_mean']:.2f} +- {r['paper_std']:.2f}]"
-            cells.append(text)
-        lines.append(f"| {learner} | " + " | ".join(cells) + " |")
-    (out / "summary.md").write_text("\n".join(lines) + "\n")
+        lambda r: f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}",
+    )
+    by_seed = table(
+        "The authors' statistic: the median over seeds of each seed's mean; in brackets the paper's Table 4.",
+        lambda r: f"{r['median_of_seed_means']:.2f}",
+    )
+    (out / "summary.md").write_text("\n".join([*pooled, "", *by_seed]) + "\n")
 
     for env in envs:
         curves = {}
