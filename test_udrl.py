@@ -74,6 +74,7 @@ def test_default_settings_are_the_papers_protocol():
     assert s.exploration_rule == "epsilon"
     assert udrl.Settings(learner="nn").exploration_rule == "sample"
     assert udrl.Settings(learner="nn", exploration="epsilon").exploration_rule == "epsilon"
+    assert s.commands == "episode"
 
 
 # --- 2. The replay buffer ----------------------------------------------------------------
@@ -353,12 +354,27 @@ def test_history_records_one_row_per_iteration_with_growing_step_counts():
     assert agent.env_steps == steps[-1]
 
 
+def test_each_exploratory_episode_gets_its_own_return_and_all_share_the_horizon():
+    agent = udrl.train(udrl.Agent(tiny(iterations=2)))
+    assert len(agent.commands) == 2 * 4  # iterations x episodes_per_iter
+    for row, start in zip(agent.history, (0, 4), strict=True):
+        d_r = [c[0] for c in agent.commands[start : start + 4]]
+        assert len(set(d_r)) == 4 and {c[1] for c in agent.commands[start : start + 4]} == {row["desired_horizon"]}
+        assert row["desired_return"] == pytest.approx(np.mean(d_r))  # curve.csv keeps their mean
+
+
+def test_with_commands_iteration_one_command_is_shared_by_an_iterations_episodes():
+    agent = udrl.train(udrl.Agent(tiny(iterations=2, commands="iteration")))
+    for row, start in zip(agent.history, (0, 4), strict=True):
+        assert agent.commands[start : start + 4] == [(row["desired_return"], row["desired_horizon"])] * 4
+
+
 def test_evaluation_command_is_max_steps_for_cartpole_and_the_most_common_recent_command_otherwise():
     assert udrl.evaluation_command(udrl.Agent(udrl.Settings(env="CartPole-v0"))) == (200.0, 200.0)
     assert udrl.evaluation_command(udrl.Agent(udrl.Settings(env="CartPole-v1"))) == (500.0, 500.0)
     agent = udrl.Agent(udrl.Settings(env="Acrobot-v1", episodes_per_iter=15))
     commands = [(-300.2, 290.0), (-80.4, 81.6), (-79.6, 82.4), (-90.0, 95.0), (-100.0, 90.0)]
-    agent.history = [dict(desired_return=r, desired_horizon=h) for r, h in commands]
+    agent.commands = [command for command in commands for _ in range(15)]  # 15 episodes each
     # the last 100 episodes are the last 7 iterations' worth: (-80, 82) twice, the others once
     assert udrl.evaluation_command(agent) == (-80.0, 82.0)
     agent.settings.eval_command = (1.0, 2.0)
@@ -509,6 +525,7 @@ BAD_INPUTS = {
     "negative buffer": (["--buffer-size", "-5"], "--buffer-size: expected a positive whole number, got -5"),
     "epsilon too big": (["--epsilon", "1.5"], "--epsilon: expected a number between 0 and 1, got 1.5"),
     "unknown exploration": (["--exploration", "greedy"], "invalid choice: 'greedy' (choose from 'epsilon', 'sample')"),
+    "unknown commands": (["--commands", "step"], "invalid choice: 'step' (choose from 'episode', 'iteration')"),
     "missing agent file": (["--load", "no/such/agent.pkl"], "no such file: no/such/agent.pkl"),
     "not an agent": (["--load", "requirements.txt"], "requirements.txt is not a saved udrl agent"),
 }

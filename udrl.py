@@ -104,6 +104,13 @@ class Settings:
             "probabilities); default 'sample' for nn, as the authors' code, 'epsilon' for the rest"
         },
     )
+    commands: str = field(
+        default="episode",
+        metadata={
+            "help": "'episode' (each exploratory episode draws its own d_r, as the authors' code) or "
+            "'iteration' (one command shared by an iteration's episodes)"
+        },
+    )
     return_scale: float = field(default=0.02, metadata={"help": "d_r is multiplied by this before it enters f"})
     horizon_scale: float = field(default=0.02, metadata={"help": "d_h is multiplied by this before it enters f"})
     segments: str = field(
@@ -138,6 +145,8 @@ class Settings:
             raise UdrlError(f"--epsilon must be between 0 and 1, got {self.epsilon}")
         if self.exploration not in (None, "epsilon", "sample"):
             raise UdrlError(f"--exploration must be 'epsilon' or 'sample', got {self.exploration!r}")
+        if self.commands not in ("episode", "iteration"):
+            raise UdrlError(f"--commands must be 'episode' or 'iteration', got {self.commands!r}")
         if self.segments not in ("trailing", "all"):
             raise UdrlError(f"--segments must be 'trailing' or 'all', got {self.segments!r}")
         self.learner = learner_name(self.learner)
@@ -416,6 +425,8 @@ def collect_episodes(
     still asks for "the rest in one step"). An episode ends when the environment says
     terminated or truncated (time limit); it is not reset, so no step of a next episode leaks in.
 
+    `command` is (d_r, d_h); d_r may also be an array, one starting d_r per environment.
+
     Returns the episodes, in the order of envs, and the number of environment steps taken.
     """
     n = len(envs)
@@ -685,12 +696,14 @@ class Agent:
     model:   the fitted behaviour function (scikit-learn API), None before the first fit
     policy:  what acts: fast_policy(model), the same probabilities, faster
     history: one dict per iteration (see CURVE_COLUMNS)
+    commands: the starting command (d_r, d_h) of every exploratory episode, in order
     """
 
     settings: Settings
     model: object = None
     policy: object = None
     history: list = field(default_factory=list)
+    commands: list = field(default_factory=list)
     seconds: dict = field(default_factory=dict)
     env_steps: int = 0
 
@@ -705,10 +718,12 @@ def train(agent: Agent, progress=None) -> Agent:
     run (Ctrl-C) still holds everything learnt so far. `progress(agent)` is called after each
     iteration.
 
-    Departure from the authors' code: there a command is sampled before each episode, from a
-    buffer that already holds the episodes before it. Here the command is sampled once per
-    iteration and shared by that iteration's episodes, so that they can run in lockstep
-    (collect_episodes); d_r is drawn once instead of 15 times from the same range.
+    Each exploratory episode gets its own command (settings.commands == 'episode'), as in the
+    authors' code. Departure: their code samples each command from a buffer that already
+    holds the episodes before it; here an iteration's episodes run in lockstep
+    (collect_episodes), so all 15 commands come from the buffer as the iteration starts. They
+    share d_h (the best episodes' mean length) and differ in d_r. With 'iteration', one
+    command is shared by all 15: measured on CartPole-v0, that is worse (see the README).
     """
     s = agent.settings
     rng = np.random.default_rng(s.seed)
@@ -734,7 +749,12 @@ def train(agent: Agent, progress=None) -> Agent:
         with watch("fit"):
             agent.model = fit_behaviour(model, buffer, s, rng)
             agent.policy = fast_policy(agent.model)
-        command = sample_command(buffer, s.last_few, rng)
+        if s.commands == "episode":
+            drawn = [sample_command(buffer, s.last_few, rng) for _ in envs]
+            command = (np.array([d_r for d_r, _ in drawn]), drawn[0][1])
+        else:
+            command = sample_command(buffer, s.last_few, rng)
+        agent.commands += [(float(d_r), command[1]) for d_r in np.broadcast_to(command[0], len(envs))]
         episodes, steps = collect_episodes(envs, agent.policy, command, s.epsilon, s, rng, watch, sample)
         agent.env_steps += steps
         for episode in episodes:
@@ -745,7 +765,7 @@ def train(agent: Agent, progress=None) -> Agent:
                 iteration=iteration,
                 return_mean=float(np.mean(returns)),
                 return_std=float(np.std(returns)),
-                desired_return=command[0],
+                desired_return=float(np.mean(command[0])),
                 desired_horizon=command[1],
                 env_steps=agent.env_steps,
                 seconds=time.perf_counter() - start,
@@ -776,10 +796,7 @@ def evaluation_command(agent: Agent, last_episodes: int = 100) -> tuple[float, f
     if s.env.startswith("CartPole"):
         horizon = float(gym.spec(s.env).max_episode_steps)
         return horizon, horizon
-    commands = []
-    for row in agent.history:
-        commands += [(round(row["desired_return"]), round(row["desired_horizon"]))] * s.episodes_per_iter
-    recent = commands[-last_episodes:]
+    recent = [(round(d_r), round(d_h)) for d_r, d_h in agent.commands[-last_episodes:]]
     counts = collections.Counter(recent)
     best = max(counts.values())
     latest = next(c for c in reversed(recent) if counts[c] == best)
@@ -972,7 +989,7 @@ def explain(agent: Agent, out: Path) -> str:
 # 10. Saving and loading
 # =========================================================================================
 
-AGENT_FORMAT = "udrl-agent-1"
+AGENT_FORMAT = "udrl-agent-2"  # 2: agents keep every episode's command
 
 
 def library_versions() -> dict:
@@ -1415,6 +1432,7 @@ def build_parser() -> argparse.ArgumentParser:
     setting(parser, "last_few", type=positive_int, metavar="N")
     setting(parser, "epsilon", type=probability, metavar="P")
     setting(parser, "exploration", choices=["epsilon", "sample"])
+    setting(parser, "commands", choices=["episode", "iteration"])
     setting(parser, "segments", choices=["trailing", "all"])
     setting(parser, "eval_episodes", type=positive_int, metavar="N")
     setting(parser, "eval_command", type=float, nargs=2, metavar=("R", "H"))
