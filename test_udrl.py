@@ -596,6 +596,7 @@ def test_help_names_every_flag_and_the_learners():
         assert flag in done.stdout
     for flag in ("--last-few", "--epsilon", "--eval-episodes", "--eval-command", "--out", "--load", "--quiet"):
         assert flag in done.stdout
+    assert "--commands" in done.stdout and "--exploration" in done.stdout
     assert "alias: xgboost" in done.stdout
 
 
