@@ -721,9 +721,10 @@ def train(agent: Agent, progress=None) -> Agent:
     Each exploratory episode gets its own command (settings.commands == 'episode'), as in the
     authors' code. Departure: their code samples each command from a buffer that already
     holds the episodes before it; here an iteration's episodes run in lockstep
-    (collect_episodes), so all 15 commands come from the buffer as the iteration starts. They
-    share d_h (the best episodes' mean length) and differ in d_r. With 'iteration', one
-    command is shared by all 15: measured on CartPole-v0, that is worse (see the README).
+    (collect_episodes), so all their commands come from the buffer as the iteration starts.
+    They share d_h (the best episodes' mean length) and differ in d_r. With 'iteration', one
+    command is shared by all: measured on CartPole-v0 that scores lower for rf, gb and
+    adaboost, and higher for et and knn (see the README).
     """
     s = agent.settings
     rng = np.random.default_rng(s.seed)
