@@ -1145,3 +1145,11 @@ def test_benchmark_acting_against_physics_on_cartpole():
             f"{name:15s} {ms['sklearn']:15.3f} {ms['fast']:14.3f} {ms['env']:13.3f} "
             f"{ms['sklearn'] / ms['env']:13.1f} {ms['fast'] / ms['env']:10.1f}"
         )
+
+
+@pytest.mark.bench
+def test_benchmark_the_quick_start_and_where_its_time_goes():
+    """The quick start, `python udrl.py --env CartPole-v1 --learner rf` (seed 42): its report,
+    with the run's own time breakdown (about two minutes on an idle 2-core machine)."""
+    udrl.limit_threads()
+    print("\n" + udrl.report(udrl.run_one(udrl.Settings(env="CartPole-v1", learner="rf"), None, quiet=True)))
