@@ -606,7 +606,138 @@ def test_a_trained_agent_obeys_its_command_asking_for_less_gets_less(trained_car
     assert low["achieved_mean"] < 60 and high["achieved_mean"] > 2 * low["achieved_mean"]
 
 
-# --- 10. The command line ----------------------------------------------------------------
+# --- 10. The policy in a few rules -------------------------------------------------------
+
+
+class HandWritten:
+    """A policy written by hand, with the behaviour function's API (classes_, predict_proba) on
+    f's scaled inputs [x, x_dot, theta, theta_dot, d_r * 0.02, d_h * 0.02]."""
+
+    classes_ = np.array([0, 1])
+
+    def __init__(self, push_right):
+        self.push_right = push_right
+
+    def predict_proba(self, X):
+        right = self.push_right(np.asarray(X))
+        return np.column_stack([~right, right]).astype(float)
+
+
+def hand_written_agent(push_right, buffer=None):
+    policy = HandWritten(push_right)
+    return udrl.Agent(udrl.Settings(env="CartPole-v0"), model=policy, policy=policy, buffer=buffer)
+
+
+def balance(X):
+    """Push right if the pole leans right, or if it is near upright and falling right: a depth-2 tree."""
+    return (X[:, 2] > 0.05) | ((X[:, 3] > 0) & (X[:, 2] > -0.05))
+
+
+def test_a_hand_written_controller_distilled_at_depth_2_takes_its_actions_and_matches_its_return():
+    agent = hand_written_agent(balance)
+    (row,), (tree,) = udrl.rules_table(agent, [2], episodes=20)
+    assert isinstance(tree, DecisionTreeClassifier) and tree.max_depth == 2 and tree.get_depth() <= 2
+    # measured: agreement 1.0 on both, 195.95 for the controller and for its tree
+    assert row["agreement_on_rules_states"] >= 0.99 and row["agreement_on_agent_states"] >= 0.99
+    assert abs(row["return_mean"] - row["agent_return_mean"]) <= 0.02 * row["agent_return_mean"]
+    assert row["agent_return_mean"] > 150
+
+
+def test_merged_rules_decide_as_the_tree_on_10000_random_inputs_and_print_fewer_lines_than_export_text():
+    from sklearn.tree import export_text
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(2000, 4))
+    y = (X[:, 0] > 0).astype(int) + ((X[:, 1] > 1) & (X[:, 0] > 0))  # three actions
+    y = np.where(rng.random(len(y)) < 0.2, rng.integers(3, size=len(y)), y)  # noise: same-action siblings
+    tree = DecisionTreeClassifier(max_depth=4, random_state=0).fit(X, y)
+    rules = udrl.merged_rules(tree)
+    assert udrl.rule_count(rules) < tree.get_n_leaves()
+    inputs = rng.normal(scale=2.0, size=(10_000, 4))
+    assert (udrl.rules_decide(rules, inputs) == tree.predict(inputs)).all()
+    text = udrl.rules_text(rules, ["a", "b", "c", "d"], ["left", "stay", "right"])
+    assert len(text.splitlines()) < len(export_text(tree).splitlines())
+    assert text.splitlines()[0].startswith("a <= ")
+
+
+def test_a_split_on_the_desired_return_prints_in_reward_units():
+    # asks for more than 20.5 still to collect: push right; the agent sees d_r * 0.02
+    agent = hand_written_agent(lambda X: X[:, 4] > 20.5 * 0.02, buffer=random_buffer())
+    tree = udrl.distill(agent, depth=1, rounds=2, episodes_per_round=20)
+    text = udrl.rules_text(udrl.merged_rules(tree), udrl.feature_names("CartPole-v0", 4), ["left", "right"])
+    assert text.splitlines() == ["d_r <= 20.5: left", "d_r > 20.5: right"]
+
+
+def test_the_rules_return_is_evaluate_of_the_tree_with_the_agents_command_and_command_sweep_runs_on_them(
+    trained_cartpole,
+):
+    agent, _ = trained_cartpole
+    (row,), (tree,) = udrl.rules_table(agent, [3], episodes=10)
+    rules = udrl.rules_agent(tree, agent)
+    command = udrl.evaluation_command(agent)
+    assert row["return_mean"] == round(float(udrl.evaluate(rules, command, 10, agent.settings.seed + 1).mean()), 2)
+    assert row["agent_return_mean"] == round(
+        float(udrl.evaluate(agent, command, 10, agent.settings.seed + 1).mean()), 2
+    )
+    assert rules.settings.return_scale == rules.settings.horizon_scale == 1.0  # the tree reads reward and steps
+    assert agent.settings.return_scale == 0.02  # the agent is left as it was
+    swept = udrl.command_sweep(rules, [50, 200], [50, 200], episodes=5)
+    assert swept[1]["achieved_mean"] == float(udrl.evaluate(rules, (200.0, 200.0), 5, 0).mean())
+
+
+@pytest.mark.parametrize("name", ["nn", "knn", "gb"])
+def test_every_learner_can_be_distilled_it_needs_only_the_agents_actions(name):
+    agent = udrl.train(udrl.Agent(tiny(learner=name)))
+    tree = udrl.distill(agent, depth=2, rounds=2, episodes_per_round=6)
+    assert tree.get_depth() <= 2 and set(tree.classes_) <= {0, 1}
+
+
+def test_rules_name_the_environments_inputs_and_actions_as_gymnasium_documents_them():
+    agent = hand_written_agent(balance)
+    (row,), (tree,) = udrl.rules_table(agent, [2], episodes=5, rounds=2, episodes_per_round=5)
+    text = udrl.rules_summary(agent, tree, row)
+    assert "theta" in text and "push left" in text and "push right" in text
+    assert udrl.action_names("Acrobot-v1", 3) == ["torque -1", "torque 0", "torque +1"]
+    assert udrl.action_names("LunarLander-v3", 4)[2] == "fire main engine"
+    assert udrl.action_names("FrozenLake-v1", 4) == ["action 0", "action 1", "action 2", "action 3"]
+
+
+def test_the_smallest_depth_within_5_percent_of_the_agent_is_chosen_else_the_largest():
+    rows = [dict(depth=d, return_mean=m, agent_return_mean=-100.0) for d, m in ((1, -130.0), (2, -104.0), (3, -90.0))]
+    assert udrl.chosen_depth(rows) == 1  # depth 2: -104 is within 5% of -100
+    assert udrl.chosen_depth(rows[:1]) == 0
+    rows = [dict(depth=d, return_mean=m, agent_return_mean=200.0) for d, m in ((3, 150.0), (1, 20.0))]
+    assert udrl.chosen_depth(rows) == 0  # none within 5%: the largest depth
+
+
+def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path):
+    udrl.save_agent(udrl.train(udrl.Agent(tiny())), tmp_path / "agent.pkl")
+    done = run_cli("--load", str(tmp_path / "agent.pkl"), "--rules", "2,1", "--out", str(tmp_path / "rules"))
+    assert done.returncode == 0, done.stderr
+    with open(tmp_path / "rules" / "rules.csv") as f:
+        table = list(csv.reader(f))
+    assert (
+        table[0]
+        == udrl.RULES_COLUMNS
+        == [
+            "depth",
+            "leaves",
+            "return_mean",
+            "return_std",
+            "agent_return_mean",
+            "agreement_on_rules_states",
+            "agreement_on_agent_states",
+        ]
+    )
+    assert [row[0] for row in table[1:]] == ["2", "1"]
+    for row in table[1:]:
+        assert 0 <= float(row[5]) <= 1 and 0 <= float(row[6]) <= 1 and int(row[1]) <= 2 ** int(row[0])
+    text = (tmp_path / "rules" / "rules.txt").read_text()
+    assert text.startswith("CartPole-v0 / rf / seed 42 as a tree of depth") and "push" in text
+    assert text.splitlines()[0] in done.stdout and "depth 1:" in done.stdout and "depth 2:" in done.stdout
+
+
+# --- 14. The command line ----------------------------------------------------------------
 
 TINY_FLAGS = ["--iterations", "2", "--episodes-per-iter", "3", "--warm-up", "8", "--eval-episodes", "3"]
 
@@ -687,6 +818,9 @@ CLI_MISTAKES = {
     "all in any case": (["--learner", "ALL", "--env", "NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
     "corrupt summary": (["--summarize", "BROKEN"], "is corrupt (not JSON); resume the grid to run it again"),
     "scheduler for one run": (["--scheduler", "tcp://127.0.0.1:9"], "--scheduler sends a grid's runs: give --seeds N"),
+    "rules depth 0": (["--rules", "0"], "--rules: expected tree depths of 1 or more, separated by commas"),
+    "rules not a number": (["--rules", "x"], "--rules: expected tree depths of 1 or more, separated by commas"),
+    "rules half a depth": (["--rules", "1,2.5"], "got '1,2.5'"),
 }
 
 
@@ -950,7 +1084,7 @@ def test_help_names_every_flag_and_the_learners():
     assert "alias: xgboost" in done.stdout
 
 
-# --- 12. The comparison grid -------------------------------------------------------------
+# --- 13. The comparison grid -------------------------------------------------------------
 
 
 def test_the_grid_runs_every_combination_and_skips_runs_already_on_disk(tmp_path):

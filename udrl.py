@@ -22,10 +22,11 @@ The module reads in the order of the paper's Algorithm 1 (Appendix), then what s
                                      and the authors' cross-evaluation (their Table 4)
        -- the algorithm ends here; the rest is tooling around it --
     9. Why did it act?               per-state importance, and does the agent obey its command
-   10. Saving and loading            one file per trained agent
-   11. One run, start to finish      train, evaluate, report, write the run's files
-   12. The comparison               the paper's grid of environments x learners x seeds
-   13. The command line              python udrl.py --env CartPole-v1 --learner rf
+   10. The policy in a few rules     any agent distilled into one small decision tree (DAgger)
+   11. Saving and loading            one file per trained agent
+   12. One run, start to finish      train, evaluate, report, write the run's files
+   13. The comparison               the paper's grid of environments x learners x seeds
+   14. The command line              python udrl.py --env CartPole-v1 --learner rf
 
 Run `python udrl.py --help` for the flags.
 """
@@ -464,7 +465,7 @@ def collect_episodes(
     still asks for "the rest in one step"). An episode ends when the environment says
     terminated or truncated (time limit); it is not reset, so no step of a next episode leaks in.
 
-    `command` is (d_r, d_h); d_r may also be an array, one starting d_r per environment.
+    `command` is (d_r, d_h); each may also be an array, one starting value per environment.
 
     Returns the episodes, in the order of envs, and the number of environment steps taken.
     """
@@ -973,14 +974,19 @@ def evaluation_command(agent: Agent) -> tuple[float, float]:
     return float(latest[0]), float(latest[1])
 
 
-def evaluate(agent: Agent, command: tuple[float, float], episodes: int, seed: int) -> np.ndarray:
-    """Greedy episodes (epsilon = 0) with one fixed command, all in lockstep; their returns."""
+def greedy_episodes(agent: Agent, command: tuple[float, float], episodes: int, seed: int) -> list[Episode]:
+    """Greedy episodes (epsilon = 0) with one fixed command, all in lockstep."""
     rng = np.random.default_rng(seed)
     envs = make_envs(agent.settings.env, episodes, rng, agent.settings.max_steps)
     found, _ = collect_episodes(envs, agent.policy, command, 0.0, agent.settings, rng, Stopwatch())
     for env in envs:
         env.close()
-    return np.array([e.total_return for e in found])
+    return found
+
+
+def evaluate(agent: Agent, command: tuple[float, float], episodes: int, seed: int) -> np.ndarray:
+    """The returns of `episodes` greedy episodes with one fixed command (see greedy_episodes)."""
+    return np.array([e.total_return for e in greedy_episodes(agent, command, episodes, seed)])
 
 
 def cross_evaluate(agents: list[Agent]) -> list[dict]:
@@ -1199,7 +1205,270 @@ def explain(agent: Agent, out: Path) -> str:
 
 
 # =========================================================================================
-# 10. Saving and loading
+# 10. The policy in a few rules: one small decision tree
+# =========================================================================================
+
+ACTION_NAMES = {  # each environment's actions, as Gymnasium documents them
+    "CartPole": ["push left", "push right"],
+    "Acrobot": ["torque -1", "torque 0", "torque +1"],
+    "LunarLander": ["do nothing", "fire left engine", "fire main engine", "fire right engine"],
+}
+
+
+def action_names(env_id: str, n_actions: int) -> list[str]:
+    """The names of an environment's actions ('action 0', 'action 1', ... for an unknown env)."""
+    names = ACTION_NAMES.get(env_id.split("-")[0])
+    if names is None or len(names) != n_actions:
+        names = [f"action {k}" for k in range(n_actions)]
+    return names
+
+
+def rules_agent(tree, agent: Agent) -> Agent:
+    """The agent with `tree` as its behaviour function, for evaluate, command_sweep and
+    collect_episodes. The tree reads unscaled inputs [state, d_r, d_h], so this agent's settings
+    are the agent's with both command scales 1; its commands and buffer are the agent's own."""
+    settings = dataclasses.replace(agent.settings, return_scale=1.0, horizon_scale=1.0)
+    return dataclasses.replace(agent, settings=settings, model=tree, policy=tree)
+
+
+def teacher_actions(agent: Agent, X: np.ndarray) -> np.ndarray:
+    """The agent's greedy actions for unscaled inputs X = [state, d_r, d_h] (scaled for it here)."""
+    scale = np.ones(X.shape[1])
+    scale[-2:] = agent.settings.return_scale, agent.settings.horizon_scale
+    return greedy_actions(agent.policy, X * scale)
+
+
+def student_commands(agent: Agent, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Starting commands for n distillation episodes, shape (n, 2). The first half get the
+    evaluation command. The others get the command of a trailing segment of a random episode
+    in the agent's final buffer: the (d_r, d_h) of one of f's own training rows, so the tree
+    also learns what the agent does when asked for more or less. An agent without a buffer
+    (a hand-written policy) gets the evaluation command throughout."""
+    commands = np.tile(evaluation_command(agent), (n, 1))
+    if agent.buffer is not None and len(agent.buffer):
+        for k in range(math.ceil(n / 2), n):
+            episode = agent.buffer.episodes[rng.integers(len(agent.buffer))]
+            _, d_r, d_h, _ = trailing_segment(episode, rng)
+            commands[k] = d_r, d_h
+    return commands
+
+
+def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: int = 20, seed: int = 0):
+    """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger).
+
+    Round 0 lets the agent play `episodes_per_round` greedy episodes. After that, each round fits a tree on
+    every state seen so far, labelled with the agent's greedy action there. Then the tree plays
+    `episodes_per_round` episodes itself, and the agent labels the states the tree visited. This is how
+    DAgger (Ross et al. 2011) teaches a student: it learns what to do in the states that it
+    reaches itself, not just in those the teacher reaches. Half the episodes are played with the
+    evaluation command. The other half use commands from the agent's training (see
+    student_commands), so the command is part of what the tree learns.
+
+    Returned is the round's tree whose own evaluation-command episodes scored best, as VIPER
+    chooses (Bastani et al. 2018); on a tie, the later one, which learnt from more states. These
+    episodes are seeded by `seed`, not as the final evaluation (the agent's seed + 1), so the
+    choice is not made on the episodes it is measured on. The trees are unweighted: VIPER
+    weights states by Q-values, and UDRL has none.
+
+    The tree is fitted on unscaled inputs, so its thresholds read in the environment's units,
+    and the command in reward and steps. Act with it through rules_agent(tree, agent). It needs
+    only the agent's actions, so it works for every learner.
+    """
+    rng = np.random.default_rng(seed)
+    s = agent.settings
+    student = rules_agent(None, agent)
+    episodes = episodes_per_round
+    envs = make_envs(s.env, episodes, rng, s.max_steps)
+    n_eval = math.ceil(episodes / 2) if agent.buffer is not None and len(agent.buffer) else episodes
+
+    def play(policy, settings):
+        commands = student_commands(agent, episodes, rng)
+        found, _ = collect_episodes(envs, policy, (commands[:, 0], commands[:, 1]), 0.0, settings, rng, Stopwatch())
+        X = np.concatenate([episode_inputs(e, c, student.settings) for e, c in zip(found, commands, strict=True)])
+        return X, float(np.mean([e.total_return for e in found[:n_eval]]))
+
+    X, _ = play(agent.policy, s)
+    inputs, labels = [X], [teacher_actions(agent, X)]
+    best, best_return = None, -np.inf
+    for _ in range(rounds):
+        tree = DecisionTreeClassifier(max_depth=depth, random_state=seed)
+        tree.fit(np.concatenate(inputs), np.concatenate(labels))
+        X, own_return = play(tree, student.settings)
+        inputs.append(X)
+        labels.append(teacher_actions(agent, X))
+        if own_return >= best_return:
+            best, best_return = tree, own_return
+    for env in envs:
+        env.close()
+    return best
+
+
+def merged_rules(tree) -> tuple:
+    """A fitted decision tree as nested rules: ("leaf", action) or ("split", feature, threshold,
+    below, above), "below" being x[feature] <= threshold. Working up from the leaves, a split
+    whose two sides end in the same action becomes that one leaf. This changes no decision,
+    and a depth-3 tree then reads as the few rules it is. A leaf's action is the majority of
+    its training labels, as the tree's predict."""
+    t = tree.tree_
+
+    def node(i):
+        if t.children_left[i] == -1:
+            return ("leaf", tree.classes_[np.argmax(t.value[i, 0])].item())
+        below, above = node(t.children_left[i]), node(t.children_right[i])
+        if below[0] == above[0] == "leaf" and below[1] == above[1]:
+            return below
+        return ("split", int(t.feature[i]), float(t.threshold[i]), below, above)
+
+    return node(0)
+
+
+def rule_count(rules: tuple) -> int:
+    """How many leaves (rules) are left after merging."""
+    return 1 if rules[0] == "leaf" else rule_count(rules[3]) + rule_count(rules[4])
+
+
+def rules_decide(rules: tuple, X: np.ndarray) -> np.ndarray:
+    """The action that `rules` (see merged_rules) takes for each row of X. The rows are compared
+    in float32, then widened, as scikit-learn's trees compare them, so it agrees exactly."""
+    X = np.asarray(X, dtype=np.float32).astype(np.float64)
+    actions = np.zeros(len(X), dtype=np.int64)
+
+    def walk(rule, rows):
+        if rule[0] == "leaf":
+            actions[rows] = rule[1]
+            return
+        below = X[rows, rule[1]] <= rule[2]
+        walk(rule[3], rows[below])
+        walk(rule[4], rows[~below])
+
+    walk(rules, np.arange(len(X)))
+    return actions
+
+
+def rules_text(rules: tuple, names: list[str], actions: list[str]) -> str:
+    """Rules as a person reads them, one condition per line, indented under the one it refines:
+
+    theta_dot <= -0.3: push left
+    theta_dot > -0.3:
+        theta <= 0.02: push left
+        theta > 0.02: push right
+    """
+    lines = []
+
+    def write(rule, indent, condition):
+        if rule[0] == "leaf":
+            lines.append(f"{indent}{condition}{': ' if condition else ''}{actions[rule[1]]}")
+            return
+        inner = indent
+        if condition:
+            lines.append(f"{indent}{condition}:")
+            inner = indent + "    "
+        _, feature, threshold, below, above = rule
+        write(below, inner, f"{names[feature]} <= {threshold:.4g}")
+        write(above, inner, f"{names[feature]} > {threshold:.4g}")
+
+    write(rules, "", "")
+    return "\n".join(lines)
+
+
+def agreement(agent: Agent, tree, X: np.ndarray) -> float:
+    """The fraction of unscaled inputs X on which the tree takes the agent's greedy action."""
+    return float(np.mean(greedy_actions(tree, X) == teacher_actions(agent, X)))
+
+
+RULES_COLUMNS = [
+    "depth",
+    "leaves",
+    "return_mean",
+    "return_std",
+    "agent_return_mean",
+    "agreement_on_rules_states",
+    "agreement_on_agent_states",
+]
+
+
+def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0, **distilling) -> tuple[list, list]:
+    """Distil the agent at each depth and measure the rules. Each is played greedily with the
+    agent's evaluation command and episode seeds (`episodes`, default eval_episodes), so its
+    return compares like with like with the agent's. Its agreement with the agent is measured
+    on the states the rules visit and on those the agent visits. Returns one row per depth
+    (RULES_COLUMNS) and the trees. `distilling` goes to distill (rounds, episodes_per_round)."""
+    s = agent.settings
+    command, n = evaluation_command(agent), episodes or s.eval_episodes
+    student = rules_agent(None, agent).settings
+    agents_own = greedy_episodes(agent, command, n, s.seed + 1)
+    on_agents = np.concatenate([episode_inputs(e, command, student) for e in agents_own])
+    agent_mean = float(np.mean([e.total_return for e in agents_own]))
+    rows, trees = [], []
+    for depth in depths:
+        tree = distill(agent, depth, seed=seed, **distilling)
+        own = greedy_episodes(rules_agent(tree, agent), command, n, s.seed + 1)
+        returns = np.array([e.total_return for e in own])
+        on_rules = np.concatenate([episode_inputs(e, command, student) for e in own])
+        rows.append(
+            {
+                "depth": depth,
+                "leaves": int(tree.get_n_leaves()),
+                "return_mean": round(float(returns.mean()), 2),
+                "return_std": round(float(returns.std()), 2),
+                "agent_return_mean": round(agent_mean, 2),
+                "agreement_on_rules_states": round(agreement(agent, tree, on_rules), 4),
+                "agreement_on_agent_states": round(agreement(agent, tree, on_agents), 4),
+            }
+        )
+        trees.append(tree)
+    return rows, trees
+
+
+def chosen_depth(rows: list[dict], within: float = 0.05) -> int:
+    """The index of the smallest depth whose rules come within `within` (5%) of the agent's
+    evaluation, or score above it; if none does, of the largest depth."""
+    for k in np.argsort([r["depth"] for r in rows]):
+        r = rows[k]
+        if r["return_mean"] >= r["agent_return_mean"] - within * abs(r["agent_return_mean"]):
+            return int(k)
+    return int(np.argmax([r["depth"] for r in rows]))
+
+
+def rules_summary(agent: Agent, tree, row: dict) -> str:
+    """One tree's rules under a line that says what they are and how well they do."""
+    s = agent.settings
+    rules = merged_rules(tree)
+    head = (
+        f"{s.env} / {s.learner} / seed {s.seed} as a tree of depth {row['depth']} ({row['leaves']} leaves, "
+        f"{rule_count(rules)} after merging): return {row['return_mean']:.2f} +- {row['return_std']:.2f} "
+        f"(the agent: {row['agent_return_mean']:.2f}); "
+        f"takes the agent's action in {100 * row['agreement_on_rules_states']:.1f}% of its own states "
+        f"and {100 * row['agreement_on_agent_states']:.1f}% of the agent's"
+    )
+    names = feature_names(s.env, tree.n_features_in_ - 2)
+    n_actions = make_env(s.env, s.max_steps).action_space.n
+    return head + "\n" + rules_text(rules, names, action_names(s.env, n_actions))
+
+
+def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> list[dict]:
+    """--rules: distil at each depth; print the rules of the smallest depth within 5% of the
+    agent (else of the largest), then one line per depth; with `out`, write them to
+    out/rules.txt and the table to out/rules.csv."""
+    rows, trees = rules_table(agent, depths)
+    k = chosen_depth(rows)
+    text = rules_summary(agent, trees[k], rows[k])
+    table = [
+        f"depth {r['depth']}: {r['leaves']:3d} leaves | return {r['return_mean']:8.2f} +- {r['return_std']:7.2f} "
+        f"(agent {r['agent_return_mean']:.2f}) | agreement {r['agreement_on_rules_states']:.3f} on its states, "
+        f"{r['agreement_on_agent_states']:.3f} on the agent's"
+        for r in rows
+    ]
+    if out is not None:
+        write_atomically(out / "rules.txt", text + "\n")
+        write_atomically(out / "rules.csv", csv_text(RULES_COLUMNS, ([r[c] for c in RULES_COLUMNS] for r in rows)))
+    if not quiet:
+        print(text + "\n\n" + "\n".join(table))
+    return rows
+
+
+# =========================================================================================
+# 11. Saving and loading
 # =========================================================================================
 
 AGENT_FORMAT = "udrl-agent-2"  # 2: agents keep every episode's command
@@ -1245,7 +1514,7 @@ def load_agent(path: Path, quiet: bool = False) -> Agent:
 
 
 # =========================================================================================
-# 11. One run, start to finish
+# 12. One run, start to finish
 # =========================================================================================
 
 
@@ -1326,9 +1595,12 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
     return written
 
 
-def run_one(settings: Settings, out: Path | None, quiet: bool, save_model: bool = True, explained=False) -> dict:
+def run_one(
+    settings: Settings, out: Path | None, quiet: bool, save_model: bool = True, explained=False, rules=None
+) -> dict:
     """Train, evaluate and report one (env, learner, seed); with `out`, write its files
-    (see write_run; and, if `explained`, the importances: see explain).
+    (see write_run; if `explained`, the importances: see explain; with `rules`, a list of
+    depths, the rules: see distill_and_report).
 
     Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files
     so far are written (a finished training's agent too) and named, then the interrupt goes on.
@@ -1365,17 +1637,22 @@ def run_one(settings: Settings, out: Path | None, quiet: bool, save_model: bool 
     )
     if out is not None:
         write_run(agent, out, result, save_model)
-    return show(result, agent, out, explained, quiet)
+    return show(result, agent, out, explained, quiet, rules)
 
 
-def show(result: dict, agent: Agent, out: Path | None, explained: bool, quiet: bool) -> dict:
-    """Print the evaluation's report and, if `explained`, explain the agent into out."""
+def show(result: dict, agent: Agent, out: Path | None, explained: bool, quiet: bool, rules=None) -> dict:
+    """Print the evaluation's report; if `explained`, explain the agent into out; with `rules`
+    (depths), distil it (see distill_and_report)."""
     if not quiet:
         print(report(result))
     if explained:
         text = explain(agent, out)
         if not quiet:
             print(text)
+    if rules:
+        if not quiet:
+            print(f"distilling into trees of depth {', '.join(map(str, rules))} ...", file=sys.stderr, flush=True)
+        distill_and_report(agent, rules, out, quiet)
     return result
 
 
@@ -1412,7 +1689,7 @@ def report(result: dict) -> str:
 
 
 # =========================================================================================
-# 12. The comparison: the paper's grid of environments x learners x seeds
+# 13. The comparison: the paper's grid of environments x learners x seeds
 # =========================================================================================
 
 # The paper's Table 4: mean +- std of 100 greedy episodes (its LunarLander is v2, removed from
@@ -1449,10 +1726,12 @@ def run_dir(out: Path, settings: Settings) -> Path:
     return out / settings.env / settings.learner / f"seed{settings.seed}"
 
 
-def grid_cell(settings: Settings, out: Path) -> tuple[Settings, dict | None]:
+def grid_cell(settings: Settings, out: Path, rules=None) -> tuple[Settings, dict | None]:
     """One (env, learner, seed) of the grid, in a worker process: one thread, quiet, its agent
     kept. An exclusive lock on the run's folder keeps two grids on one --out from running the
-    same run twice; the one that finds it taken leaves it to the other (result None)."""
+    same run twice; the one that finds it taken leaves it to the other (result None).
+    With `rules` (depths), the agent is also distilled (rules.txt, rules.csv): a finished run
+    without them is distilled from its agent.pkl, or trained again (the same agent) without one."""
     limit_threads()
     run = run_dir(out, settings)
     run.mkdir(parents=True, exist_ok=True)
@@ -1462,9 +1741,11 @@ def grid_cell(settings: Settings, out: Path) -> tuple[Settings, dict | None]:
         except BlockingIOError:
             return settings, None
         kept = stored_result(run / "result.json")
-        if kept is not None and (run / "agent.pkl").exists():  # finished by another grid meanwhile
+        if kept is not None and (run / "agent.pkl").exists():  # finished before, or by another grid meanwhile
+            if rules and not (run / "rules.csv").exists():
+                distill_and_report(load_agent(run / "agent.pkl", quiet=True), rules, run, quiet=True)
             return settings, kept
-        return settings, run_one(settings, run, quiet=True)
+        return settings, run_one(settings, run, quiet=True, rules=rules)
 
 
 def stored_result(path: Path, quiet: bool = True) -> dict | None:
@@ -1506,10 +1787,13 @@ def cross_evaluate_cell(out: Path, runs: list[Settings]) -> None:
     write_atomically(run_dir(out, runs[0]).parent / "cross.json", json.dumps({"pairs": pairs}) + "\n")
 
 
-def run_grid(base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None) -> None:
+def run_grid(
+    base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None
+) -> None:
     """Every (env, learner, seed) in `jobs` worker processes (joblib), then the summaries.
     With `scheduler` (a Dask scheduler's address) the runs go to that cluster's workers instead,
-    through joblib's dask backend; `out` must then be a folder that they all see.
+    through joblib's dask backend; `out` must then be a folder that they all see. With `rules`
+    (depths), each agent is distilled too (see grid_cell).
 
     Each run keeps its agent.pkl. As soon as a cell's seeds are all trained, and where it has
     one (see cross_evaluated), its cross-evaluation runs and is written: from then on the cell
@@ -1534,7 +1818,8 @@ def run_grid(base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet:
             result = stored_result(run_dir(out, s.check()) / "result.json", quiet)
             if result is not None:
                 check_same_settings(result, s, run_dir(out, s) / "result.json")
-            if result is None or (awaits_cross and not (run_dir(out, s) / "agent.pkl").exists()):
+            lost = awaits_cross and not (run_dir(out, s) / "agent.pkl").exists()
+            if result is None or lost or (rules and not (run_dir(out, s) / "rules.csv").exists()):
                 todo.append(s)
     left = collections.Counter((s.env, s.learner) for s in todo)
     total = sum(map(len, cells.values()))
@@ -1558,7 +1843,7 @@ def run_grid(base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet:
     for cell in cells:
         finish(cell)
     start = time.perf_counter()
-    tasks = (delayed(grid_cell)(settings, out) for settings in todo)
+    tasks = (delayed(grid_cell)(settings, out, rules) for settings in todo)
     with backend:
         found = Parallel(n_jobs=jobs, return_as="generator_unordered")(tasks)
     for done, (settings, result) in enumerate(found, 1):
@@ -1780,7 +2065,7 @@ def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
 
 
 # =========================================================================================
-# 13. The command line
+# 14. The command line
 # =========================================================================================
 
 
@@ -1799,6 +2084,19 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive whole number, got {value}")
     return value
+
+
+def depths(text: str) -> list[int]:
+    """--rules: depths of 1 or more, separated by commas."""
+    try:
+        found = [int(part) for part in text.split(",")]
+    except ValueError:
+        found = []
+    if not found or min(found) < 1:
+        raise argparse.ArgumentTypeError(
+            f"expected tree depths of 1 or more, separated by commas (e.g. 1,2,3), got {text!r}"
+        )
+    return list(dict.fromkeys(found))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -1844,6 +2142,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --out: per-state importance along one greedy episode (DIR/importance.csv, tree learners) and "
         "permutation importance (DIR/permutation.csv, all learners), with the inputs ranked",
     )
+    parser.add_argument(
+        "--rules",
+        type=depths,
+        metavar="DEPTH[,DEPTH...]",
+        help="distil the agent into one decision tree per depth and print the rules of the smallest depth within "
+        "5%% of its evaluation, with one line per depth; with --out, DIR/rules.txt and DIR/rules.csv (e.g. 1,2,3,4)",
+    )
     grid = parser.add_argument_group(
         "the comparison grid",
         "Several --env or --learner values, 'all' learners, or --seeds run every combination, each "
@@ -1887,7 +2192,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.out is not None:
             check_out(args.out)
         if args.load is not None:
-            evaluate_saved(args.load, args.eval_command, args.eval_episodes, args.out, args.explain, args.quiet)
+            evaluate_saved(
+                args.load, args.eval_command, args.eval_episodes, args.out, args.explain, args.quiet, args.rules
+            )
             return 0
         every = any(name.lower() == "all" for name in args.learner)
         learners = PAPER_LEARNERS if every else list(dict.fromkeys(map(learner_name, args.learner)))
@@ -1900,14 +2207,14 @@ def main(argv: list[str] | None = None) -> int:
         if len(args.env) == 1 and len(learners) == 1 and args.seeds is None:
             if args.scheduler is not None:
                 raise UdrlError("--scheduler sends a grid's runs: give --seeds N (or several --env or --learner)")
-            run_one(settings, args.out, args.quiet, explained=args.explain)
+            run_one(settings, args.out, args.quiet, explained=args.explain, rules=args.rules)
             return 0
         if args.out is None:
             raise UdrlError("a grid (several envs, learners or --seeds) needs --out DIR for its runs")
         if args.explain:
             raise UdrlError("--explain explains one run: give one --env and one --learner, without --seeds")
         seeds = range(settings.seed, settings.seed + (args.seeds or 1))
-        run_grid(settings, args.env, learners, seeds, args.out, args.jobs, args.quiet, args.scheduler)
+        run_grid(settings, args.env, learners, seeds, args.out, args.jobs, args.quiet, args.scheduler, args.rules)
     except UdrlError as e:
         print(f"udrl.py: error: {e}", file=sys.stderr)
         return 2
@@ -1916,9 +2223,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def evaluate_saved(path: Path, eval_command, episodes: int, out=None, explained=False, quiet=False) -> dict:
+def evaluate_saved(path: Path, eval_command, episodes: int, out=None, explained=False, quiet=False, rules=None) -> dict:
     """--load: evaluate a saved agent and report it; with `out`, write the evaluation's
-    result.json there (and, if `explained`, the importances)."""
+    result.json there (and, if `explained`, the importances; with `rules`, the rules)."""
     agent = load_agent(path, quiet)
     if eval_command is not None:
         agent.settings.eval_command = tuple(eval_command)
@@ -1928,7 +2235,7 @@ def evaluate_saved(path: Path, eval_command, episodes: int, out=None, explained=
     result = dict(**evaluation_summary(agent.settings, command, returns), loaded_from=str(path))
     if out is not None:
         write_atomically(out / "result.json", json.dumps(result, indent=1) + "\n")
-    return show(result, agent, out, explained, quiet)
+    return show(result, agent, out, explained, quiet, rules)
 
 
 if __name__ == "__main__":
