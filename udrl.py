@@ -1994,7 +1994,7 @@ def summary_table(rows: list[dict]) -> str:
             at_paper = r["paper_mean"] is not None and value >= r["paper_mean"]
             marks[name], reach[name] = " ✓" * at_paper, reach[name] + at_paper
         compared += r["paper_mean"] is not None
-        paper = "" if r["paper_mean"] is None else f" [{r['paper_mean']:.2f}]"
+        paper = " [-]" if r["paper_mean"] is None else f" [{r['paper_mean']:.2f}]"
         cell[r["env"], r["learner"]] = (r, marks, paper)
     envs = list(dict.fromkeys(r["env"] for r in rows))
     learners = list(dict.fromkeys(r["learner"] for r in rows))
@@ -2016,7 +2016,8 @@ def summary_table(rows: list[dict]) -> str:
         "Each cell: pooled / authors' statistic [paper]. pooled: the mean over all seeds' greedy episodes, each agent",
         "with its own command (the number to quote). authors' statistic: as the authors' scripts computed Table 4: on",
         "CartPole the median of the seeds' means; elsewhere the median of the best of all (agent, command) pairs by",
-        "their composite score, a selection that favours the reporter. ✓: at or above the paper.",
+        "their composite score, a selection that favours the reporter. ✓: at or above the paper. [-]: the paper",
+        "has no value there.",
         "",
         f"At or above the paper: pooled {reach['pooled']} of {compared} cells, authors' statistic "
         f"{reach['authors']} of {compared}.",
