@@ -1300,3 +1300,31 @@ def test_benchmark_the_quick_start_and_where_its_time_goes():
     with the run's own time breakdown (about two minutes on an idle 2-core machine)."""
     udrl.limit_threads()
     print("\n" + udrl.report(udrl.run_one(udrl.Settings(env="CartPole-v1", learner="rf"), None, quiet=True)))
+
+
+@pytest.mark.bench
+def test_benchmark_rules_distilled_from_rf_on_cartpole_and_acrobot():
+    """CartPole-v0 rf and Acrobot-v1 rf (seed 42, trained at the defaults): the rules' depth
+    table for depths 1-6, and the seconds distill() took at each depth. Goals: CartPole's rules
+    within 5% of the agent at depth 3 or less, Acrobot's within 10% at depth 4 or less, and a
+    CartPole agent distilled in 30 s or less on 2 cores."""
+    udrl.limit_threads()
+    for env, goal in (("CartPole-v0", 0.05), ("Acrobot-v1", 0.10)):
+        agent = udrl.train(udrl.Agent(udrl.Settings(env=env, learner="rf")))
+        seconds = []
+        for depth in range(1, 7):
+            start = time.perf_counter()
+            udrl.distill(agent, depth)
+            seconds.append(time.perf_counter() - start)
+        rows, _ = udrl.rules_table(agent, range(1, 7))  # the same trees: distill is seeded
+        print(f"\n{env} rf seed 42, the agent's evaluation {rows[0]['agent_return_mean']:.2f}")
+        print("depth  leaves  return mean +- std   agreement (rules' states, agent's)   distill s")
+        for r, s in zip(rows, seconds, strict=True):
+            print(
+                f"{r['depth']:5d} {r['leaves']:7d} {r['return_mean']:9.2f} +- {r['return_std']:6.2f}"
+                f" {r['agreement_on_rules_states']:16.3f} {r['agreement_on_agent_states']:10.3f} {s:16.1f}"
+            )
+        near = [
+            r["depth"] for r in rows if r["return_mean"] >= r["agent_return_mean"] - goal * abs(r["agent_return_mean"])
+        ]
+        print(f"within {100 * goal:.0f}% of the agent from depth {min(near) if near else 'none of 1-6'}")
