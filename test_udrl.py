@@ -1,6 +1,8 @@
 """The specification of udrl.py: each test states one behaviour in its name."""
 
+import contextlib
 import csv
+import io
 import json
 import re
 import signal
@@ -50,6 +52,19 @@ def tiny(**changes):
     values = dict(env="CartPole-v0", iterations=3, episodes_per_iter=4, warm_up=10, eval_episodes=5, nn_steps=5)
     values.update(changes)
     return udrl.Settings(**values)
+
+
+def run_main(*args):
+    """The command line run in this process, as `python udrl.py ARGS` would run it but without
+    starting an interpreter (a second each): its exit status, stdout and stderr. A traceback
+    would be an exception here, and fail the test. (run_cli starts the real program.)"""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.chdir(HERE), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            status = udrl.main(list(args))
+        except SystemExit as e:  # argparse: a usage mistake, or --help
+            status = e.code
+    return subprocess.CompletedProcess(args, status, out.getvalue(), err.getvalue())
 
 
 def run_cli(*args, timeout=120, env=None):
@@ -712,7 +727,7 @@ def test_the_smallest_depth_within_5_percent_of_the_agent_is_chosen_else_the_lar
 
 def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path):
     udrl.save_agent(udrl.train(udrl.Agent(tiny())), tmp_path / "agent.pkl")
-    done = run_cli("--load", str(tmp_path / "agent.pkl"), "--rules", "2,1", "--out", str(tmp_path / "rules"))
+    done = run_main("--load", str(tmp_path / "agent.pkl"), "--rules", "2,1", "--out", str(tmp_path / "rules"))
     assert done.returncode == 0, done.stderr
     with open(tmp_path / "rules" / "rules.csv") as f:
         table = list(csv.reader(f))
@@ -744,7 +759,7 @@ TINY_FLAGS = ["--iterations", "2", "--episodes-per-iter", "3", "--warm-up", "8",
 
 @pytest.mark.parametrize("name", list(udrl.LEARNERS))
 def test_the_command_line_trains_writes_its_files_and_loads_them_for_each_learner(name, tmp_path):
-    done = run_cli("--env", "CartPole-v0", "--learner", name, *TINY_FLAGS, "--out", str(tmp_path))
+    done = run_main("--env", "CartPole-v0", "--learner", name, *TINY_FLAGS, "--out", str(tmp_path))
     assert done.returncode == 0, done.stderr
     assert "evaluation" in done.stdout and "fitting" in done.stdout
     result = json.loads((tmp_path / "result.json").read_text())
@@ -754,7 +769,7 @@ def test_the_command_line_trains_writes_its_files_and_loads_them_for_each_learne
         assert result[key] > 0
     lines = (tmp_path / "curve.csv").read_text().splitlines()
     assert lines[0] == ",".join(udrl.CURVE_COLUMNS) and len(lines) == 3
-    loaded = run_cli("--load", str(tmp_path / "agent.pkl"), "--eval-episodes", "2", "--eval-command", "-50", "60")
+    loaded = run_main("--load", str(tmp_path / "agent.pkl"), "--eval-episodes", "2", "--eval-command", "-50", "60")
     assert loaded.returncode == 0, loaded.stderr
     assert "d_r=-50, d_h=60" in loaded.stdout
 
@@ -776,10 +791,17 @@ BAD_INPUTS = {
 @pytest.mark.parametrize("case", list(BAD_INPUTS))
 def test_bad_input_gives_one_line_naming_the_problem_and_exit_status_2(case):
     flags, message = BAD_INPUTS[case]
-    done = run_cli(*flags)
+    done = run_main(*flags)
     assert done.returncode == 2
     assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr
     assert message in done.stderr
+
+
+def test_the_program_itself_refuses_in_one_line_with_exit_status_2():
+    for flags, message in (BAD_INPUTS["unknown env"], (["--rules", "0"], "--rules: expected tree depths")):
+        done = run_cli(*flags)
+        assert done.returncode == 2 and done.stdout == ""
+        assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr and message in done.stderr
 
 
 SETTINGS_MISTAKES = {
@@ -831,7 +853,7 @@ def test_every_refusal_of_the_command_line_is_one_line_with_exit_status_2(case, 
         (tmp_path / "CartPole-v0/rf/seed1").mkdir(parents=True)
         (tmp_path / "CartPole-v0/rf/seed1/result.json").write_text('{"env": "CartPole-v0", "lea')  # cut short
         flags = [str(tmp_path) if f == "BROKEN" else f for f in flags]
-    done = run_cli(*flags)
+    done = run_main(*flags)
     assert done.returncode == 2
     assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr
     assert message in done.stderr and done.stdout == ""
