@@ -1054,7 +1054,7 @@ def test_lunar_lander_without_box2d_says_how_to_install_it():
 
 def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
     process = subprocess.Popen(
-        [sys.executable, str(HERE / "udrl.py"), "--env", "CartPole-v0", "--iterations", "400", "--out", str(tmp_path)],
+        [sys.executable, str(HERE / "udrl.py"), "--env", "CartPole-v0", "--iterations", "100", "--out", str(tmp_path)],
         stderr=subprocess.PIPE,
         text=True,
         cwd=HERE,
@@ -1062,7 +1062,7 @@ def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     first = process.stderr.readline()  # the first progress line: training is under way
-    assert first.startswith("iteration 40/400")
+    assert first.startswith("iteration 10/100")
     time.sleep(0.5)
     process.send_signal(signal.SIGINT)
     rest = process.communicate(timeout=60)[1]
@@ -1070,7 +1070,7 @@ def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
     assert "Traceback" not in rest
     assert f"wrote {tmp_path}/agent.pkl, {tmp_path}/curve.csv, {tmp_path}/commands.csv" in rest
     rows = (tmp_path / "curve.csv").read_text().splitlines()
-    assert len(rows) >= 41  # header + at least the 40 iterations already reported
+    assert len(rows) >= 11  # header + at least the 10 iterations already reported
     assert len((tmp_path / "commands.csv").read_text().splitlines()) == 1 + 15 * (len(rows) - 1)
     assert (tmp_path / "agent.pkl").exists() and not (tmp_path / "result.json").exists()
 
@@ -1231,7 +1231,7 @@ def test_the_authors_statistic_is_the_selected_pairs_median_and_std_with_a_cross
 def test_the_grid_runs_on_a_dask_cluster_of_two_worker_processes_and_resumes_there(tmp_path, capsys):
     from distributed import LocalCluster
 
-    base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2)
+    base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2, max_steps=60)  # short episodes: the cluster is tested
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, 1, False, cluster.scheduler_address)
         udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, 1, False, cluster.scheduler_address)
@@ -1280,13 +1280,19 @@ def test_the_tutorial_runs_top_to_bottom_with_a_quick_budget(monkeypatch):
 # --- Benchmark (not a test: pytest -m bench -s prints it) ---------------------------------
 
 
+def say(*text, **options):
+    """print, for a benchmark: to the terminal's stderr, which `pytest -m bench -s` shows even
+    when the tests run in parallel worker processes (their stdout is not shown)."""
+    print(*text, **options, file=sys.__stderr__, flush=True)
+
+
 @pytest.mark.bench
 def test_benchmark_acting_against_physics_on_cartpole():
     """Per learner, on CartPole-v0 after 20 iterations of training: milliseconds per lockstep
     step of 15 environments for scikit-learn's predict_proba, for the fast path, and for the
     environments' own steps; medians over every lockstep step of 10 batches of episodes."""
     udrl.limit_threads()
-    print("\nlearner         sklearn ms/step   fast ms/step   env ms/step   sklearn/env   fast/env")
+    say("\nlearner         sklearn ms/step   fast ms/step   env ms/step   sklearn/env   fast/env")
     for name in udrl.LEARNERS:
         agent = udrl.train(udrl.Agent(udrl.Settings(env="CartPole-v0", learner=name, iterations=20, seed=0)))
         fast, timings = udrl.fast_policy(agent.model), {"sklearn": [], "fast": [], "env": []}
@@ -1310,7 +1316,7 @@ def test_benchmark_acting_against_physics_on_cartpole():
                 timings["env"].append(time.perf_counter() - start)
                 running = still
         ms = {k: 1000 * float(np.median(v)) for k, v in timings.items()}
-        print(
+        say(
             f"{name:15s} {ms['sklearn']:15.3f} {ms['fast']:14.3f} {ms['env']:13.3f} "
             f"{ms['sklearn'] / ms['env']:13.1f} {ms['fast'] / ms['env']:10.1f}"
         )
@@ -1318,10 +1324,16 @@ def test_benchmark_acting_against_physics_on_cartpole():
 
 @pytest.mark.bench
 def test_benchmark_the_quick_start_and_where_its_time_goes():
-    """The quick start, `python udrl.py --env CartPole-v1 --learner rf` (seed 42): its report,
-    with the run's own time breakdown (about two minutes on an idle 2-core machine)."""
+    """The quick start, `python udrl.py --env CartPole-v1 --learner rf` (seed 42), and the paper's
+    CartPole-v0 with rf: each report, with the run's own time breakdown (about two minutes each
+    on an idle 2-core machine), and the run's wall time as a multiple of the seconds that the
+    environment's own physics took in it: a ratio that does not depend on the machine's speed."""
     udrl.limit_threads()
-    print("\n" + udrl.report(udrl.run_one(udrl.Settings(env="CartPole-v1", learner="rf"), None, quiet=True)))
+    for env in ("CartPole-v1", "CartPole-v0"):
+        result = udrl.run_one(udrl.Settings(env=env, learner="rf"), None, quiet=True)
+        ratio = result["total_seconds"] / result["env_seconds"]
+        say("\n" + udrl.report(result))
+        say(f"{env} rf: the run's wall time is {ratio:.1f} x its environment seconds")
 
 
 @pytest.mark.bench
@@ -1339,14 +1351,14 @@ def test_benchmark_rules_distilled_from_rf_on_cartpole_and_acrobot():
             udrl.distill(agent, depth)
             seconds.append(time.perf_counter() - start)
         rows, _ = udrl.rules_table(agent, range(1, 7))  # the same trees: distill is seeded
-        print(f"\n{env} rf seed 42, the agent's evaluation {rows[0]['agent_return_mean']:.2f}")
-        print("depth  leaves  return mean +- std   agreement (rules' states, agent's)   distill s")
+        say(f"\n{env} rf seed 42, the agent's evaluation {rows[0]['agent_return_mean']:.2f}")
+        say("depth  leaves  return mean +- std   agreement (rules' states, agent's)   distill s")
         for r, s in zip(rows, seconds, strict=True):
-            print(
+            say(
                 f"{r['depth']:5d} {r['leaves']:7d} {r['return_mean']:9.2f} +- {r['return_std']:6.2f}"
                 f" {r['agreement_on_rules_states']:16.3f} {r['agreement_on_agent_states']:10.3f} {s:16.1f}"
             )
         near = [
             r["depth"] for r in rows if r["return_mean"] >= r["agent_return_mean"] - goal * abs(r["agent_return_mean"])
         ]
-        print(f"within {100 * goal:.0f}% of the agent from depth {min(near) if near else 'none of 1-6'}")
+        say(f"within {100 * goal:.0f}% of the agent from depth {min(near) if near else 'none of 1-6'}")
