@@ -1128,12 +1128,13 @@ def test_the_grid_runs_every_combination_and_skips_runs_already_on_disk(tmp_path
     assert [p for p in again if again[p] != kept.get(p)] == [tmp_path / "CartPole-v0/rf/seed2/result.json"]
 
 
-def test_a_grid_with_rules_distils_each_agent_and_a_resumed_one_distils_the_runs_without_rules(tmp_path):
+def test_a_grid_with_rules_distils_each_agent_and_a_resumed_one_distils_the_runs_without_rules(tmp_path, capsys):
     base = tiny(iterations=2)
     udrl.run_grid(base, ["CartPole-v0"], ["rf"], [1, 2], tmp_path, jobs=1, quiet=True)
     assert not list(tmp_path.glob("*/*/seed*/rules.csv"))
     kept = (tmp_path / "CartPole-v0/rf/seed1/result.json").read_text()
-    udrl.run_grid(base, ["CartPole-v0"], ["rf"], [1, 2], tmp_path, jobs=1, quiet=True, rules=[1, 2])
+    udrl.run_grid(base, ["CartPole-v0"], ["rf"], [1, 2], tmp_path, jobs=1, quiet=False, rules=[1, 2])
+    assert "grid: 2 runs, 2 already on disk, 0 to go, 2 to distil, 1 at a time" in capsys.readouterr().err
     for k in (1, 2):
         run = tmp_path / f"CartPole-v0/rf/seed{k}"
         assert (run / "rules.csv").read_text().splitlines()[0] == ",".join(udrl.RULES_COLUMNS)

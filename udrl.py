@@ -1811,7 +1811,7 @@ def run_grid(
         for env in envs
         for learner in learners
     }
-    todo = []
+    todo, to_distil = [], 0  # to_distil: trained runs that only lack their rules
     for runs in cells.values():
         awaits_cross = cross_evaluated(runs) and not (run_dir(out, runs[0]).parent / "cross.json").exists()
         for s in runs:
@@ -1819,8 +1819,11 @@ def run_grid(
             if result is not None:
                 check_same_settings(result, s, run_dir(out, s) / "result.json")
             lost = awaits_cross and not (run_dir(out, s) / "agent.pkl").exists()
-            if result is None or lost or (rules and not (run_dir(out, s) / "rules.csv").exists()):
+            if result is None or lost:
                 todo.append(s)
+            elif rules and not (run_dir(out, s) / "rules.csv").exists():
+                todo.append(s)
+                to_distil += 1
     left = collections.Counter((s.env, s.learner) for s in todo)
     total = sum(map(len, cells.values()))
     backend, where = parallel_config(), f"{jobs} at a time"
@@ -1829,7 +1832,11 @@ def run_grid(
         backend, jobs = parallel_config(backend="dask"), -1  # as many at a time as the cluster has workers
         where = f"on the cluster at {scheduler} ({len(client.scheduler_info()['workers'])} workers)"
     if not quiet:
-        print(f"grid: {total} runs, {total - len(todo)} already on disk, {len(todo)} to go, {where}", file=sys.stderr)
+        kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
+        print(
+            f"grid: {total} runs, {kept} already on disk, {len(todo) - to_distil} to go{distil}, {where}",
+            file=sys.stderr,
+        )
 
     def finish(cell):
         runs = cells[cell]
