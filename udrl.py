@@ -16,19 +16,18 @@ The module reads in the order of the paper's Algorithm 1 (Appendix), then what s
     3. SampleCommands                an exploratory command (d_r, d_h) from the best episodes
     4. Train                         the supervised table, and refitting f on it
     5. CollectEpisode                acting with f (epsilon-greedy or sampled), episodes in lockstep
-    6. The learner registry          the paper's six behaviour functions, and fast tree inference
+    6. The learner registry          the paper's six behaviour functions
     7. The training loop             warm-up, then refit / sample / collect, repeated
-    8. Evaluation                    greedy episodes with one fixed command (paper Table 3),
-                                     and the authors' cross-evaluation (their Table 4)
-       -- the algorithm ends here; the rest is tooling around it --
-    9. Why did it act?               per-state importance, and does the agent obey its command
-   10. The policy in a few rules     any agent distilled into one small decision tree (DAgger)
-   11. Saving and loading            one file per trained agent
-   12. One run, start to finish      train, evaluate, report, write the run's files
-   13. The comparison               the paper's grid of environments x learners x seeds
-   14. The command line              python udrl.py --env CartPole-v1 --learner rf
-
-Run `python udrl.py --help` for the flags.
+    8. Evaluation                    greedy episodes with one fixed command (paper Table 3)
+       -- the algorithm ends here; the rest is how two learners work inside, and tooling --
+    9. SAMME.R                       AdaBoost as the paper ran it (scikit-learn has removed it)
+   10. Acting faster                 forests' probabilities without a Python call per tree
+   11. Why did it act?               per-state importance, and does the agent obey its command
+   12. The policy in a few rules     any agent distilled into one small decision tree (DAgger)
+   13. Saving and loading            one file per trained agent
+   14. One run, start to finish      train, evaluate, report, write the run's files
+   15. The comparison               the paper's grid, and the authors' cross-evaluation (Table 4)
+   16. The command line              python udrl.py --env CartPole-v1 --learner rf (--help: the flags)
 """
 
 from __future__ import annotations
@@ -588,79 +587,6 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
             return torch.softmax(self.net_(torch.as_tensor(X, dtype=torch.float32)), dim=1).numpy()
 
 
-class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
-    """AdaBoost as the paper ran it: SAMME.R (Zhu et al. 2009, Algorithm 4) on decision stumps.
-
-    Why it is here: the authors' scikit-learn (1.5.2) boosted with SAMME.R by default; 1.6
-    removed it, and today's AdaBoostClassifier (`adaboost-samme`) has only SAMME, which on
-    Acrobot-v1 learns far less (see results/README.md). This is scikit-learn 1.5.2's arithmetic, step
-    for step, so that its probabilities are equal to that version's (tested to 1e-12).
-
-    SAMME.R boosts on each stump's class probabilities p(k | x) instead of its votes. Round m
-    fits a stump to the weighted rows, and its contribution at x is
-    h_m(x)_k = (K - 1) (log p_k - mean_j log p_j); f's score is the mean of the h_m, turned into
-    probabilities by a softmax. A row's weight is then multiplied by
-    exp(-lr (K - 1) / K * sum_k y_k log p_k(x)), y coding its class as 1 and the others as
-    -1 / (K - 1): rows the stump found unlikely weigh more in the next round.
-    """
-
-    def __init__(self, n_estimators: int = 50, learning_rate: float = 1.0, random_state=None):
-        self.n_estimators = n_estimators
-        self.learning_rate = learning_rate
-        self.random_state = random_state
-
-    def fit(self, X: np.ndarray, y: np.ndarray) -> SAMMERAdaBoost:
-        rng = sklearn.utils.check_random_state(self.random_state)
-        self.classes_ = np.unique(y)
-        K, eps = len(self.classes_), np.finfo(np.float64).eps
-        y_coding = np.where(self.classes_ == np.asarray(y)[:, None], 1.0, -1.0 / (K - 1))
-        weight = np.full(len(y), 1.0 / len(y))
-        self.estimators_ = []
-        for m in range(self.n_estimators):
-            weight = np.clip(weight, eps, None)
-            stump = DecisionTreeClassifier(max_depth=1, random_state=rng.randint(np.iinfo(np.int32).max))
-            self.estimators_.append(stump.fit(X, y, sample_weight=weight))
-            p = stump.predict_proba(X)
-            error = np.average(self.classes_[np.argmax(p, axis=1)] != y, weights=weight)
-            if error <= 0 or m == self.n_estimators - 1:  # a perfect stump, or the last: done
-                break
-            log_p = np.log(np.clip(p, eps, None))
-            boost = -self.learning_rate * ((K - 1) / K) * (y_coding * log_p).sum(axis=1)
-            weight = weight * np.exp(boost * ((weight > 0) | (boost < 0)))
-            total = weight.sum()
-            if not np.isfinite(total) or total <= 0:
-                break
-            weight /= total
-        return self
-
-    def decision_function(self, X: np.ndarray) -> np.ndarray:
-        K = len(self.classes_)
-        score = 0
-        for stump in self.estimators_:
-            log_p = np.log(np.clip(stump.predict_proba(X), np.finfo(np.float64).eps, None))
-            score = score + (K - 1) * (log_p - (1 / K) * log_p.sum(axis=1, keepdims=True))
-        return score / len(self.estimators_)
-
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        return samme_r_probabilities(self.decision_function(X))
-
-    def predict(self, X: np.ndarray) -> np.ndarray:
-        return greedy_actions(self, X)
-
-
-def samme_r_probabilities(score: np.ndarray) -> np.ndarray:
-    """SAMME.R's score -> class probabilities, as scikit-learn 1.5.2: a softmax of score / (K - 1),
-    and for two classes of +- half the difference of the two scores."""
-    K = score.shape[1]
-    if K == 2:
-        margin = score[:, 1] - score[:, 0]
-        score = np.column_stack([-margin, margin]) / 2
-    else:
-        score = score / (K - 1)
-    score = np.exp(score - score.max(axis=1, keepdims=True))
-    return score / score.sum(axis=1, keepdims=True)
-
-
 def new_learner(name: str, n_actions: int, random_state: int):
     """A fresh, unfitted behaviour function: the registry's factory called without arguments,
     then given `random_state` and `n_actions` where it has such parameters (its get_params).
@@ -674,14 +600,16 @@ def new_learner(name: str, n_actions: int, random_state: int):
     return model.set_params(**{key: value for key, value in wanted.items() if key in model.get_params()})
 
 
-# name -> (factory of an unfitted scikit-learn classifier, what it is). To add your own, e.g.
+# name -> (factory of an unfitted scikit-learn classifier, what it is); what acts for a fitted one
+# is fast_policy(f) (section 10: the same probabilities, faster). To add your own, e.g.
 #     udrl.LEARNERS["tree"] = (DecisionTreeClassifier, "a single decision tree")
 # then udrl.main(["--learner", "tree"]) or train(Agent(Settings(learner="tree"))) (see the README).
 LEARNERS = {
     "nn": (TorchBehaviour, "neural network (PyTorch), weights carried over between iterations"),
     "rf": (RandomForestClassifier, "random forest"),
     "et": (ExtraTreesClassifier, "extremely randomized trees (extra-trees)"),
-    "adaboost": (SAMMERAdaBoost, "AdaBoost (SAMME.R) with decision stumps, as the paper ran it"),
+    # SAMMERAdaBoost is written after the algorithm (section 9); the lambda finds it when called
+    "adaboost": (lambda: SAMMERAdaBoost(), "AdaBoost (SAMME.R) with decision stumps, as the paper ran it"),
     "adaboost-samme": (AdaBoostClassifier, "scikit-learn's AdaBoost (SAMME), which has replaced SAMME.R"),
     "gb": (GradientBoostingClassifier, "gradient boosting, the paper's 'XGBoost' (alias: xgboost)"),
     "knn": (KNeighborsClassifier, "k-nearest neighbours, k = 5"),
@@ -696,125 +624,6 @@ def learner_name(name: str) -> str:
     if name not in LEARNERS:
         raise UdrlError(f"unknown learner {name!r}; accepted: {', '.join(LEARNERS)} (xgboost = gb)")
     return name
-
-
-class FlatForest:
-    """A fitted random forest or extra-trees, flattened into NumPy arrays for fast acting.
-
-    scikit-learn's `predict_proba` walks the trees one at a time, a Python call per tree, so a
-    100-tree forest costs milliseconds per call however few rows it gets; inside the episode
-    loop that dwarfs the simulator. Here all trees are walked at once.
-
-    How a fitted tree is stored (`tree_` of each estimator): node i is either a split, "go
-    left if x[feature[i]] <= threshold[i], else right", with children children_left[i] and
-    children_right[i], or a leaf (children -1), whose value[i] holds the class fractions of
-    the training samples that ended there. The trees' nodes are concatenated into one array
-    per field, each tree's node numbers shifted by where the tree starts, and a leaf's
-    children are set to the leaf itself. Then one step moves every (row, tree) pair one level
-    down at once, and a pair already at a leaf stays put; after max_depth steps every pair is
-    at its leaf. The forest's probability is the mean of the trees' leaf values, which is
-    what scikit-learn computes, in the same order: the results are equal, not merely close.
-    """
-
-    def __init__(self, forest):
-        trees = [estimator.tree_ for estimator in forest.estimators_]
-        starts = np.cumsum([0] + [t.node_count for t in trees[:-1]])
-        children = []
-        for tree, start in zip(trees, starts, strict=True):
-            node = np.arange(tree.node_count)
-            leaf = tree.children_left == -1
-            left = np.where(leaf, node, tree.children_left)
-            right = np.where(leaf, node, tree.children_right)
-            children.append(np.column_stack([left, right]) + start)
-        self.children_ = np.concatenate(children).ravel()  # [left_0, right_0, left_1, ...]
-        self.feature_ = np.concatenate([np.maximum(t.feature, 0) for t in trees])  # leaves: any
-        self.threshold_ = np.concatenate([t.threshold for t in trees])
-        self.value_ = np.concatenate([t.value[:, 0, :] for t in trees])
-        self.is_leaf_ = np.concatenate([t.children_left == -1 for t in trees])
-        self.roots_ = starts
-        self.max_depth_ = max(t.max_depth for t in trees)
-        self.classes_ = forest.classes_
-
-    def leaves(self, X: np.ndarray) -> np.ndarray:
-        """The leaf that each row of X reaches in each tree: shape (rows, trees)."""
-        X = np.asarray(X, dtype=np.float32)  # trees compare in float32, as scikit-learn does
-        n_rows, n_features = X.shape
-        node = np.tile(self.roots_, (n_rows, 1))  # (rows, trees): where each row is in each tree
-        row_start = (np.arange(n_rows) * n_features)[:, None]
-        x = X.ravel()
-        for depth in range(1, self.max_depth_ + 1):
-            go_right = x.take(row_start + self.feature_.take(node)) > self.threshold_.take(node)
-            node = self.children_.take(2 * node + go_right)
-            if depth % 4 == 0 and self.is_leaf_.take(node).all():  # most paths end early
-                break
-        return node
-
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        return self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_)
-
-
-class FlatAdaBoost(FlatForest):
-    """A fitted AdaBoost (SAMME) classifier on the same flat arrays.
-
-    Its trees are stumps; each votes with its weight w for the class its leaf predicts and
-    with -w / (K - 1) for the K - 1 others; the weighted votes, divided by the total weight,
-    go through a softmax (Zhu et al. 2009, eq. 15). That is scikit-learn's arithmetic, in
-    its order, so the probabilities are equal to its own.
-    """
-
-    def __init__(self, model: AdaBoostClassifier):
-        super().__init__(model)
-        self.leaf_class_ = np.argmax(self.value_, axis=1)
-        self.weights_ = model.estimator_weights_[: len(self.roots_)]
-        self.total_weight_ = model.estimator_weights_.sum()
-
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        K = len(self.classes_)
-        votes_for = self.leaf_class_.take(self.leaves(X))[:, :, None] == np.arange(K)  # (rows, trees, K)
-        votes = np.where(votes_for, self.weights_[:, None], (-1 / (K - 1) * self.weights_)[:, None])
-        decision = votes.sum(axis=1) / self.total_weight_
-        if K == 2:
-            decision[:, 0] *= -1
-            margin = decision.sum(axis=1)
-            decision = np.vstack([-margin, margin]).T / 2
-        else:
-            decision /= K - 1
-        decision = np.exp(decision - decision.max(axis=1, keepdims=True))
-        return decision / decision.sum(axis=1, keepdims=True)
-
-
-class FlatSAMMER(FlatForest):
-    """A fitted SAMMERAdaBoost on the same flat arrays: each stump leaf's contribution
-    h_k = (K - 1) (log p_k - mean_j log p_j) is computed once, when it is flattened."""
-
-    def __init__(self, model: SAMMERAdaBoost):
-        super().__init__(model)
-        K = len(self.classes_)
-        log_p = np.log(np.clip(self.value_, np.finfo(np.float64).eps, None))
-        self.value_ = (K - 1) * (log_p - (1 / K) * log_p.sum(axis=1, keepdims=True))
-
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        return samme_r_probabilities(self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_))
-
-
-def fast_policy(model):
-    """What acts for a fitted behaviour function: the flat version of rf, et and adaboost
-    (the same probabilities in a fraction of the time), the model itself for the others
-    (measured: gradient boosting, knn and the network cost well under a millisecond a call)."""
-    if isinstance(model, (RandomForestClassifier, ExtraTreesClassifier)):
-        return FlatForest(model)
-    if isinstance(model, AdaBoostClassifier) and len(model.classes_) > 1:
-        return FlatAdaBoost(model)
-    if isinstance(model, SAMMERAdaBoost):
-        return FlatSAMMER(model)
-    return model
-
-
-def limit_threads() -> None:
-    """One BLAS and one torch thread for this process. The small network trains far slower
-    when threads fight over busy cores, and parallel runs should each have one core."""
-    torch.set_num_threads(1)
-    threadpool_limits(1)
 
 
 # =========================================================================================
@@ -852,17 +661,16 @@ CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "de
 def train(agent: Agent, progress=None) -> Agent:
     """Algorithm 1: warm-up, then `iterations` times: refit f, sample a command, collect.
 
-    Fills in agent.model, agent.policy and agent.history as it goes, so that an interrupted
-    run (Ctrl-C) still holds everything learnt so far. `progress(agent)` is called after each
-    iteration.
+    Fills in agent.model, agent.policy (fast_policy(model): what acts) and agent.history as it
+    goes, so an interrupted run (Ctrl-C) holds all learnt so far. `progress(agent)` is called
+    after each iteration.
 
     Each exploratory episode gets its own command (settings.commands == 'episode'), as in the
     authors' code. Departure: their code samples each command from a buffer that already
     holds the episodes before it; here an iteration's episodes run in lockstep
     (collect_episodes), so all their commands come from the buffer as the iteration starts.
     They share d_h (the best episodes' mean length) and differ in d_r. With 'iteration', one
-    command is shared by all: measured on CartPole-v0 that scores lower for rf, gb and
-    adaboost, and higher for et and knn (see the README).
+    command is shared by all (on CartPole-v0: lower for rf, gb, adaboost; see results/).
     """
     s = agent.settings.check()
     rng = np.random.default_rng(s.seed)
@@ -989,47 +797,213 @@ def evaluate(agent: Agent, command: tuple[float, float], episodes: int, seed: in
     return np.array([e.total_return for e in greedy_episodes(agent, command, episodes, seed)])
 
 
-def cross_evaluate(agents: list[Agent]) -> list[dict]:
-    """The authors' inference for Acrobot and LunarLander: every seed's agent is evaluated
-    with every seed's evaluation command (5 x 5 pairs for 5 seeds), eval_episodes greedy
-    episodes each. A pair's episodes are seeded as its agent's own evaluation, so the pairs
-    (agent k, command k) repeat the runs' evaluations exactly."""
-    commands = {a.settings.seed: evaluation_command(a) for a in agents}
-    return [
-        {
-            "agent_seed": a.settings.seed,
-            "command_seed": seed,
-            "command": list(command),
-            "returns": evaluate(a, command, a.settings.eval_episodes, a.settings.seed + 1).tolist(),
-        }
-        for a in agents
-        for seed, command in commands.items()
-    ]
-
-
-def authors_score(returns) -> float:
-    """The composite score by which the authors' script picks one (agent, command) pair:
-    0.5 (median + s) + 0.1 (mean + s) + 1 / (1 + 0.3 std) + 1 / (1 + 0.1 (max - min)), with
-    s = 1000 where the median is negative. Taken as written: a pair whose median is negative
-    outranks every pair whose median is positive."""
-    r = np.asarray(returns, dtype=np.float64)
-    median = np.median(r)
-    s = 1000.0 if median < 0 else 0.0
-    return 0.5 * (median + s) + 0.1 * (r.mean() + s) + 1 / (1 + 0.3 * r.std()) + 1 / (1 + 0.1 * (r.max() - r.min()))
-
-
-def authors_selection(pairs: list[dict]) -> dict:
-    """The pair the authors' script reports (its median +- std is the paper's Table 4 entry,
-    its command Table 3's): a best-of-25 selection, which favours the reporter."""
-    return max(pairs, key=lambda pair: authors_score(pair["returns"]))
-
-
-# The algorithm ends here. What follows is tooling around it: importance, saving, whole runs,
-# the comparison grid and the command line.
+# The algorithm ends here. What follows are two learners' inner workings (SAMME.R, and faster
+# acting for the tree ensembles), then the tooling around it: importance, rules, saving, whole
+# runs, the comparison grid and the command line.
 
 
 # =========================================================================================
-# 9. Why did it act, and does it obey?
+# 9. AdaBoost as the paper ran it: SAMME.R
+# =========================================================================================
+
+
+class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
+    """AdaBoost as the paper ran it: SAMME.R (Zhu et al. 2009, Algorithm 4) on decision stumps.
+
+    Why it is here: the authors' scikit-learn (1.5.2) boosted with SAMME.R by default; 1.6
+    removed it, and today's AdaBoostClassifier (`adaboost-samme`) has only SAMME, which on
+    Acrobot-v1 learns far less (see results/README.md). This is scikit-learn 1.5.2's arithmetic, step
+    for step, so that its probabilities are equal to that version's (tested to 1e-12).
+
+    SAMME.R boosts on each stump's class probabilities p(k | x) instead of its votes. Round m
+    fits a stump to the weighted rows, and its contribution at x is
+    h_m(x)_k = (K - 1) (log p_k - mean_j log p_j); f's score is the mean of the h_m, turned into
+    probabilities by a softmax. A row's weight is then multiplied by
+    exp(-lr (K - 1) / K * sum_k y_k log p_k(x)), y coding its class as 1 and the others as
+    -1 / (K - 1): rows the stump found unlikely weigh more in the next round.
+    """
+
+    def __init__(self, n_estimators: int = 50, learning_rate: float = 1.0, random_state=None):
+        self.n_estimators = n_estimators
+        self.learning_rate = learning_rate
+        self.random_state = random_state
+
+    def fit(self, X: np.ndarray, y: np.ndarray) -> SAMMERAdaBoost:
+        rng = sklearn.utils.check_random_state(self.random_state)
+        self.classes_ = np.unique(y)
+        K, eps = len(self.classes_), np.finfo(np.float64).eps
+        y_coding = np.where(self.classes_ == np.asarray(y)[:, None], 1.0, -1.0 / (K - 1))
+        weight = np.full(len(y), 1.0 / len(y))
+        self.estimators_ = []
+        for m in range(self.n_estimators):
+            weight = np.clip(weight, eps, None)
+            stump = DecisionTreeClassifier(max_depth=1, random_state=rng.randint(np.iinfo(np.int32).max))
+            self.estimators_.append(stump.fit(X, y, sample_weight=weight))
+            p = stump.predict_proba(X)
+            error = np.average(self.classes_[np.argmax(p, axis=1)] != y, weights=weight)
+            if error <= 0 or m == self.n_estimators - 1:  # a perfect stump, or the last: done
+                break
+            log_p = np.log(np.clip(p, eps, None))
+            boost = -self.learning_rate * ((K - 1) / K) * (y_coding * log_p).sum(axis=1)
+            weight = weight * np.exp(boost * ((weight > 0) | (boost < 0)))
+            total = weight.sum()
+            if not np.isfinite(total) or total <= 0:
+                break
+            weight /= total
+        return self
+
+    def decision_function(self, X: np.ndarray) -> np.ndarray:
+        K = len(self.classes_)
+        score = 0
+        for stump in self.estimators_:
+            log_p = np.log(np.clip(stump.predict_proba(X), np.finfo(np.float64).eps, None))
+            score = score + (K - 1) * (log_p - (1 / K) * log_p.sum(axis=1, keepdims=True))
+        return score / len(self.estimators_)
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        return samme_r_probabilities(self.decision_function(X))
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        return greedy_actions(self, X)
+
+
+def samme_r_probabilities(score: np.ndarray) -> np.ndarray:
+    """SAMME.R's score -> class probabilities, as scikit-learn 1.5.2: a softmax of score / (K - 1),
+    and for two classes of +- half the difference of the two scores."""
+    K = score.shape[1]
+    if K == 2:
+        margin = score[:, 1] - score[:, 0]
+        score = np.column_stack([-margin, margin]) / 2
+    else:
+        score = score / (K - 1)
+    score = np.exp(score - score.max(axis=1, keepdims=True))
+    return score / score.sum(axis=1, keepdims=True)
+
+
+# =========================================================================================
+# 10. Acting faster: the same probabilities, without scikit-learn's per-call overhead
+# =========================================================================================
+
+# Measured (pytest -m bench -s, CartPole-v0, 15 episodes in lockstep): scikit-learn's forest
+# predict_proba costs 6.6 ms a step, whatever the batch, a Python call per tree; the flat
+# version below 0.53 ms, and the environment's own physics 0.20 ms. Without it, acting would
+# cost a forest's run 34 times its physics; with it, 2.7 times (results/README.md).
+
+
+class FlatForest:
+    """A fitted random forest or extra-trees, flattened into NumPy arrays for fast acting.
+
+    scikit-learn's `predict_proba` walks the trees one at a time, a Python call per tree, so a
+    100-tree forest costs milliseconds per call however few rows it gets; inside the episode
+    loop that dwarfs the simulator. Here all trees are walked at once.
+
+    How a fitted tree is stored (`tree_` of each estimator): node i is either a split, "go
+    left if x[feature[i]] <= threshold[i], else right", with children children_left[i] and
+    children_right[i], or a leaf (children -1), whose value[i] holds the class fractions of
+    the training samples that ended there. The trees' nodes are concatenated into one array
+    per field, each tree's node numbers shifted by where the tree starts, and a leaf's
+    children are set to the leaf itself. Then one step moves every (row, tree) pair one level
+    down at once, and a pair already at a leaf stays put; after max_depth steps every pair is
+    at its leaf. The forest's probability is the mean of the trees' leaf values, which is
+    what scikit-learn computes, in the same order: the results are equal, not merely close.
+    """
+
+    def __init__(self, forest):
+        trees = [estimator.tree_ for estimator in forest.estimators_]
+        starts = np.cumsum([0] + [t.node_count for t in trees[:-1]])
+        children = []
+        for tree, start in zip(trees, starts, strict=True):
+            node = np.arange(tree.node_count)
+            leaf = tree.children_left == -1
+            left = np.where(leaf, node, tree.children_left)
+            right = np.where(leaf, node, tree.children_right)
+            children.append(np.column_stack([left, right]) + start)
+        self.children_ = np.concatenate(children).ravel()  # [left_0, right_0, left_1, ...]
+        self.feature_ = np.concatenate([np.maximum(t.feature, 0) for t in trees])  # leaves: any
+        self.threshold_ = np.concatenate([t.threshold for t in trees])
+        self.value_ = np.concatenate([t.value[:, 0, :] for t in trees])
+        self.is_leaf_ = np.concatenate([t.children_left == -1 for t in trees])
+        self.roots_ = starts
+        self.max_depth_ = max(t.max_depth for t in trees)
+        self.classes_ = forest.classes_
+
+    def leaves(self, X: np.ndarray) -> np.ndarray:
+        """The leaf that each row of X reaches in each tree: shape (rows, trees)."""
+        X = np.asarray(X, dtype=np.float32)  # trees compare in float32, as scikit-learn does
+        n_rows, n_features = X.shape
+        node = np.tile(self.roots_, (n_rows, 1))  # (rows, trees): where each row is in each tree
+        row_start = (np.arange(n_rows) * n_features)[:, None]
+        x = X.ravel()
+        for depth in range(1, self.max_depth_ + 1):
+            go_right = x.take(row_start + self.feature_.take(node)) > self.threshold_.take(node)
+            node = self.children_.take(2 * node + go_right)
+            if depth % 4 == 0 and self.is_leaf_.take(node).all():  # most paths end early
+                break
+        return node
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        return self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_)
+
+
+class FlatAdaBoost(FlatForest):
+    """A fitted AdaBoost (SAMME) classifier on the same flat arrays.
+
+    Its trees are stumps; each votes with its weight w for the class its leaf predicts and
+    with -w / (K - 1) for the K - 1 others; the weighted votes, divided by the total weight,
+    go through a softmax (Zhu et al. 2009, eq. 15). That is scikit-learn's arithmetic, in
+    its order, so the probabilities are equal to its own.
+    """
+
+    def __init__(self, model: AdaBoostClassifier):
+        super().__init__(model)
+        self.leaf_class_ = np.argmax(self.value_, axis=1)
+        self.weights_ = model.estimator_weights_[: len(self.roots_)]
+        self.total_weight_ = model.estimator_weights_.sum()
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        K = len(self.classes_)
+        votes_for = self.leaf_class_.take(self.leaves(X))[:, :, None] == np.arange(K)  # (rows, trees, K)
+        votes = np.where(votes_for, self.weights_[:, None], (-1 / (K - 1) * self.weights_)[:, None])
+        decision = votes.sum(axis=1) / self.total_weight_
+        if K == 2:
+            decision[:, 0] *= -1
+            margin = decision.sum(axis=1)
+            decision = np.vstack([-margin, margin]).T / 2
+        else:
+            decision /= K - 1
+        decision = np.exp(decision - decision.max(axis=1, keepdims=True))
+        return decision / decision.sum(axis=1, keepdims=True)
+
+
+class FlatSAMMER(FlatForest):
+    """A fitted SAMMERAdaBoost on the same flat arrays: each stump leaf's contribution
+    h_k = (K - 1) (log p_k - mean_j log p_j) is computed once, when it is flattened."""
+
+    def __init__(self, model: SAMMERAdaBoost):
+        super().__init__(model)
+        K = len(self.classes_)
+        log_p = np.log(np.clip(self.value_, np.finfo(np.float64).eps, None))
+        self.value_ = (K - 1) * (log_p - (1 / K) * log_p.sum(axis=1, keepdims=True))
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        return samme_r_probabilities(self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_))
+
+
+def fast_policy(model):
+    """What acts for a fitted behaviour function: the flat version of rf, et and adaboost
+    (the same probabilities in a fraction of the time), the model itself for the others
+    (measured: gradient boosting, knn and the network cost well under a millisecond a call)."""
+    if isinstance(model, (RandomForestClassifier, ExtraTreesClassifier)):
+        return FlatForest(model)
+    if isinstance(model, AdaBoostClassifier) and len(model.classes_) > 1:
+        return FlatAdaBoost(model)
+    if isinstance(model, SAMMERAdaBoost):
+        return FlatSAMMER(model)
+    return model
+
+
+# =========================================================================================
+# 11. Why did it act, and does it obey?
 # =========================================================================================
 
 FEATURE_NAMES = {  # the observation order of each Gymnasium environment; the paper's symbols
@@ -1205,7 +1179,7 @@ def explain(agent: Agent, out: Path) -> str:
 
 
 # =========================================================================================
-# 10. The policy in a few rules: one small decision tree
+# 12. The policy in a few rules: one small decision tree
 # =========================================================================================
 
 ACTION_NAMES = {  # each environment's actions, as Gymnasium documents them
@@ -1468,7 +1442,7 @@ def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> l
 
 
 # =========================================================================================
-# 11. Saving and loading
+# 13. Saving and loading
 # =========================================================================================
 
 AGENT_FORMAT = "udrl-agent-2"  # 2: agents keep every episode's command
@@ -1514,7 +1488,7 @@ def load_agent(path: Path, quiet: bool = False) -> Agent:
 
 
 # =========================================================================================
-# 12. One run, start to finish
+# 14. One run, start to finish
 # =========================================================================================
 
 
@@ -1689,7 +1663,7 @@ def report(result: dict) -> str:
 
 
 # =========================================================================================
-# 13. The comparison: the paper's grid of environments x learners x seeds
+# 15. The comparison: the paper's grid of environments x learners x seeds
 # =========================================================================================
 
 # The paper's Table 4: mean +- std of 100 greedy episodes (its LunarLander is v2, removed from
@@ -1720,6 +1694,48 @@ PAPER_TABLE4 = {
         "knn": (-128.47, 47.49),
     },
 }
+
+
+def cross_evaluate(agents: list[Agent]) -> list[dict]:
+    """The authors' inference for Acrobot and LunarLander: every seed's agent is evaluated
+    with every seed's evaluation command (5 x 5 pairs for 5 seeds), eval_episodes greedy
+    episodes each. A pair's episodes are seeded as its agent's own evaluation, so the pairs
+    (agent k, command k) repeat the runs' evaluations exactly."""
+    commands = {a.settings.seed: evaluation_command(a) for a in agents}
+    return [
+        {
+            "agent_seed": a.settings.seed,
+            "command_seed": seed,
+            "command": list(command),
+            "returns": evaluate(a, command, a.settings.eval_episodes, a.settings.seed + 1).tolist(),
+        }
+        for a in agents
+        for seed, command in commands.items()
+    ]
+
+
+def authors_score(returns) -> float:
+    """The composite score by which the authors' script picks one (agent, command) pair:
+    0.5 (median + s) + 0.1 (mean + s) + 1 / (1 + 0.3 std) + 1 / (1 + 0.1 (max - min)), with
+    s = 1000 where the median is negative. Taken as written: a pair whose median is negative
+    outranks every pair whose median is positive."""
+    r = np.asarray(returns, dtype=np.float64)
+    median = np.median(r)
+    s = 1000.0 if median < 0 else 0.0
+    return 0.5 * (median + s) + 0.1 * (r.mean() + s) + 1 / (1 + 0.3 * r.std()) + 1 / (1 + 0.1 * (r.max() - r.min()))
+
+
+def authors_selection(pairs: list[dict]) -> dict:
+    """The pair the authors' script reports (its median +- std is the paper's Table 4 entry,
+    its command Table 3's): a best-of-25 selection, which favours the reporter."""
+    return max(pairs, key=lambda pair: authors_score(pair["returns"]))
+
+
+def limit_threads() -> None:
+    """One BLAS and one torch thread for this process. The small network trains far slower
+    when threads fight over busy cores, and parallel runs should each have one core."""
+    torch.set_num_threads(1)
+    threadpool_limits(1)
 
 
 def run_dir(out: Path, settings: Settings) -> Path:
@@ -2073,7 +2089,7 @@ def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
 
 
 # =========================================================================================
-# 14. The command line
+# 16. The command line
 # =========================================================================================
 
 
