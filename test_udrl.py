@@ -2,8 +2,10 @@
 
 import contextlib
 import csv
+import errno
 import io
 import json
+import os
 import re
 import signal
 import subprocess
@@ -1236,6 +1238,10 @@ def test_the_grid_runs_on_a_dask_cluster_of_two_worker_processes_and_resumes_the
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, 1, False, cluster.scheduler_address)
         udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, 1, False, cluster.scheduler_address)
+    udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path / "local", 2, True)
+    # the cross-evaluation's 4 pairs ran as tasks on the workers; the same pairs as a local grid's
+    cross = (tmp_path / "Acrobot-v1/knn/cross.json").read_text()
+    assert cross == (tmp_path / "local/Acrobot-v1/knn/cross.json").read_text()
     err = capsys.readouterr().err
     assert "grid: 2 runs, 0 already on disk, 2 to go, on the cluster at tcp://" in err and "(2 workers)" in err
     assert (
@@ -1244,6 +1250,132 @@ def test_the_grid_runs_on_a_dask_cluster_of_two_worker_processes_and_resumes_the
     assert "grid: 2 runs, 2 already on disk, 0 to go" in err
     assert len(json.loads((tmp_path / "Acrobot-v1/knn/cross.json").read_text())["pairs"]) == 4
     assert "| Acrobot-v1 | knn | 2 |" in (tmp_path / "summary.md").read_text()
+
+
+@contextlib.contextmanager
+def lab_cluster(folder: Path, workers: int):
+    """A Dask scheduler and `workers` single-threaded workers, each a process of its own, started
+    as a lab's operator starts them: in a folder that is not the checkout, without PYTHONPATH, on
+    this machine's loopback address. Yields the scheduler's address and the worker processes;
+    every process is stopped on the way out, also when the test fails."""
+    from distributed import Client
+
+    folder.mkdir()
+    dask = str(Path(sys.executable).parent / "dask")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    quiet = dict(cwd=folder, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    file = folder / "scheduler.json"
+    flags = ["--host", "127.0.0.1", "--no-dashboard"]
+    processes = [subprocess.Popen([dask, "scheduler", *flags, "--port", "0", "--scheduler-file", str(file)], **quiet)]
+    try:
+        for _ in range(300):
+            if file.exists():
+                break
+            time.sleep(0.2)
+        address = json.loads(file.read_text())["address"]
+        worker = [dask, "worker", address, *flags, "--nthreads", "1", "--no-nanny"]
+        processes += [subprocess.Popen(worker, **quiet) for _ in range(workers)]
+        with Client(address, timeout="30s") as client:
+            client.wait_for_workers(workers, timeout=60)
+        yield address, processes[1:]
+    finally:
+        for process in processes:
+            process.kill()
+            process.wait()
+
+
+def same_runs(a: Path, b: Path) -> None:
+    """Every run of two grid folders has the same curve (less its seconds) and evaluation."""
+    runs = sorted(p.parent.relative_to(a) for p in a.glob("*/*/seed*/result.json"))
+    assert runs and runs == sorted(p.parent.relative_to(b) for p in b.glob("*/*/seed*/result.json"))
+    for run in runs:
+        curves = [[row.rsplit(",", 1)[0] for row in (d / run / "curve.csv").read_text().splitlines()] for d in (a, b)]
+        assert curves[0] == curves[1], run
+        evaluations = [json.loads((d / run / "result.json").read_text())["eval_returns"] for d in (a, b)]
+        assert evaluations[0] == evaluations[1], run
+    assert not list(a.glob("**/*.tmp")) and not list(b.glob("**/*.tmp"))
+
+
+LAB_GRID = ["--env", "CartPole-v0", "--learner", "rf", "knn", "--seeds", "2", *TINY_FLAGS[2:], "--iterations", "8"]
+
+
+def test_the_lab_path_runs_on_processes_started_outside_the_checkout_and_survives_a_killed_worker(tmp_path):
+    with lab_cluster(tmp_path / "lab", workers=2) as (address, workers):
+        grid = subprocess.Popen(
+            [
+                sys.executable,
+                str(HERE / "udrl.py"),
+                *LAB_GRID,
+                "--out",
+                str(tmp_path / "cluster"),
+                "--scheduler",
+                address,
+            ],
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=HERE,
+        )
+        lines = [grid.stderr.readline(), grid.stderr.readline()]
+        assert "on the cluster at" in lines[0] and "(2 workers)" in lines[0]
+        assert lines[1].startswith("runs 1/4"), lines  # one run is in: the others are under way
+        workers[1].kill()  # a lab machine goes down mid-grid; Dask gives its run to the other worker
+        rest = grid.communicate(timeout=120)[1]
+    assert grid.returncode == 0 and "Traceback" not in rest, rest
+    assert "runs 4/4" in rest
+    assert run_cli(*LAB_GRID, "--out", str(tmp_path / "local"), "--jobs", "2", "--quiet").returncode == 0
+    same_runs(tmp_path / "cluster", tmp_path / "local")
+
+
+def test_a_cluster_that_cannot_run_the_grid_is_one_line_within_a_bounded_time(tmp_path, monkeypatch):
+    from distributed import LocalCluster
+
+    monkeypatch.setattr(udrl, "CLUSTER_TIMEOUT", 2)
+    with LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster:  # no worker at all
+        start = time.perf_counter()
+        done = run_main(
+            "--env", "CartPole-v0", "--seeds", "2", "--out", str(tmp_path), "--scheduler", cluster.scheduler_address
+        )
+        waited = time.perf_counter() - start
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert f"--scheduler: no worker joined the cluster at {cluster.scheduler_address} within 2 s" in done.stderr
+    assert waited < 30  # measured: about 2 s; the bound is CLUSTER_TIMEOUT, not forever
+
+
+def test_a_grid_killed_outright_then_started_again_finishes_as_an_uninterrupted_one(tmp_path):
+    flags = [*LAB_GRID, "--out", str(tmp_path / "killed"), "--jobs", "2"]
+    grid = subprocess.Popen(
+        [sys.executable, str(HERE / "udrl.py"), *flags],
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=HERE,
+        start_new_session=True,
+    )
+    assert grid.stderr.readline().startswith("grid: 4 runs")
+    assert grid.stderr.readline().startswith("runs 1/4")  # one run is in, the next two under way
+    os.killpg(grid.pid, signal.SIGKILL)  # a power cut: the grid and its worker processes, no clean-up
+    grid.wait()
+    assert len(list((tmp_path / "killed").glob("*/*/seed*/result.json"))) < 4
+    assert run_cli(*flags, "--quiet").returncode == 0  # the same command again
+    assert run_cli(*LAB_GRID, "--out", str(tmp_path / "whole"), "--jobs", "2", "--quiet").returncode == 0
+    same_runs(tmp_path / "killed", tmp_path / "whole")
+
+
+def test_a_full_disk_is_one_line_naming_the_file_and_leaves_the_earlier_run_as_it_was(tmp_path, monkeypatch):
+    assert run_main("--env", "CartPole-v0", *TINY_FLAGS, "--out", str(tmp_path)).returncode == 0
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    write_bytes = Path.write_bytes
+
+    def disk_fills_at_result(path, data):
+        if path.name == "result.json.tmp":
+            write_bytes(path, data[:10])  # half of it is on disk, then no space is left
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return write_bytes(path, data)
+
+    monkeypatch.setattr(Path, "write_bytes", disk_fills_at_result)
+    done = run_main("--env", "CartPole-v0", *TINY_FLAGS, "--seed", "7", "--out", str(tmp_path))
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert f"the disk is full: {tmp_path}/result.json could not be written" in done.stderr
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # no new file, no temporary one
 
 
 def test_a_scheduler_that_does_not_answer_is_one_line():

@@ -36,6 +36,7 @@ import argparse
 import collections
 import csv
 import dataclasses
+import errno
 import fcntl
 import functools
 import io
@@ -1461,7 +1462,11 @@ def library_versions() -> dict:
 def save_agent(agent: Agent, path: Path) -> None:
     """One pickle file: the agent (behaviour function, settings, env id, history) and the
     library versions it was made with."""
-    write_atomically(path, pickle.dumps({"format": AGENT_FORMAT, "versions": library_versions(), "agent": agent}))
+    write_atomically(path, agent_bytes(agent))
+
+
+def agent_bytes(agent: Agent) -> bytes:
+    return pickle.dumps({"format": AGENT_FORMAT, "versions": library_versions(), "agent": agent})
 
 
 def load_agent(path: Path, quiet: bool = False) -> Agent:
@@ -1537,9 +1542,28 @@ def csv_text(header: list[str], rows) -> str:
 
 def write_atomically(path: Path, data: str | bytes) -> None:
     """Write a temporary file, then rename it: a reader (or a resumed grid) never sees half a file."""
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_bytes(data.encode() if isinstance(data, str) else data)
-    temporary.replace(path)
+    write_files({path: data})
+
+
+def write_files(files: dict) -> None:
+    """Write each file (path -> text or bytes) under a temporary name, then rename them all, in
+    order. A reader, or a resumed grid, never sees half a file, nor some files of a new run beside
+    others of an old one.
+
+    Edge case: a full disk. Every temporary file is removed, the files they were to replace are
+    left as they were, and the user gets one line that names the file (a UdrlError)."""
+    temporaries = {path: path.with_name(path.name + ".tmp") for path in files}
+    try:
+        for path, data in files.items():
+            temporaries[path].write_bytes(data.encode() if isinstance(data, str) else data)
+    except OSError as e:
+        for temporary in temporaries.values():
+            temporary.unlink(missing_ok=True)
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise UdrlError(f"the disk is full: {path} could not be written ({e.strerror}); free some space") from None
+        raise
+    for path, temporary in temporaries.items():
+        temporary.replace(path)
 
 
 def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: bool = True) -> list[Path]:
@@ -1555,18 +1579,15 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
         ),
     }
     if result is not None:
-        files["result.json"] = json.dumps(result, indent=1) + "\n"
+        files["result.json"] = json.dumps(result, indent=1) + "\n"  # last: a run is done once it is there
+    saved = save_model and agent.model is not None
+    if saved:
+        files = {"agent.pkl": agent_bytes(agent), **files}
     out.mkdir(parents=True, exist_ok=True)
-    written = []
-    if save_model and agent.model is not None:
-        save_agent(agent, out / "agent.pkl")
-        written.append(out / "agent.pkl")
-    else:
+    write_files({out / name: data for name, data in files.items()})
+    if not saved:
         (out / "agent.pkl").unlink(missing_ok=True)  # never an older run's agent beside this run's files
-    for name, data in files.items():  # result.json last: a run counts as done once it is there
-        write_atomically(out / name, data)
-        written.append(out / name)
-    return written
+    return [out / name for name in files]
 
 
 def run_one(
@@ -1702,16 +1723,21 @@ def cross_evaluate(agents: list[Agent]) -> list[dict]:
     episodes each. A pair's episodes are seeded as its agent's own evaluation, so the pairs
     (agent k, command k) repeat the runs' evaluations exactly."""
     commands = {a.settings.seed: evaluation_command(a) for a in agents}
-    return [
-        {
-            "agent_seed": a.settings.seed,
-            "command_seed": seed,
-            "command": list(command),
-            "returns": evaluate(a, command, a.settings.eval_episodes, a.settings.seed + 1).tolist(),
-        }
-        for a in agents
-        for seed, command in commands.items()
-    ]
+    return [cross_pair(a, seed, command) for a in agents for seed, command in commands.items()]
+
+
+def cross_pair(agent: Agent | Path, command_seed: int, command) -> dict:
+    """One (agent, command) pair of the cross-evaluation; `agent` may be its agent.pkl, so that
+    on a cluster the pair runs as a task on a worker, which reads the agent from the shared folder."""
+    if isinstance(agent, Path):
+        agent = load_agent(agent, quiet=True)
+    returns = evaluate(agent, command, agent.settings.eval_episodes, agent.settings.seed + 1)
+    return {
+        "agent_seed": agent.settings.seed,
+        "command_seed": command_seed,
+        "command": list(command),
+        "returns": returns.tolist(),
+    }
 
 
 def authors_score(returns) -> float:
@@ -1756,6 +1782,8 @@ def grid_cell(settings: Settings, out: Path, rules=None) -> tuple[Settings, dict
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released when the process ends, however
         except BlockingIOError:
             return settings, None
+        for stale in run.glob("*.tmp"):  # an attempt that died half-way (a killed worker, a power cut)
+            stale.unlink()
         kept = stored_result(run / "result.json")
         if kept is not None and (run / "agent.pkl").exists():  # finished before, or by another grid meanwhile
             if rules and not (run / "rules.csv").exists():
@@ -1797,9 +1825,16 @@ def cross_evaluated(runs: list[Settings]) -> bool:
     return len(runs) > 1 and runs[0].eval_command is None and not fixed_command(runs[0].env)
 
 
-def cross_evaluate_cell(out: Path, runs: list[Settings]) -> None:
-    """The cell's agents (agent.pkl) cross-evaluated, into out/<env>/<learner>/cross.json."""
-    pairs = cross_evaluate([load_agent(run_dir(out, s) / "agent.pkl") for s in runs])
+def cross_evaluate_cell(out: Path, runs: list[Settings], client=None) -> None:
+    """The cell's agents (agent.pkl) cross-evaluated, into out/<env>/<learner>/cross.json. With a
+    Dask `client`, each pair is a task on the cluster's workers; the pairs are the same either way."""
+    files = [run_dir(out, s) / "agent.pkl" for s in runs]
+    if client is None:
+        pairs = cross_evaluate([load_agent(f) for f in files])
+    else:
+        commands = {s.seed: evaluation_command(load_agent(f, quiet=True)) for s, f in zip(runs, files, strict=True)}
+        tasks = [client.submit(cross_pair, f, seed, c, pure=False) for f in files for seed, c in commands.items()]
+        pairs = client.gather(tasks)
     write_atomically(run_dir(out, runs[0]).parent / "cross.json", json.dumps({"pairs": pairs}) + "\n")
 
 
@@ -1842,10 +1877,11 @@ def run_grid(
                 to_distil += 1
     left = collections.Counter((s.env, s.learner) for s in todo)
     total = sum(map(len, cells.values()))
-    backend, where = parallel_config(), f"{jobs} at a time"
+    backend, where, client = parallel_config(), f"{jobs} at a time", None
     if scheduler is not None:
         client = dask_client(scheduler)
-        backend, jobs = parallel_config(backend="dask"), -1  # as many at a time as the cluster has workers
+        # as many at a time as the cluster has workers; a lost worker's run is rescheduled by Dask
+        backend, jobs = parallel_config(backend="dask", wait_for_workers_timeout=CLUSTER_TIMEOUT), -1
         where = f"on the cluster at {scheduler} ({len(client.scheduler_info()['workers'])} workers)"
     if not quiet:
         kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
@@ -1857,52 +1893,111 @@ def run_grid(
     def finish(cell):
         runs = cells[cell]
         if left[cell] == 0 and cross_evaluated(runs) and not (run_dir(out, runs[0]).parent / "cross.json").exists():
-            cross_evaluate_cell(out, runs)
+            cross_evaluate_cell(out, runs, client)
             if not quiet:
                 print(
                     f"cross-evaluated {cell[0]} {cell[1]}: {len(runs)} agents x {len(runs)} commands", file=sys.stderr
                 )
 
-    for cell in cells:
-        finish(cell)
-    start = time.perf_counter()
-    tasks = (delayed(grid_cell)(settings, out, rules) for settings in todo)
-    with backend:
-        found = Parallel(n_jobs=jobs, return_as="generator_unordered")(tasks)
-    for done, (settings, result) in enumerate(found, 1):
-        if result is None:
+    def run_all():
+        """The runs, `jobs` at a time, each cell finished as soon as its last run is in."""
+        start = time.perf_counter()
+        tasks = (delayed(grid_cell)(settings, out, rules) for settings in todo)
+        with backend:
+            found = Parallel(n_jobs=jobs, return_as="generator_unordered")(tasks)
+        for done, (settings, result) in enumerate(found, 1):
+            if result is None:
+                if not quiet:
+                    print(f"skipped {run_dir(out, settings)}: another grid is running it", file=sys.stderr)
+                continue
+            left[result["env"], result["learner"]] -= 1
             if not quiet:
-                print(f"skipped {run_dir(out, settings)}: another grid is running it", file=sys.stderr)
-            continue
-        left[result["env"], result["learner"]] -= 1
-        if not quiet:
-            elapsed = time.perf_counter() - start
-            eta = elapsed / done * (len(todo) - done)
-            print(
-                f"runs {total - len(todo) + done}/{total} | last: {result['env']} {result['learner']} "
-                f"seed {result['seed']} -> {result['eval_mean']:.2f} in {format_seconds(result['total_seconds'])} "
-                f"| ETA {format_seconds(eta)}",
-                file=sys.stderr,
-                flush=True,
-            )
-        finish((result["env"], result["learner"]))
-    if scheduler is not None:
-        client.close()
+                elapsed = time.perf_counter() - start
+                eta = elapsed / done * (len(todo) - done)
+                print(
+                    f"runs {total - len(todo) + done}/{total} | last: {result['env']} {result['learner']} "
+                    f"seed {result['seed']} -> {result['eval_mean']:.2f} in {format_seconds(result['total_seconds'])} "
+                    f"| ETA {format_seconds(eta)}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            finish((result["env"], result["learner"]))
+
+    try:
+        for cell in cells:
+            finish(cell)
+        run_all()
+    except (UdrlError, KeyboardInterrupt):
+        raise
+    except Exception as e:
+        if client is None:
+            raise
+        raise UdrlError(f"--scheduler: the cluster failed the grid ({type(e).__name__}: {e})") from None
+    finally:
+        if client is not None:
+            client.close()
     summarize(out)
     if not quiet:
         print(f"wrote {out}/summary.csv, summary.md, and per environment <env>.csv and <env>.png", file=sys.stderr)
 
 
+CLUSTER_TIMEOUT = 60  # seconds: how long a grid waits for a cluster to show that it can run udrl
+
+
 def dask_client(address: str):
-    """A client of the Dask cluster whose scheduler is at `address` (see the README)."""
+    """A client of the Dask cluster whose scheduler is at `address` (see the README), checked.
+
+    udrl.py is sent to the scheduler and to every worker (Client.upload_file; a worker that
+    joins later gets it too), so no one has to start them in a checkout. Then the cluster must
+    show, within CLUSTER_TIMEOUT seconds, that it can run udrl: at least one worker, and the
+    scheduler and each worker importing udrl with this machine's library versions. Any other
+    outcome is one UdrlError that names the problem, never a silent wait."""
     try:
-        from distributed import Client
+        from distributed import Client, wait
     except ImportError:
         raise UdrlError("--scheduler needs Dask's distributed: pip install distributed") from None
     try:
-        return Client(address, timeout="10s")
+        client = Client(address, timeout="10s")
     except (OSError, TimeoutError, ValueError) as e:
         raise UdrlError(f"--scheduler: no Dask scheduler answers at {address!r} ({e})") from None
+    same = "install the same requirements.txt on every machine"
+    try:
+        try:
+            client.wait_for_workers(1, timeout=CLUSTER_TIMEOUT)
+        except TimeoutError:
+            raise UdrlError(
+                f"--scheduler: no worker joined the cluster at {address} within {CLUSTER_TIMEOUT} s: "
+                f"start `dask worker {address}` on the lab's machines"
+            ) from None
+        # load=False: each imports it when it first needs it (a reload could replace live classes)
+        client.upload_file(str(Path(__file__).resolve()), load=False)
+        try:
+            found = {"the scheduler": client.run_on_scheduler(library_versions)}
+            workers = list(client.scheduler_info()["workers"])
+            probes = [
+                client.submit(library_versions, workers=[w], allow_other_workers=False, pure=False) for w in workers
+            ]
+            wait(probes, timeout=CLUSTER_TIMEOUT)
+            found.update({f"worker {w}": probe.result() for w, probe in zip(workers, probes, strict=True)})
+        except TimeoutError:
+            raise UdrlError(f"--scheduler: the cluster at {address} ran no task within {CLUSTER_TIMEOUT} s") from None
+        except Exception as e:
+            raise UdrlError(
+                f"--scheduler: the cluster at {address} cannot run udrl ({type(e).__name__}: {e}); {same}"
+            ) from None
+        here = library_versions()
+        here["python"] = here["python"].rsplit(".", 1)[0]  # 3.11.7 and 3.11.9 pickle alike
+        for where, versions in found.items():
+            versions["python"] = versions["python"].rsplit(".", 1)[0]
+            for name, version in here.items():
+                if versions.get(name) != version:
+                    raise UdrlError(
+                        f"--scheduler: {where} has {name} {versions.get(name)}, this machine {version}: {same}"
+                    )
+    except UdrlError:
+        client.close()
+        raise
+    return client
 
 
 def summarize(out: Path) -> None:
@@ -2244,6 +2339,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except OSError as e:  # a full disk where write_atomically does not write (a plot, a log)
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        print(f"udrl.py: error: the disk is full: {e.filename or 'a file'} could not be written", file=sys.stderr)
+        return 2
     return 0
 
 
