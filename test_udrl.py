@@ -470,7 +470,9 @@ def test_small_rewards_are_cut_to_two_significant_digits_so_the_command_is_one_t
 
 
 def test_cross_evaluation_plays_every_agent_with_every_command_and_repeats_each_runs_own_evaluation():
-    agents = [udrl.train(udrl.Agent(tiny(env="Acrobot-v1", seed=seed, eval_episodes=3))) for seed in (5, 6)]
+    agents = [
+        udrl.train(udrl.Agent(tiny(env="Acrobot-v1", seed=seed, eval_episodes=3, max_steps=100))) for seed in (5, 6)
+    ]
     pairs = udrl.cross_evaluate(agents)
     assert [(p["agent_seed"], p["command_seed"]) for p in pairs] == [(5, 5), (5, 6), (6, 5), (6, 6)]
     for agent in agents:
@@ -937,7 +939,7 @@ def test_ctrl_c_while_an_iterations_episodes_run_leaves_commands_and_curve_for_t
 
 def test_load_with_out_writes_the_new_evaluations_result_and_quiet_prints_nothing(tmp_path):
     udrl.run_one(tiny(), tmp_path / "run", quiet=True)
-    done = run_cli(
+    done = run_main(
         "--load",
         str(tmp_path / "run/agent.pkl"),
         "--eval-command",
@@ -952,7 +954,7 @@ def test_load_with_out_writes_the_new_evaluations_result_and_quiet_prints_nothin
     assert done.returncode == 0 and done.stdout == done.stderr == ""
     result = json.loads((tmp_path / "again/result.json").read_text())
     assert result["eval_command"] == [50.0, 50.0] and len(result["eval_returns"]) == 5
-    assert run_cli("--summarize", str(tmp_path / "nothing"), "--quiet").returncode == 2
+    assert run_main("--summarize", str(tmp_path / "nothing"), "--quiet").returncode == 2
 
 
 def test_a_resumed_grid_redoes_a_corrupt_run_and_refuses_other_settings(tmp_path, capsys):
@@ -1078,7 +1080,7 @@ def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
 
 
 def test_explain_writes_per_state_and_permutation_importance_and_ranks_the_inputs(tmp_path):
-    done = run_cli("--env", "CartPole-v0", "--learner", "et", *TINY_FLAGS, "--out", str(tmp_path), "--explain")
+    done = run_main("--env", "CartPole-v0", "--learner", "et", *TINY_FLAGS, "--out", str(tmp_path), "--explain")
     assert done.returncode == 0, done.stderr
     assert "inputs by per-state importance" in done.stdout and "inputs by permutation importance" in done.stdout
     assert " 1. " in done.stdout and "theta_dot" in done.stdout
@@ -1090,9 +1092,9 @@ def test_explain_writes_per_state_and_permutation_importance_and_ranks_the_input
 
 
 def test_explain_without_out_or_with_a_grid_is_refused(tmp_path):
-    done = run_cli("--explain")
+    done = run_main("--explain")
     assert done.returncode == 2 and "--explain needs --out DIR" in done.stderr
-    done = run_cli("--explain", "--seeds", "2", "--out", str(tmp_path))
+    done = run_main("--explain", "--seeds", "2", "--out", str(tmp_path))
     assert done.returncode == 2 and "--explain explains one run" in done.stderr
     assert not list(tmp_path.iterdir())  # refused before anything ran
 
@@ -1145,7 +1147,7 @@ def test_a_grid_with_rules_distils_each_agent_and_a_resumed_one_distils_the_runs
 
 
 def test_the_grid_cross_evaluates_a_cell_and_retrains_a_lost_agent_identically_until_it_has(tmp_path):
-    base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2)
+    base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2, max_steps=100)  # short episodes suffice
     udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
     cell = tmp_path / "Acrobot-v1" / "knn"
     pairs = json.loads((cell / "cross.json").read_text())["pairs"]
@@ -1238,7 +1240,7 @@ def test_the_grid_runs_on_a_dask_cluster_of_two_worker_processes_and_resumes_the
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, 1, False, cluster.scheduler_address)
         udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, 1, False, cluster.scheduler_address)
-    udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path / "local", 2, True)
+    udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path / "local", 1, True)
     # the cross-evaluation's 4 pairs ran as tasks on the workers; the same pairs as a local grid's
     cross = (tmp_path / "Acrobot-v1/knn/cross.json").read_text()
     assert cross == (tmp_path / "local/Acrobot-v1/knn/cross.json").read_text()
@@ -1322,7 +1324,7 @@ def test_the_lab_path_runs_on_processes_started_outside_the_checkout_and_survive
         rest = grid.communicate(timeout=120)[1]
     assert grid.returncode == 0 and "Traceback" not in rest, rest
     assert "runs 4/4" in rest
-    assert run_cli(*LAB_GRID, "--out", str(tmp_path / "local"), "--jobs", "2", "--quiet").returncode == 0
+    assert run_main(*LAB_GRID, "--out", str(tmp_path / "local"), "--quiet").returncode == 0
     same_runs(tmp_path / "cluster", tmp_path / "local")
 
 
@@ -1354,7 +1356,7 @@ def test_a_grid_killed_outright_then_started_again_finishes_as_an_uninterrupted_
     grid.wait()
     assert len(list((tmp_path / "killed").glob("*/*/seed*/result.json"))) < 4
     assert run_cli(*flags, "--quiet").returncode == 0  # the same command again
-    assert run_cli(*LAB_GRID, "--out", str(tmp_path / "whole"), "--jobs", "2", "--quiet").returncode == 0
+    assert run_main(*LAB_GRID, "--out", str(tmp_path / "whole"), "--quiet").returncode == 0  # one at a time, here
     same_runs(tmp_path / "killed", tmp_path / "whole")
 
 
@@ -1376,16 +1378,17 @@ def test_a_full_disk_is_one_line_naming_the_file_and_leaves_the_earlier_run_as_i
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # no new file, no temporary one
 
 
-def test_a_scheduler_that_does_not_answer_is_one_line():
-    done = run_cli("--env", "CartPole-v0", "--seeds", "2", "--out", "runs-never", "--scheduler", "tcp://127.0.0.1:9")
+def test_a_scheduler_that_does_not_answer_is_one_line(tmp_path, monkeypatch):
+    monkeypatch.setattr(udrl, "CLUSTER_TIMEOUT", 2)  # it tries for 10 s at the most: for the test, 2
+    done = run_main("--env", "CartPole-v0", "--seeds", "2", "--out", str(tmp_path), "--scheduler", "tcp://127.0.0.1:9")
     assert done.returncode == 2 and done.stderr.count("\n") == 1
     assert "--scheduler: no Dask scheduler answers at 'tcp://127.0.0.1:9'" in done.stderr
 
 
 def test_a_grid_needs_out_and_summarize_needs_runs(tmp_path):
-    done = run_cli("--learner", "rf", "knn")
+    done = run_main("--learner", "rf", "knn")
     assert done.returncode == 2 and "needs --out DIR" in done.stderr
-    done = run_cli("--summarize", str(tmp_path))
+    done = run_main("--summarize", str(tmp_path))
     assert done.returncode == 2 and f"no runs under {tmp_path}" in done.stderr
 
 

@@ -1957,7 +1957,7 @@ def dask_client(address: str):
     except ImportError:
         raise UdrlError("--scheduler needs Dask's distributed: pip install distributed") from None
     try:
-        client = Client(address, timeout="10s")
+        client = Client(address, timeout=f"{min(CLUSTER_TIMEOUT, 10)}s")
     except (OSError, TimeoutError, ValueError) as e:
         raise UdrlError(f"--scheduler: no Dask scheduler answers at {address!r} ({e})") from None
     same = "install the same requirements.txt on every machine"
