@@ -771,6 +771,7 @@ def test_the_command_line_trains_writes_its_files_and_loads_them_for_each_learne
     assert result["settings"]["iterations"] == 2
     for key in ("fit_seconds", "act_seconds", "env_seconds", "eval_seconds", "total_seconds", "env_steps"):
         assert result[key] > 0
+    assert result["machine"] == udrl.machine()  # what decides the vector kernels
     lines = (tmp_path / "curve.csv").read_text().splitlines()
     assert lines[0] == ",".join(udrl.CURVE_COLUMNS) and len(lines) == 3
     loaded = run_main("--load", str(tmp_path / "agent.pkl"), "--eval-episodes", "2", "--eval-command", "-50", "60")
@@ -1186,13 +1187,33 @@ def test_summaries_put_the_pooled_evaluation_the_authors_statistic_and_the_paper
     assert matplotlib.get_backend() == backend  # no global state changed behind the caller's back
 
 
-def fake_run(out, env, learner, seed, returns, command=(200.0, 200.0)):
+def fake_run(out, env, learner, seed, returns, command=(200.0, 200.0), machine=None):
     run = out / env / learner / f"seed{seed}"
     run.mkdir(parents=True)
     result = dict(env=env, learner=learner, seed=seed, eval_command=list(command), total_seconds=1.0)
     result.update(eval_returns=returns, eval_mean=float(np.mean(returns)))
+    if machine is not None:
+        result["machine"] = machine
     (run / "result.json").write_text(json.dumps(result))
     (run / "curve.csv").write_text("iteration,return_mean\n1,10.0\n2,20.0\n")
+
+
+def test_a_run_records_its_machine_and_summaries_warn_in_one_line_when_machines_dispatch_differently(tmp_path, capsys):
+    recorded = udrl.machine()
+    assert "X86_V2" in recorded["numpy_simd"] or not recorded["numpy_simd"][0].startswith("X86")
+    assert recorded["torch_cpu"] in ("DEFAULT", "AVX2", "AVX512", "ZVECTOR", "VSX", "SVE256")
+    assert recorded["blas"] and recorded["blas"][0].startswith("openblas")
+    avx2 = dict(numpy_simd=["X86_V2", "X86_V3"], torch_cpu="AVX2", blas=["openblas Haswell"])
+    avx512 = dict(numpy_simd=["X86_V2", "X86_V3", "X86_V4"], torch_cpu="AVX512", blas=["openblas SkylakeX"])
+    for seed, machine in ((1, avx2), (2, avx2), (3, None)):  # None: a run from before machines were recorded
+        fake_run(tmp_path, "CartPole-v0", "nn", seed, [200.0], machine=machine)
+    udrl.summarize(tmp_path)
+    assert capsys.readouterr().err == ""  # one kind of machine
+    fake_run(tmp_path, "CartPole-v0", "nn", 4, [200.0], machine=avx512)
+    udrl.summarize(tmp_path)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "mixes machines that dispatch differently" in err
+    assert "X86_V2 X86_V3 | AVX2 | openblas Haswell: 2 runs" in err and "AVX512 | openblas SkylakeX: 1 run)" in err
 
 
 def test_the_authors_statistic_is_the_median_of_seed_means_without_a_cross_evaluation(tmp_path):

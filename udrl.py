@@ -1459,6 +1459,32 @@ def library_versions() -> dict:
     }
 
 
+def machine() -> dict:
+    """What decides the vector kernels a run's numbers rest on, from the libraries' public APIs:
+    the SIMD extensions numpy found at run time beyond its baseline (show_config), torch's CPU
+    capability, and each BLAS library with its kernels' core type (threadpoolctl). Runs of
+    nn, gb and adaboost can differ between machines where these differ (see the README)."""
+    from threadpoolctl import threadpool_info
+
+    simd = np.show_config(mode="dicts")["SIMD Extensions"]
+    blas = [
+        f"{i['internal_api']} {i.get('architecture') or ''}".strip()
+        for i in threadpool_info()
+        if i["user_api"] == "blas"
+    ]
+    return {
+        "numpy_simd": [*simd.get("baseline", []), *simd.get("found", [])],
+        "torch_cpu": torch.backends.cpu.get_cpu_capability(),
+        "blas": blas,
+    }
+
+
+def dispatch(result: dict) -> str | None:
+    """A run's machine as one string ('X86_V2 X86_V3 | AVX2 | openblas Haswell'), None if not recorded."""
+    m = result.get("machine")
+    return None if m is None else f"{' '.join(m['numpy_simd'])} | {m['torch_cpu']} | {', '.join(m['blas'])}"
+
+
 def save_agent(agent: Agent, path: Path) -> None:
     """One pickle file: the agent (behaviour function, settings, env id, history) and the
     library versions it was made with."""
@@ -1629,6 +1655,7 @@ def run_one(
         train_seconds=train_seconds,
         total_seconds=time.perf_counter() - start,
         versions=library_versions(),
+        machine=machine(),
     )
     if out is not None:
         write_run(agent, out, result, save_model)
@@ -1936,7 +1963,7 @@ def run_grid(
     finally:
         if client is not None:
             client.close()
-    summarize(out)
+    summarize(out, quiet)
     if not quiet:
         print(f"wrote {out}/summary.csv, summary.md, and per environment <env>.csv and <env>.png", file=sys.stderr)
 
@@ -2000,7 +2027,7 @@ def dask_client(address: str):
     return client
 
 
-def summarize(out: Path) -> None:
+def summarize(out: Path, quiet: bool = False) -> None:
     """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/, cross.json):
 
     summary.csv   per (env, learner): the evaluation pooled over all seeds' episodes, each
@@ -2020,6 +2047,14 @@ def summarize(out: Path) -> None:
         runs[result["env"], result["learner"]].append((result, curve))
     if not runs:
         raise UdrlError(f"--summarize: no runs under {out} (expected {out}/<env>/<learner>/seed<k>/result.json)")
+    machines = collections.Counter(dispatch(r) for found in runs.values() for r, _ in found)
+    machines.pop(None, None)  # runs made before machines were recorded
+    if len(machines) > 1 and not quiet:
+        kinds = "; ".join(f"{kind}: {n} run{'s' * (n > 1)}" for kind, n in machines.most_common())
+        print(
+            f"note: {out} mixes machines that dispatch differently ({kinds}): nn, gb, adaboost may differ",
+            file=sys.stderr,
+        )
     paper_order = {env: i for i, env in enumerate(PAPER_TABLE4)}
     envs = sorted({env for env, _ in runs}, key=lambda env: (paper_order.get(env, len(paper_order)), env))
     learners = [name for name in LEARNERS if any(name == learner for _, learner in runs)]
@@ -2302,7 +2337,7 @@ def main(argv: list[str] | None = None) -> int:
     limit_threads()
     try:
         if args.summarize is not None:
-            summarize(args.summarize)
+            summarize(args.summarize, args.quiet)
             if not args.quiet:
                 print(f"wrote {args.summarize}/summary.csv, summary.md and the curves")
             return 0
