@@ -735,19 +735,8 @@ def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path):
     assert done.returncode == 0, done.stderr
     with open(tmp_path / "rules" / "rules.csv") as f:
         table = list(csv.reader(f))
-    assert (
-        table[0]
-        == udrl.RULES_COLUMNS
-        == [
-            "depth",
-            "leaves",
-            "return_mean",
-            "return_std",
-            "agent_return_mean",
-            "agreement_on_rules_states",
-            "agreement_on_agent_states",
-        ]
-    )
+    header = "depth,leaves,return_mean,return_std,agent_return_mean,agreement_on_rules_states,agreement_on_agent_states"
+    assert table[0] == udrl.RULES_COLUMNS == header.split(",")
     assert [row[0] for row in table[1:]] == ["2", "1"]
     for row in table[1:]:
         assert 0 <= float(row[5]) <= 1 and 0 <= float(row[6]) <= 1 and int(row[1]) <= 2 ** int(row[0])

@@ -1,0 +1,48 @@
+"""Does a re-run reproduce the runs it repeats? Each curve.csv of a grid folder against the same
+run's committed curve (at a git revision) or against another folder's, all columns but the last
+(seconds, which is wall time).
+
+Training is deterministic per seed, so a re-run of an unchanged learner on the same kind of
+machine must give the same curve, row for row; a shorter re-run (--iterations N) is compared on
+its N rows. Prints one line per run and a count.
+
+Usage, from the checkout:
+  python results/probes/same_curves.py DIR [REV]     against results/ as committed at REV (HEAD)
+  python results/probes/same_curves.py DIR OTHER     against the grid folder OTHER
+"""
+
+import subprocess
+import sys
+from pathlib import Path
+
+
+def other_curve(against: str, run: Path) -> str | None:
+    if Path(against).is_dir():
+        path = Path(against) / run
+        return path.read_text() if path.exists() else None
+    shown = subprocess.run(["git", "show", f"{against}:results/{run.as_posix()}"], capture_output=True, text=True)
+    return shown.stdout if shown.returncode == 0 else None
+
+
+def main(folder: Path, against: str) -> None:
+    same = differ = 0
+    for curve in sorted(folder.glob("*/*/seed*/curve.csv")):
+        run = curve.relative_to(folder)
+        theirs = other_curve(against, run)
+        if theirs is None:
+            print(f"{run}: not in {against}")
+            continue
+        ours = [row.rsplit(",", 1)[0] for row in curve.read_text().splitlines()]
+        theirs = [row.rsplit(",", 1)[0] for row in theirs.splitlines()][: len(ours)]
+        if ours == theirs:
+            same += 1
+            print(f"{run}: identical ({len(ours) - 1} iterations)")
+        else:
+            differ += 1
+            first = next(i for i, (a, b) in enumerate(zip(ours, theirs, strict=False)) if a != b)
+            print(f"{run}: DIFFERS from iteration {first}")
+    print(f"{same} identical, {differ} different")
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]), sys.argv[2] if len(sys.argv) > 2 else "HEAD")
