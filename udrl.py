@@ -1231,12 +1231,12 @@ def student_commands(agent: Agent, n: int, rng: np.random.Generator) -> np.ndarr
 def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: int = 20, seed: int = 0):
     """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger).
 
-    Round 0 lets the agent play `episodes_per_round` greedy episodes. After that, each round fits a tree on
-    every state seen so far, labelled with the agent's greedy action there. Then the tree plays
-    `episodes_per_round` episodes itself, and the agent labels the states the tree visited. This is how
-    DAgger (Ross et al. 2011) teaches a student: it learns what to do in the states that it
-    reaches itself, not just in those the teacher reaches. Half the episodes are played with the
-    evaluation command. The other half use commands from the agent's training (see
+    Round 0 lets the agent play `episodes_per_round` greedy episodes. After that, each round
+    fits a tree on every state seen so far, labelled with the agent's greedy action there; then
+    the tree plays as many episodes itself, and the agent labels the states the tree visited.
+    This is how DAgger (Ross et al. 2011) teaches a student: it learns what to do in the states
+    that it reaches itself, not just in those the teacher reaches. Half the episodes are played
+    with the evaluation command, the other half with commands from the agent's training (see
     student_commands), so the command is part of what the tree learns.
 
     Returned is the round's tree whose own evaluation-command episodes scored best, as VIPER
@@ -1252,12 +1252,12 @@ def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: i
     rng = np.random.default_rng(seed)
     s = agent.settings
     student = rules_agent(None, agent)
-    episodes = episodes_per_round
-    envs = make_envs(s.env, episodes, rng, s.max_steps)
-    n_eval = math.ceil(episodes / 2) if agent.buffer is not None and len(agent.buffer) else episodes
+    n = episodes_per_round
+    envs = make_envs(s.env, n, rng, s.max_steps)
+    n_eval = math.ceil(n / 2) if agent.buffer is not None and len(agent.buffer) else n  # see student_commands
 
     def play(policy, settings):
-        commands = student_commands(agent, episodes, rng)
+        commands = student_commands(agent, n, rng)
         found, _ = collect_episodes(envs, policy, (commands[:, 0], commands[:, 1]), 0.0, settings, rng, Stopwatch())
         X = np.concatenate([episode_inputs(e, c, student.settings) for e, c in zip(found, commands, strict=True)])
         return X, float(np.mean([e.total_return for e in found[:n_eval]]))
