@@ -1247,7 +1247,7 @@ def test_the_grid_runs_on_a_dask_cluster_of_two_worker_processes_and_resumes_the
     from distributed import LocalCluster
 
     base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2, max_steps=60)  # short episodes: the cluster is tested
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
         udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, 1, False, cluster.scheduler_address)
         udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, 1, False, cluster.scheduler_address)
     udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path / "local", 1, True)
@@ -1342,7 +1342,7 @@ def test_a_cluster_that_cannot_run_the_grid_is_one_line_within_a_bounded_time(tm
     from distributed import LocalCluster
 
     monkeypatch.setattr(udrl, "CLUSTER_TIMEOUT", 2)
-    with LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster:  # no worker at all
+    with LocalCluster(n_workers=0, processes=False, dashboard_address=":0") as cluster:  # no worker at all
         # it returns (measured: after about 2 s, CLUSTER_TIMEOUT) where it used to wait forever
         done = run_main(
             "--env", "CartPole-v0", "--seeds", "2", "--out", str(tmp_path), "--scheduler", cluster.scheduler_address
