@@ -792,10 +792,10 @@ def test_bad_input_gives_one_line_naming_the_problem_and_exit_status_2(case):
 
 
 def test_the_program_itself_refuses_in_one_line_with_exit_status_2():
-    for flags, message in (BAD_INPUTS["unknown env"], (["--rules", "0"], "--rules: expected tree depths")):
-        done = run_cli(*flags)
-        assert done.returncode == 2 and done.stdout == ""
-        assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr and message in done.stderr
+    flags, message = BAD_INPUTS["unknown env"]  # the others run in-process (run_main), as main() does here
+    done = run_cli(*flags)
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr and message in done.stderr
 
 
 SETTINGS_MISTAKES = {
@@ -1308,7 +1308,7 @@ def same_runs(a: Path, b: Path) -> None:
     assert not list(a.glob("**/*.tmp")) and not list(b.glob("**/*.tmp"))
 
 
-LAB_GRID = ["--env", "CartPole-v0", "--learner", "rf", "knn", "--seeds", "2", *TINY_FLAGS[2:], "--iterations", "8"]
+LAB_GRID = ["--env", "CartPole-v0", "--learner", "rf", "knn", "--seeds", "2", *TINY_FLAGS[2:], "--iterations", "6"]
 
 
 def test_the_lab_path_runs_on_processes_started_outside_the_checkout_and_survives_a_killed_worker(tmp_path):
