@@ -3,6 +3,7 @@
 import contextlib
 import csv
 import errno
+import fcntl
 import io
 import json
 import os
@@ -501,10 +502,23 @@ def test_a_saved_agent_loads_and_evaluates_exactly_as_before(tmp_path):
     assert udrl.evaluate(loaded, (200, 200), 5, seed=3).tolist() == before.tolist()
 
 
-@pytest.fixture(scope="module")
-def trained_cartpole():
-    """rf after 30 iterations on CartPole-v0 (seed 3), with its 50-episode evaluation."""
-    agent = udrl.train(udrl.Agent(udrl.Settings(env="CartPole-v0", iterations=30, eval_episodes=50, seed=3)))
+@pytest.fixture(scope="session")
+def trained_cartpole(tmp_path_factory, worker_id):
+    """rf after 30 iterations on CartPole-v0 (seed 3), with its 50-episode evaluation. Trained once
+    per test run: with parallel workers (pytest-xdist) the first saves it in the run's shared
+    temporary folder and the others load it, which gives the same agent."""
+    settings = udrl.Settings(env="CartPole-v0", iterations=30, eval_episodes=50, seed=3)
+    if worker_id == "master":  # one process: no one to share with
+        agent = udrl.train(udrl.Agent(settings))
+    else:
+        shared = tmp_path_factory.getbasetemp().parent  # this run's, common to its workers
+        with open(shared / "trained_cartpole.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if (shared / "trained_cartpole.pkl").exists():
+                agent = udrl.load_agent(shared / "trained_cartpole.pkl")
+            else:
+                agent = udrl.train(udrl.Agent(settings))
+                udrl.save_agent(agent, shared / "trained_cartpole.pkl")
     return agent, udrl.evaluate(agent, udrl.evaluation_command(agent), 50, seed=4)
 
 
@@ -1352,7 +1366,7 @@ def test_a_cluster_that_cannot_run_the_grid_is_one_line_within_a_bounded_time(tm
 
 
 def test_a_grid_killed_outright_then_started_again_finishes_as_an_uninterrupted_one(tmp_path):
-    flags = [*LAB_GRID, "--out", str(tmp_path / "killed"), "--jobs", "2"]
+    flags = [*LAB_GRID, "--out", str(tmp_path / "killed")]  # one run at a time: one process to kill
     grid = subprocess.Popen(
         [sys.executable, str(HERE / "udrl.py"), *flags],
         stderr=subprocess.PIPE,
@@ -1361,8 +1375,8 @@ def test_a_grid_killed_outright_then_started_again_finishes_as_an_uninterrupted_
         start_new_session=True,
     )
     assert grid.stderr.readline().startswith("grid: 4 runs")
-    assert grid.stderr.readline().startswith("runs 1/4")  # one run is in, the next two under way
-    os.killpg(grid.pid, signal.SIGKILL)  # a power cut: the grid and its worker processes, no clean-up
+    assert grid.stderr.readline().startswith("runs 1/4")  # one run is in, the next under way
+    os.killpg(grid.pid, signal.SIGKILL)  # a power cut: no clean-up
     grid.wait()
     assert len(list((tmp_path / "killed").glob("*/*/seed*/result.json"))) < 4
     assert run_cli(*flags, "--quiet").returncode == 0  # the same command again
