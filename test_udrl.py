@@ -4,6 +4,7 @@ import contextlib
 import csv
 import errno
 import fcntl
+import functools
 import io
 import json
 import os
@@ -38,14 +39,21 @@ def episode(rewards, actions=None, n_features=2):
     return udrl.Episode(states, actions, np.array(rewards, dtype=float))
 
 
-def random_buffer(env_id="CartPole-v0", n=60, seed=0):
+@functools.cache
+def random_episodes(env_id: str, n: int, seed: int) -> tuple:
+    """n episodes of random play, made once per test process (Acrobot's take seconds)."""
     rng = np.random.default_rng(seed)
     settings = udrl.Settings(env=env_id)
     episodes, _ = udrl.collect_episodes(
         udrl.make_envs(env_id, n, rng), None, (0.0, 1.0), 1.0, settings, rng, udrl.Stopwatch()
     )
+    return tuple(episodes)
+
+
+def random_buffer(env_id="CartPole-v0", n=60, seed=0):
+    """A new replay buffer holding n episodes of random play."""
     buffer = udrl.ReplayBuffer(700)
-    for e in episodes:
+    for e in random_episodes(env_id, n, seed):
         buffer.add(e)
     return buffer
 
@@ -1104,7 +1112,7 @@ def test_explain_without_out_or_with_a_grid_is_refused(tmp_path):
 
 
 def test_help_names_every_flag_and_the_learners():
-    done = run_cli("--help")
+    done = run_main("--help")
     assert done.returncode == 0
     for flag in ("--env", "--learner", "--seed", "--iterations", "--episodes-per-iter", "--warm-up", "--buffer-size"):
         assert flag in done.stdout
