@@ -3,7 +3,6 @@
 import contextlib
 import csv
 import errno
-import fcntl
 import functools
 import io
 import json
@@ -18,8 +17,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from filelock import FileLock
 from sklearn.ensemble import (
-    AdaBoostClassifier,
     ExtraTreesClassifier,
     GradientBoostingClassifier,
     RandomForestClassifier,
@@ -82,7 +81,7 @@ def run_cli(*args, timeout=120, env=None):
     return subprocess.run(
         [sys.executable, str(HERE / "udrl.py"), *args],
         capture_output=True,
-        text=True,
+        encoding="utf-8",
         timeout=timeout,
         cwd=HERE,
         env=env,
@@ -308,7 +307,7 @@ def test_xgboost_is_an_alias_of_gradient_boosting_and_unknown_learners_are_refus
 # --- Fast inference for forests ----------------------------------------------------------
 
 
-ENSEMBLES = [RandomForestClassifier, ExtraTreesClassifier, AdaBoostClassifier, udrl.SAMMERAdaBoost]
+ENSEMBLES = [RandomForestClassifier, ExtraTreesClassifier, udrl.samme_adaboost, udrl.SAMMERAdaBoost]
 
 
 @pytest.mark.parametrize("ensemble", ENSEMBLES)
@@ -316,7 +315,7 @@ ENSEMBLES = [RandomForestClassifier, ExtraTreesClassifier, AdaBoostClassifier, u
 def test_flat_ensemble_probabilities_equal_scikit_learns_on_random_data(ensemble, n_classes):
     rng = np.random.default_rng(n_classes)
     X, y = rng.normal(size=(300, 6)), rng.integers(n_classes, size=300)
-    model = ensemble(n_estimators=30, random_state=0).fit(X, y)
+    model = ensemble().set_params(n_estimators=30, random_state=0).fit(X, y)
     queries = rng.normal(size=(500, 6)) * 1.5
     fast = udrl.fast_policy(model)
     assert isinstance(fast, udrl.FlatForest)
@@ -328,7 +327,7 @@ def test_flat_ensemble_probabilities_equal_scikit_learns_on_random_data(ensemble
 def test_flat_ensemble_probabilities_equal_scikit_learns_on_udrl_tables(env_id, ensemble):
     buffer = random_buffer(env_id, n=40)
     X, y = udrl.training_table(buffer.episodes, udrl.Settings(), np.random.default_rng(0))
-    model = ensemble(random_state=0).fit(X, y)
+    model = ensemble().set_params(random_state=0).fit(X, y)
     fast = udrl.fast_policy(model)
     assert len(fast.classes_) == {"CartPole-v0": 2, "Acrobot-v1": 3, "LunarLander-v3": 4}[env_id]
     queries, _ = udrl.training_table(
@@ -347,7 +346,7 @@ def test_flat_forest_handles_trees_that_are_a_single_leaf():
 
 def test_flat_adaboost_handles_boosting_that_stopped_early():
     X = np.array([[0.0], [1.0], [2.0], [3.0]])
-    model = AdaBoostClassifier(random_state=0).fit(X, [0, 0, 1, 1])  # one stump is perfect: it stops
+    model = udrl.samme_adaboost().set_params(random_state=0).fit(X, [0, 0, 1, 1])  # one stump is perfect: it stops
     assert len(model.estimators_) == 1
     queries = np.array([[0.5], [2.5], [1.5]])
     np.testing.assert_array_equal(udrl.FlatAdaBoost(model).predict_proba(queries), model.predict_proba(queries))
@@ -520,8 +519,7 @@ def trained_cartpole(tmp_path_factory, worker_id):
         agent = udrl.train(udrl.Agent(settings))
     else:
         shared = tmp_path_factory.getbasetemp().parent  # this run's, common to its workers
-        with open(shared / "trained_cartpole.lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
+        with FileLock(shared / "trained_cartpole.lock"):
             if (shared / "trained_cartpole.pkl").exists():
                 agent = udrl.load_agent(shared / "trained_cartpole.pkl")
             else:
@@ -755,14 +753,14 @@ def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path):
     udrl.save_agent(udrl.train(udrl.Agent(tiny())), tmp_path / "agent.pkl")
     done = run_main("--load", str(tmp_path / "agent.pkl"), "--rules", "2,1", "--out", str(tmp_path / "rules"))
     assert done.returncode == 0, done.stderr
-    with open(tmp_path / "rules" / "rules.csv") as f:
+    with open(tmp_path / "rules" / "rules.csv", newline="", encoding="utf-8") as f:
         table = list(csv.reader(f))
     header = "depth,leaves,return_mean,return_std,agent_return_mean,agreement_on_rules_states,agreement_on_agent_states"
     assert table[0] == udrl.RULES_COLUMNS == header.split(",")
     assert [row[0] for row in table[1:]] == ["2", "1"]
     for row in table[1:]:
         assert 0 <= float(row[5]) <= 1 and 0 <= float(row[6]) <= 1 and int(row[1]) <= 2 ** int(row[0])
-    text = (tmp_path / "rules" / "rules.txt").read_text()
+    text = (tmp_path / "rules" / "rules.txt").read_text(encoding="utf-8")
     assert text.startswith("CartPole-v0 / rf / seed 42 as a tree of depth") and "push" in text
     assert text.splitlines()[0] in done.stdout and "depth 1:" in done.stdout and "depth 2:" in done.stdout
 
@@ -777,13 +775,13 @@ def test_the_command_line_trains_writes_its_files_and_loads_them_for_each_learne
     done = run_main("--env", "CartPole-v0", "--learner", name, *TINY_FLAGS, "--out", str(tmp_path))
     assert done.returncode == 0, done.stderr
     assert "evaluation" in done.stdout and "fitting" in done.stdout
-    result = json.loads((tmp_path / "result.json").read_text())
+    result = json.loads((tmp_path / "result.json").read_text(encoding="utf-8"))
     assert result["learner"] == name and result["env"] == "CartPole-v0" and len(result["eval_returns"]) == 3
     assert result["settings"]["iterations"] == 2
     for key in ("fit_seconds", "act_seconds", "env_seconds", "eval_seconds", "total_seconds", "env_steps"):
         assert result[key] > 0
     assert result["machine"] == udrl.machine()  # what decides the vector kernels
-    lines = (tmp_path / "curve.csv").read_text().splitlines()
+    lines = (tmp_path / "curve.csv").read_text(encoding="utf-8").splitlines()
     assert lines[0] == ",".join(udrl.CURVE_COLUMNS) and len(lines) == 3
     loaded = run_main("--load", str(tmp_path / "agent.pkl"), "--eval-episodes", "2", "--eval-command", "-50", "60")
     assert loaded.returncode == 0, loaded.stderr
@@ -867,7 +865,9 @@ def test_every_refusal_of_the_command_line_is_one_line_with_exit_status_2(case, 
     flags, message = CLI_MISTAKES[case]
     if "BROKEN" in flags:
         (tmp_path / "CartPole-v0/rf/seed1").mkdir(parents=True)
-        (tmp_path / "CartPole-v0/rf/seed1/result.json").write_text('{"env": "CartPole-v0", "lea')  # cut short
+        (tmp_path / "CartPole-v0/rf/seed1/result.json").write_text(
+            '{"env": "CartPole-v0", "lea', encoding="utf-8"
+        )  # cut short
         flags = [str(tmp_path) if f == "BROKEN" else f for f in flags]
     done = run_main(*flags)
     assert done.returncode == 2
@@ -926,7 +926,10 @@ def test_ctrl_c_during_the_evaluation_still_writes_the_agent_and_the_curve_and_n
         + ", ".join(str(tmp_path / name) for name in ("agent.pkl", "curve.csv", "commands.csv"))
         in capsys.readouterr().err
     )
-    assert len((tmp_path / "curve.csv").read_text().splitlines()) == 3 and not (tmp_path / "result.json").exists()
+    assert (
+        len((tmp_path / "curve.csv").read_text(encoding="utf-8").splitlines()) == 3
+        and not (tmp_path / "result.json").exists()
+    )
     assert udrl.load_agent(tmp_path / "agent.pkl").history[-1]["iteration"] == 2
 
 
@@ -944,8 +947,8 @@ def test_ctrl_c_while_an_iterations_episodes_run_leaves_commands_and_curve_for_t
     monkeypatch.setattr(udrl, "collect_episodes", interrupted_in_iteration_3)
     with pytest.raises(KeyboardInterrupt):
         udrl.run_one(tiny(iterations=5), tmp_path, quiet=True)
-    assert len((tmp_path / "curve.csv").read_text().splitlines()) == 1 + 2
-    commands = (tmp_path / "commands.csv").read_text().splitlines()
+    assert len((tmp_path / "curve.csv").read_text(encoding="utf-8").splitlines()) == 1 + 2
+    commands = (tmp_path / "commands.csv").read_text(encoding="utf-8").splitlines()
     assert len(commands) == 1 + 4 * 2 and commands[-1].split(",")[:2] == ["7", "2"]
 
 
@@ -964,7 +967,7 @@ def test_load_with_out_writes_the_new_evaluations_result_and_quiet_prints_nothin
         "--quiet",
     )
     assert done.returncode == 0 and done.stdout == done.stderr == ""
-    result = json.loads((tmp_path / "again/result.json").read_text())
+    result = json.loads((tmp_path / "again/result.json").read_text(encoding="utf-8"))
     assert result["eval_command"] == [50.0, 50.0] and len(result["eval_returns"]) == 5
     assert run_main("--summarize", str(tmp_path / "nothing"), "--quiet").returncode == 2
 
@@ -972,10 +975,10 @@ def test_load_with_out_writes_the_new_evaluations_result_and_quiet_prints_nothin
 def test_a_resumed_grid_redoes_a_corrupt_run_and_refuses_other_settings(tmp_path, capsys):
     udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
     broken = tmp_path / "CartPole-v0/knn/seed2/result.json"
-    broken.write_text(broken.read_text()[:40])
+    broken.write_text(broken.read_text(encoding="utf-8")[:40], encoding="utf-8")
     udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=False)
     assert f"note: {broken} is corrupt (not JSON): its run is done again" in capsys.readouterr().err
-    assert json.loads(broken.read_text())["seed"] == 2
+    assert json.loads(broken.read_text(encoding="utf-8"))["seed"] == 2
     with pytest.raises(udrl.UdrlError, match="made with --iterations 2, this grid has 3"):
         udrl.run_grid(tiny(iterations=3), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
 
@@ -995,15 +998,60 @@ def test_files_are_written_to_a_temporary_name_then_renamed_and_no_stale_agent_i
 
 
 def test_a_run_locked_by_another_grid_is_left_to_it(tmp_path):
-    import fcntl
-
     run = tmp_path / "CartPole-v0/knn/seed2"
     run.mkdir(parents=True)
-    with open(run / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # another grid is running seed 2
+    with FileLock(run / ".lock"):  # another grid is running seed 2
         udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=2, quiet=True)
     assert (tmp_path / "CartPole-v0/knn/seed1/result.json").exists()
     assert not (run / "result.json").exists()
+
+
+# What a student's laptop meets: Windows has no fcntl; a Windows or POSIX locale need not be UTF-8.
+PORTABLE_GRID = ["--env", "CartPole-v0", "--learner", "knn", "--seeds", "2", *TINY_FLAGS]
+ASCII_LOCALE = {"LC_ALL": "C", "PYTHONCOERCECLOCALE": "0", "PYTHONUTF8": "0"}  # text files default to ASCII
+
+
+def test_udrl_imports_and_runs_a_grid_where_fcntl_does_not_exist_as_on_windows(tmp_path):
+    grid = [*PORTABLE_GRID, "--jobs", "1", "--out", str(tmp_path)]  # one process: all of it without fcntl
+    code = f"import sys; sys.modules['fcntl'] = None; import udrl; sys.exit(udrl.main({grid!r}))"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, encoding="utf-8", cwd=HERE, timeout=120)
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    assert len(list(tmp_path.glob("CartPole-v0/knn/seed*/result.json"))) == 2 and (tmp_path / "summary.md").exists()
+
+
+def comparable(path: Path):
+    """A file's content less what differs from one run to the next (times, pickled bytes, pixels)."""
+    if path.suffix in (".pkl", ".png"):
+        return None
+    if path.suffix == ".json":
+        return {k: v for k, v in json.loads(path.read_text(encoding="utf-8")).items() if "seconds" not in k}
+    if path.suffix == ".csv":
+        rows = list(csv.reader(path.read_text(encoding="utf-8").splitlines()))
+        keep = [i for i, name in enumerate(rows[0]) if "seconds" not in name]
+        return [[row[i] for i in keep] for row in rows]
+    return path.read_text(encoding="utf-8")
+
+
+def test_a_run_a_grid_and_summarize_write_the_same_files_in_an_ascii_locale_as_in_utf_8(tmp_path):
+    written = {}
+    for name, variables in (("ascii", ASCII_LOCALE), ("utf-8", {"LC_ALL": "C.UTF-8", "PYTHONUTF8": "1"})):
+        env = {k: v for k, v in os.environ.items() if k not in ("PYTHONIOENCODING", "LANG", "LC_CTYPE")}
+        out, strict = tmp_path / name, ["-X", "warn_default_encoding", "-W", "error::EncodingWarning:udrl"]
+        run = ["--env", "CartPole-v0", *TINY_FLAGS, "--out", str(out / "run"), "--explain", "--rules", "1"]
+        for args in (run, [*PORTABLE_GRID, "--out", str(out / "grid")], ["--summarize", str(out / "grid")]):
+            done = subprocess.run(
+                [sys.executable, *strict, str(HERE / "udrl.py"), *args],
+                capture_output=True,
+                encoding="utf-8",
+                cwd=HERE,
+                env={**env, **variables},
+                timeout=120,
+            )
+            assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+        files = [p for p in sorted(out.rglob("*")) if p.is_file() and p.name != ".lock"]  # a lock holds nothing
+        written[name] = {p.relative_to(out): comparable(p) for p in files}
+    assert written["ascii"] == written["utf-8"]
+    assert len(written["ascii"]) == 8 + 2 * 4 + 4 and "\u2713" in written["ascii"][Path("grid/summary.md")]
 
 
 HOMEWORK_LEARNERS = {
@@ -1046,7 +1094,7 @@ def test_pip_install_installs_the_module_and_a_udrl_command_and_nothing_else(tmp
     done = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "-w", str(tmp_path), str(source)],
         capture_output=True,
-        text=True,
+        encoding="utf-8",
         timeout=300,
         cwd=tmp_path,
     )
@@ -1062,17 +1110,18 @@ def test_pip_install_installs_the_module_and_a_udrl_command_and_nothing_else(tmp
 
 def test_lunar_lander_without_box2d_says_how_to_install_it():
     code = "import sys; sys.modules['Box2D'] = None; import udrl; sys.exit(udrl.main(['--env', 'LunarLander-v3']))"
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=HERE, timeout=60)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, encoding="utf-8", cwd=HERE, timeout=60)
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert done.stderr.count("\n") == 1
     assert "LunarLander-v3 needs Box2D, which is not installed: pip install 'gymnasium[box2d]'" in done.stderr
 
 
+@pytest.mark.skipif(sys.platform == "win32", reason="Windows sends Ctrl-C to a console, not SIGINT to a process")
 def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
     process = subprocess.Popen(
         [sys.executable, str(HERE / "udrl.py"), "--env", "CartPole-v0", "--iterations", "100", "--out", str(tmp_path)],
         stderr=subprocess.PIPE,
-        text=True,
+        encoding="utf-8",
         cwd=HERE,
         # a shell's background job starts with SIGINT ignored, and a child would inherit that
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
@@ -1085,9 +1134,9 @@ def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
     assert process.returncode == 130
     assert "Traceback" not in rest
     assert f"wrote {tmp_path}/agent.pkl, {tmp_path}/curve.csv, {tmp_path}/commands.csv" in rest
-    rows = (tmp_path / "curve.csv").read_text().splitlines()
+    rows = (tmp_path / "curve.csv").read_text(encoding="utf-8").splitlines()
     assert len(rows) >= 11  # header + at least the 10 iterations already reported
-    assert len((tmp_path / "commands.csv").read_text().splitlines()) == 1 + 15 * (len(rows) - 1)
+    assert len((tmp_path / "commands.csv").read_text(encoding="utf-8").splitlines()) == 1 + 15 * (len(rows) - 1)
     assert (tmp_path / "agent.pkl").exists() and not (tmp_path / "result.json").exists()
 
 
@@ -1096,11 +1145,13 @@ def test_explain_writes_per_state_and_permutation_importance_and_ranks_the_input
     assert done.returncode == 0, done.stderr
     assert "inputs by per-state importance" in done.stdout and "inputs by permutation importance" in done.stdout
     assert " 1. " in done.stdout and "theta_dot" in done.stdout
-    rows = (tmp_path / "importance.csv").read_text().splitlines()
+    rows = (tmp_path / "importance.csv").read_text(encoding="utf-8").splitlines()
     assert rows[0].startswith("step,x,x_dot,theta,theta_dot,d_r,d_h,action,x_mean,x_std,")
     assert rows[1].split(",")[5:7] == ["200.0", "200.0"]  # the evaluation command, unscaled
     assert len(rows) > 8  # one per step of the episode
-    assert (tmp_path / "permutation.csv").read_text().splitlines()[0] == "input,accuracy_drop_mean,accuracy_drop_std"
+    assert (tmp_path / "permutation.csv").read_text(encoding="utf-8").splitlines()[
+        0
+    ] == "input,accuracy_drop_mean,accuracy_drop_std"
 
 
 def test_explain_without_out_or_with_a_grid_is_refused(tmp_path):
@@ -1148,32 +1199,36 @@ def test_a_grid_with_rules_distils_each_agent_and_a_resumed_one_distils_the_runs
     base = tiny(iterations=2)
     udrl.run_grid(base, ["CartPole-v0"], ["rf"], [1, 2], tmp_path, jobs=1, quiet=True)
     assert not list(tmp_path.glob("*/*/seed*/rules.csv"))
-    kept = (tmp_path / "CartPole-v0/rf/seed1/result.json").read_text()
+    kept = (tmp_path / "CartPole-v0/rf/seed1/result.json").read_text(encoding="utf-8")
     udrl.run_grid(base, ["CartPole-v0"], ["rf"], [1, 2], tmp_path, jobs=1, quiet=False, rules=[1, 2])
     assert "grid: 2 runs, 2 already on disk, 0 to go, 2 to distil, 1 at a time" in capsys.readouterr().err
     for k in (1, 2):
         run = tmp_path / f"CartPole-v0/rf/seed{k}"
-        assert (run / "rules.csv").read_text().splitlines()[0] == ",".join(udrl.RULES_COLUMNS)
-        assert len((run / "rules.csv").read_text().splitlines()) == 3 and (run / "rules.txt").exists()
-    assert (tmp_path / "CartPole-v0/rf/seed1/result.json").read_text() == kept  # distilled, not trained again
+        assert (run / "rules.csv").read_text(encoding="utf-8").splitlines()[0] == ",".join(udrl.RULES_COLUMNS)
+        assert len((run / "rules.csv").read_text(encoding="utf-8").splitlines()) == 3 and (run / "rules.txt").exists()
+    assert (tmp_path / "CartPole-v0/rf/seed1/result.json").read_text(
+        encoding="utf-8"
+    ) == kept  # distilled, not trained again
 
 
 def test_the_grid_cross_evaluates_a_cell_and_retrains_a_lost_agent_identically_until_it_has(tmp_path):
     base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2, max_steps=100)  # short episodes suffice
     udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
     cell = tmp_path / "Acrobot-v1" / "knn"
-    pairs = json.loads((cell / "cross.json").read_text())["pairs"]
+    pairs = json.loads((cell / "cross.json").read_text(encoding="utf-8"))["pairs"]
     assert len(pairs) == 4
-    own = json.loads((cell / "seed2" / "result.json").read_text())
+    own = json.loads((cell / "seed2" / "result.json").read_text(encoding="utf-8"))
     assert next(p for p in pairs if p["agent_seed"] == p["command_seed"] == 2)["returns"] == own["eval_returns"]
-    curve = (cell / "seed2" / "curve.csv").read_text()
+    curve = (cell / "seed2" / "curve.csv").read_text(encoding="utf-8")
     (cell / "cross.json").unlink()  # a fresh clone: cross.json not yet made, and no agents
     for agent in cell.glob("seed*/agent.pkl"):
         agent.unlink()
     udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
-    assert json.loads((cell / "cross.json").read_text())["pairs"] == pairs
+    assert json.loads((cell / "cross.json").read_text(encoding="utf-8"))["pairs"] == pairs
     strip = [line.rsplit(",", 1)[0] for line in curve.splitlines()]  # all but the seconds column
-    assert [line.rsplit(",", 1)[0] for line in (cell / "seed2" / "curve.csv").read_text().splitlines()] == strip
+    assert [
+        line.rsplit(",", 1)[0] for line in (cell / "seed2" / "curve.csv").read_text(encoding="utf-8").splitlines()
+    ] == strip
 
 
 def test_summaries_put_the_pooled_evaluation_the_authors_statistic_and_the_papers_value_side_by_side(tmp_path):
@@ -1181,18 +1236,20 @@ def test_summaries_put_the_pooled_evaluation_the_authors_statistic_and_the_paper
 
     backend = matplotlib.get_backend()
     udrl.run_grid(tiny(iterations=3), ["CartPole-v0"], ["rf"], [1, 2], tmp_path, jobs=1, quiet=True)
-    with open(tmp_path / "summary.csv") as f:
+    with open(tmp_path / "summary.csv", newline="", encoding="utf-8") as f:
         (row,) = list(csv.DictReader(f))
-    results = [json.loads((tmp_path / f"CartPole-v0/rf/seed{k}/result.json").read_text()) for k in (1, 2)]
+    results = [
+        json.loads((tmp_path / f"CartPole-v0/rf/seed{k}/result.json").read_text(encoding="utf-8")) for k in (1, 2)
+    ]
     pooled = np.array(results[0]["eval_returns"] + results[1]["eval_returns"])
     assert (row["env"], row["learner"], row["seeds"]) == ("CartPole-v0", "rf", "1 2")
     assert float(row["eval_mean"]) == pytest.approx(pooled.mean(), abs=0.005)
     assert (row["paper_mean"], row["paper_std"]) == ("188.25", "13.82")
-    table = (tmp_path / "summary.md").read_text()
+    table = (tmp_path / "summary.md").read_text(encoding="utf-8")
     assert f"| CartPole-v0 | rf | 2 | {pooled.mean():.2f} +- {pooled.std():.2f} | " in table
     assert "\nAt or above the paper: pooled 0 of 1 cells, authors' statistic 0 of 1.\n" in table
     assert f"| rf | {pooled.mean():.2f} / {float(row['authors_value']):.2f} [188.25] |" in table
-    curve = (tmp_path / "CartPole-v0.csv").read_text().splitlines()
+    curve = (tmp_path / "CartPole-v0.csv").read_text(encoding="utf-8").splitlines()
     assert curve[0] == "iteration,rf_mean,rf_std" and len(curve) == 4
     assert (tmp_path / "CartPole-v0.png").read_bytes()[:4] == b"\x89PNG"
     assert matplotlib.get_backend() == backend  # no global state changed behind the caller's back
@@ -1205,8 +1262,8 @@ def fake_run(out, env, learner, seed, returns, command=(200.0, 200.0), machine=N
     result.update(eval_returns=returns, eval_mean=float(np.mean(returns)))
     if machine is not None:
         result["machine"] = machine
-    (run / "result.json").write_text(json.dumps(result))
-    (run / "curve.csv").write_text("iteration,return_mean\n1,10.0\n2,20.0\n")
+    (run / "result.json").write_text(json.dumps(result), encoding="utf-8")
+    (run / "curve.csv").write_text("iteration,return_mean\n1,10.0\n2,20.0\n", encoding="utf-8")
 
 
 def test_a_run_records_its_machine_and_summaries_warn_in_one_line_when_machines_dispatch_differently(tmp_path, capsys):
@@ -1232,12 +1289,12 @@ def test_the_authors_statistic_is_the_median_of_seed_means_without_a_cross_evalu
     for seed, returns in episodes.items():
         fake_run(tmp_path, "CartPole-v0", "knn", seed, returns)
     udrl.summarize(tmp_path)
-    with open(tmp_path / "summary.csv") as f:
+    with open(tmp_path / "summary.csv", newline="", encoding="utf-8") as f:
         (row,) = list(csv.DictReader(f))
     assert row["seed_means"] == "40.00 100.00 20.00"
     assert float(row["eval_mean"]) == pytest.approx(480 / 9, abs=0.005)  # pooled over all 9 episodes
     assert (row["authors_rule"], float(row["authors_value"])) == ("median of seed means", 40.0)
-    table = (tmp_path / "summary.md").read_text()
+    table = (tmp_path / "summary.md").read_text(encoding="utf-8")
     assert "| CartPole-v0 | knn | 3 | 53.33 +- 40.55 | 40.00 (median of seed means) | 85.11 +- 50.30 |" in table
 
 
@@ -1253,14 +1310,14 @@ def test_the_authors_statistic_is_the_selected_pairs_median_and_std_with_a_cross
             (2, 2, [-80.0, 85.0], [-150.0, -170.0]),
         ]
     ]
-    (tmp_path / "Acrobot-v1" / "gb" / "cross.json").write_text(json.dumps({"pairs": pairs}))
+    (tmp_path / "Acrobot-v1" / "gb" / "cross.json").write_text(json.dumps({"pairs": pairs}), encoding="utf-8")
     udrl.summarize(tmp_path)
-    with open(tmp_path / "summary.csv") as f:
+    with open(tmp_path / "summary.csv", newline="", encoding="utf-8") as f:
         (row,) = list(csv.DictReader(f))
     assert float(row["eval_mean"]) == -280.0  # pooled: each agent with its own command
     assert (float(row["authors_value"]), float(row["authors_std"])) == (-95.0, 5.0)
     assert row["authors_pair"] == "agent 2, command 1 (-90,95)"
-    table = (tmp_path / "summary.md").read_text()
+    table = (tmp_path / "summary.md").read_text(encoding="utf-8")
     assert "| -95.00 +- 5.00 (best of 4 pairs; agent 2, command 1 (-90,95)) ✓ | -100.00 +- 34.71 |" in table
     assert "pooled 0 of 1 cells, authors' statistic 1 of 1." in table
 
@@ -1274,16 +1331,16 @@ def test_the_grid_runs_on_a_dask_cluster_of_two_worker_processes_and_resumes_the
         udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, 1, False, cluster.scheduler_address)
     udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path / "local", 1, True)
     # the cross-evaluation's 4 pairs ran as tasks on the workers; the same pairs as a local grid's
-    cross = (tmp_path / "Acrobot-v1/knn/cross.json").read_text()
-    assert cross == (tmp_path / "local/Acrobot-v1/knn/cross.json").read_text()
+    cross = (tmp_path / "Acrobot-v1/knn/cross.json").read_text(encoding="utf-8")
+    assert cross == (tmp_path / "local/Acrobot-v1/knn/cross.json").read_text(encoding="utf-8")
     err = capsys.readouterr().err
     assert "grid: 2 runs, 0 already on disk, 2 to go, on the cluster at tcp://" in err and "(2 workers)" in err
     assert (
         "runs 2/2 | last: Acrobot-v1 knn seed" in err and "cross-evaluated Acrobot-v1 knn: 2 agents x 2 commands" in err
     )
     assert "grid: 2 runs, 2 already on disk, 0 to go" in err
-    assert len(json.loads((tmp_path / "Acrobot-v1/knn/cross.json").read_text())["pairs"]) == 4
-    assert "| Acrobot-v1 | knn | 2 |" in (tmp_path / "summary.md").read_text()
+    assert len(json.loads((tmp_path / "Acrobot-v1/knn/cross.json").read_text(encoding="utf-8"))["pairs"]) == 4
+    assert "| Acrobot-v1 | knn | 2 |" in (tmp_path / "summary.md").read_text(encoding="utf-8")
 
 
 @contextlib.contextmanager
@@ -1306,7 +1363,7 @@ def lab_cluster(folder: Path, workers: int):
             if file.exists():
                 break
             time.sleep(0.2)
-        address = json.loads(file.read_text())["address"]
+        address = json.loads(file.read_text(encoding="utf-8"))["address"]
         worker = [dask, "worker", address, *flags, "--nthreads", "1", "--no-nanny"]
         processes += [subprocess.Popen(worker, **quiet) for _ in range(workers)]
         with Client(address, timeout="30s") as client:
@@ -1323,9 +1380,14 @@ def same_runs(a: Path, b: Path) -> None:
     runs = sorted(p.parent.relative_to(a) for p in a.glob("*/*/seed*/result.json"))
     assert runs and runs == sorted(p.parent.relative_to(b) for p in b.glob("*/*/seed*/result.json"))
     for run in runs:
-        curves = [[row.rsplit(",", 1)[0] for row in (d / run / "curve.csv").read_text().splitlines()] for d in (a, b)]
+        curves = [
+            [row.rsplit(",", 1)[0] for row in (d / run / "curve.csv").read_text(encoding="utf-8").splitlines()]
+            for d in (a, b)
+        ]
         assert curves[0] == curves[1], run
-        evaluations = [json.loads((d / run / "result.json").read_text())["eval_returns"] for d in (a, b)]
+        evaluations = [
+            json.loads((d / run / "result.json").read_text(encoding="utf-8"))["eval_returns"] for d in (a, b)
+        ]
         assert evaluations[0] == evaluations[1], run
     assert not list(a.glob("**/*.tmp")) and not list(b.glob("**/*.tmp"))
 
@@ -1346,7 +1408,7 @@ def test_the_lab_path_runs_on_processes_started_outside_the_checkout_and_survive
                 address,
             ],
             stderr=subprocess.PIPE,
-            text=True,
+            encoding="utf-8",
             cwd=HERE,
         )
         lines = [grid.stderr.readline(), grid.stderr.readline()]
@@ -1378,13 +1440,12 @@ def test_a_grid_killed_outright_then_started_again_finishes_as_an_uninterrupted_
     grid = subprocess.Popen(
         [sys.executable, str(HERE / "udrl.py"), *flags],
         stderr=subprocess.PIPE,
-        text=True,
+        encoding="utf-8",
         cwd=HERE,
-        start_new_session=True,
     )
     assert grid.stderr.readline().startswith("grid: 4 runs")
     assert grid.stderr.readline().startswith("runs 1/4")  # one run is in, the next under way
-    os.killpg(grid.pid, signal.SIGKILL)  # a power cut: no clean-up
+    grid.kill()  # a power cut: no clean-up (SIGKILL; on Windows, TerminateProcess)
     grid.wait()
     assert len(list((tmp_path / "killed").glob("*/*/seed*/result.json"))) < 4
     assert run_cli(*flags, "--quiet").returncode == 0  # the same command again

@@ -37,7 +37,6 @@ import collections
 import csv
 import dataclasses
 import errno
-import fcntl
 import functools
 import io
 import json
@@ -57,6 +56,7 @@ import scipy.sparse
 import sklearn
 import sklearn.utils
 import torch
+from filelock import FileLock, Timeout
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.dummy import DummyClassifier
 from sklearn.ensemble import (
@@ -601,6 +601,15 @@ def new_learner(name: str, n_actions: int, random_state: int):
     return model.set_params(**{key: value for key, value in wanted.items() if key in model.get_params()})
 
 
+def samme_adaboost() -> AdaBoostClassifier:
+    """scikit-learn's AdaBoost with SAMME: its default from scikit-learn 1.6 on; before 1.6 the
+    default was SAMME.R (the paper's, see SAMMERAdaBoost), so it is asked for by name there."""
+    model = AdaBoostClassifier()
+    if model.get_params().get("algorithm") == "SAMME.R":
+        model.set_params(algorithm="SAMME")
+    return model
+
+
 # name -> (factory of an unfitted scikit-learn classifier, what it is); what acts for a fitted one
 # is fast_policy(f) (section 10: the same probabilities, faster). To add your own, e.g.
 #     udrl.LEARNERS["tree"] = (DecisionTreeClassifier, "a single decision tree")
@@ -611,7 +620,7 @@ LEARNERS = {
     "et": (ExtraTreesClassifier, "extremely randomized trees (extra-trees)"),
     # SAMMERAdaBoost is written after the algorithm (section 9); the lambda finds it when called
     "adaboost": (lambda: SAMMERAdaBoost(), "AdaBoost (SAMME.R) with decision stumps, as the paper ran it"),
-    "adaboost-samme": (AdaBoostClassifier, "scikit-learn's AdaBoost (SAMME), which has replaced SAMME.R"),
+    "adaboost-samme": (samme_adaboost, "scikit-learn's AdaBoost (SAMME), which has replaced SAMME.R"),
     "gb": (GradientBoostingClassifier, "gradient boosting, the paper's 'XGBoost' (alias: xgboost)"),
     "knn": (KNeighborsClassifier, "k-nearest neighbours, k = 5"),
 }
@@ -996,7 +1005,11 @@ def fast_policy(model):
     (measured: gradient boosting, knn and the network cost well under a millisecond a call)."""
     if isinstance(model, (RandomForestClassifier, ExtraTreesClassifier)):
         return FlatForest(model)
-    if isinstance(model, AdaBoostClassifier) and len(model.classes_) > 1:
+    if (
+        isinstance(model, AdaBoostClassifier)
+        and len(model.classes_) > 1
+        and model.get_params().get("algorithm") != "SAMME.R"
+    ):
         return FlatAdaBoost(model)
     if isinstance(model, SAMMERAdaBoost):
         return FlatSAMMER(model)
@@ -1149,7 +1162,7 @@ def explain(agent: Agent, out: Path) -> str:
     except UdrlError as e:
         lines.append(f"no per-state importance: {e}")
     else:
-        with open(out / "importance.csv", "w", newline="") as f:
+        with open(out / "importance.csv", "w", newline="", encoding="utf-8") as f:
             writer = csv.writer(f)
             writer.writerow(["step", *names, "action"] + [f"{n}_{stat}" for n in names for stat in ("mean", "std")])
             unscaled = X / np.array([1.0] * (len(names) - 2) + [s.return_scale, s.horizon_scale])
@@ -1165,7 +1178,7 @@ def explain(agent: Agent, out: Path) -> str:
             for rank, i in enumerate(np.argsort(-mean.mean(axis=0)), 1)
         ]
     p_mean, p_std = permutation_importances(agent, seed=s.seed + 3)
-    with open(out / "permutation.csv", "w", newline="") as f:
+    with open(out / "permutation.csv", "w", newline="", encoding="utf-8") as f:
         writer = csv.writer(f)
         writer.writerow(["input", "accuracy_drop_mean", "accuracy_drop_std"])
         writer.writerows(
@@ -1533,11 +1546,14 @@ class ProgressLine:
     rewritten in place on a terminal, one line per 10% of the run otherwise (logs, notebooks).
     The rate and ETA are over the last fifth of the iterations so far (at least 5): measured on
     the committed grid's curves, they come within 30% of the time that remained more often than
-    the run's mean pace (Acrobot-v1: 80% of the time, against 59%)."""
+    the run's mean pace (Acrobot-v1: 80% of the time, against 59%). In place means a carriage
+    return and the line padded over the previous one, which every console shows (an ANSI escape
+    code would print as text in an older Windows console)."""
 
     def __init__(self, stream=sys.stderr):
         self.stream = stream
         self.in_place = stream.isatty()
+        self.width = 0  # of the line last printed in place
 
     def __call__(self, agent: Agent) -> None:
         row, total = agent.history[-1], agent.settings.iterations
@@ -1554,8 +1570,10 @@ class ProgressLine:
             f"command ({row['desired_return']:.1f}, {row['desired_horizon']:.1f}) | "
             f"{rate:.2f} it/s | ETA {format_seconds((total - i) / rate)}"
         )
+        if self.in_place:
+            line, self.width = "\r" + line.ljust(self.width), len(line)
         end = "" if self.in_place and i != total else "\n"
-        print(("\r\033[K" if self.in_place else "") + line, end=end, file=self.stream, flush=True)
+        print(line, end=end, file=self.stream, flush=True)
 
 
 def csv_text(header: list[str], rows) -> str:
@@ -1564,6 +1582,11 @@ def csv_text(header: list[str], rows) -> str:
     writer.writerow(header)
     writer.writerows(rows)
     return text.getvalue()
+
+
+def read_json(path: Path):
+    """A JSON file that udrl wrote (UTF-8, whatever the locale: cp1252 on a Windows laptop)."""
+    return read_json(path)
 
 
 def write_atomically(path: Path, data: str | bytes) -> None:
@@ -1581,7 +1604,7 @@ def write_files(files: dict) -> None:
     temporaries = {path: path.with_name(path.name + ".tmp") for path in files}
     try:
         for path, data in files.items():
-            temporaries[path].write_bytes(data.encode() if isinstance(data, str) else data)
+            temporaries[path].write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
     except OSError as e:
         for temporary in temporaries.values():
             temporary.unlink(missing_ok=True)
@@ -1804,11 +1827,11 @@ def grid_cell(settings: Settings, out: Path, rules=None) -> tuple[Settings, dict
     limit_threads()
     run = run_dir(out, settings)
     run.mkdir(parents=True, exist_ok=True)
-    with open(run / ".lock", "w") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released when the process ends, however
-        except BlockingIOError:
-            return settings, None
+    try:  # the system's lock (flock; on Windows, msvcrt): released when the process ends, however
+        held = FileLock(run / ".lock").acquire(timeout=0)
+    except Timeout:
+        return settings, None
+    with held:
         for stale in run.glob("*.tmp"):  # an attempt that died half-way (a killed worker, a power cut)
             stale.unlink()
         kept = stored_result(run / "result.json")
@@ -1823,7 +1846,7 @@ def stored_result(path: Path, quiet: bool = True) -> dict | None:
     """A run's result.json, None if there is none; a corrupt one is named in one line and is
     taken as missing, so that a resumed grid runs it again."""
     try:
-        return json.loads(path.read_text())
+        return read_json(path)
     except FileNotFoundError:
         return None
     except (ValueError, UnicodeDecodeError):
@@ -2039,10 +2062,10 @@ def summarize(out: Path, quiet: bool = False) -> None:
     runs = collections.defaultdict(list)  # (env, learner) -> [(result, curve rows)]
     for path in sorted(out.glob("*/*/seed*/result.json")):
         try:
-            result = json.loads(path.read_text())
+            result = read_json(path)
         except (ValueError, UnicodeDecodeError):
             raise UdrlError(f"--summarize: {path} is corrupt (not JSON); resume the grid to run it again") from None
-        with open(path.parent / "curve.csv") as f:
+        with open(path.parent / "curve.csv", newline="", encoding="utf-8") as f:
             curve = list(csv.DictReader(f))
         runs[result["env"], result["learner"]].append((result, curve))
     if not runs:
@@ -2068,7 +2091,7 @@ def summarize(out: Path, quiet: bool = False) -> None:
             results = [r for r, _ in found]
             returns = np.concatenate([r["eval_returns"] for r in results])
             cross = out / env / learner / "cross.json"
-            statistic = authors_statistic(results, json.loads(cross.read_text())["pairs"] if cross.exists() else None)
+            statistic = authors_statistic(results, read_json(cross)["pairs"] if cross.exists() else None)
             paper = PAPER_TABLE4.get(env, {}).get(learner, (None, None))
             rows.append(
                 {
@@ -2085,11 +2108,11 @@ def summarize(out: Path, quiet: bool = False) -> None:
                     "paper_std": paper[1],
                 }
             )
-    with open(out / "summary.csv", "w", newline="") as f:
+    with open(out / "summary.csv", "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    (out / "summary.md").write_text(summary_table(rows))
+    (out / "summary.md").write_text(summary_table(rows), encoding="utf-8", newline="\n")
 
     for env in envs:
         curves = {}
@@ -2099,7 +2122,7 @@ def summarize(out: Path, quiet: bool = False) -> None:
                 length = min(len(c) for _, c in found)  # runs still growing are cut to the shortest
                 curves[learner] = np.array([[float(row["return_mean"]) for row in c[:length]] for _, c in found])
         length = min(len(c[0]) for c in curves.values())
-        with open(out / f"{env}.csv", "w", newline="") as f:
+        with open(out / f"{env}.csv", "w", newline="", encoding="utf-8") as f:
             writer = csv.writer(f)
             writer.writerow(["iteration"] + [f"{name}_{stat}" for name in curves for stat in ("mean", "std")])
             for i in range(length):

@@ -16,7 +16,7 @@ import numpy as np
 
 
 def main(out: Path) -> None:
-    with open(out / "summary.csv") as f:
+    with open(out / "summary.csv", newline="", encoding="utf-8") as f:
         rows = list(csv.DictReader(f))
     for row in rows:
         if not row["paper_mean"] or float(row["authors_value"]) >= float(row["paper_mean"]):
@@ -24,7 +24,7 @@ def main(out: Path) -> None:
         ours, paper = float(row["authors_value"]), float(row["paper_mean"])
         cross = out / row["env"] / row["learner"] / "cross.json"
         if cross.exists():
-            values = [float(np.median(p["returns"])) for p in json.loads(cross.read_text())["pairs"]]
+            values = [float(np.median(p["returns"])) for p in json.loads(cross.read_text(encoding="utf-8"))["pairs"]]
             what = "pair medians"
         else:
             values = [float(v) for v in row["seed_means"].split()]

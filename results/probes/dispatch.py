@@ -32,7 +32,7 @@ LEARNERS = ["nn", "rf", "et", "adaboost", "gb", "knn"]
 
 
 def rows(path: Path) -> list[str]:
-    return [row.rsplit(",", 1)[0] for row in path.read_text().splitlines()[1:]]
+    return [row.rsplit(",", 1)[0] for row in path.read_text(encoding="utf-8").splitlines()[1:]]
 
 
 def first_difference(ours: list[str], theirs: list[str]) -> str:
@@ -65,7 +65,7 @@ def main(out: Path, n: int, envs: list[str]) -> None:
             cells = []
             for level in LEVELS:
                 ours = rows(run(out, level, env, learner) / "curve.csv")
-                result = json.loads((run(out, level, env, learner) / "result.json").read_text())
+                result = json.loads((run(out, level, env, learner) / "result.json").read_text(encoding="utf-8"))
                 seconds[level] += result["train_seconds"]
                 cells.append(
                     f"{first_difference(ours, committed)} / {first_difference(ours, here)}, {result['eval_mean']:.2f}"

@@ -24,7 +24,7 @@ def main(out: Path, env: str) -> None:
     for learner in sorted(p.name for p in (out / env).iterdir() if p.is_dir()):
         tables = {}
         for path in sorted((out / env / learner).glob("seed*/rules.csv")):
-            with open(path) as f:
+            with open(path, newline="", encoding="utf-8") as f:
                 tables[path.parent.name] = list(csv.DictReader(f))
         if not tables:
             continue

@@ -19,8 +19,10 @@ from pathlib import Path
 def other_curve(against: str, run: Path) -> str | None:
     if Path(against).is_dir():
         path = Path(against) / run
-        return path.read_text() if path.exists() else None
-    shown = subprocess.run(["git", "show", f"{against}:results/{run.as_posix()}"], capture_output=True, text=True)
+        return path.read_text(encoding="utf-8") if path.exists() else None
+    shown = subprocess.run(
+        ["git", "show", f"{against}:results/{run.as_posix()}"], capture_output=True, encoding="utf-8"
+    )
     return shown.stdout if shown.returncode == 0 else None
 
 
@@ -32,7 +34,7 @@ def main(folder: Path, against: str) -> None:
         if theirs is None:
             print(f"{run}: not in {against}")
             continue
-        ours = [row.rsplit(",", 1)[0] for row in curve.read_text().splitlines()]
+        ours = [row.rsplit(",", 1)[0] for row in curve.read_text(encoding="utf-8").splitlines()]
         theirs = [row.rsplit(",", 1)[0] for row in theirs.splitlines()][: len(ours)]
         if ours == theirs:
             same += 1
