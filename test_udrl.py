@@ -30,6 +30,11 @@ import udrl
 HERE = Path(__file__).parent
 
 
+def read(path: Path) -> str:
+    """A text file that udrl wrote, or one of the project's: UTF-8, whatever the locale."""
+    return path.read_text(encoding="utf-8")
+
+
 def episode(rewards, actions=None, n_features=2):
     """A hand-made episode: state t is [t, t, ...], so a row's state tells its time step."""
     T = len(rewards)
@@ -1483,6 +1488,66 @@ def test_a_grid_needs_out_and_summarize_needs_runs(tmp_path):
     assert done.returncode == 2 and "needs --out DIR" in done.stderr
     done = run_main("--summarize", str(tmp_path))
     assert done.returncode == 2 and f"no runs under {tmp_path}" in done.stderr
+
+
+# --- What the README and the tutorial say, against the code ---------------------------------
+
+NUMBER_WORDS = {3: "three", 6: "six"}
+
+
+def markdown_of_the_tutorial() -> str:
+    cells = json.loads(read(HERE / "tutorial.ipynb"))["cells"]
+    return "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "markdown")
+
+
+def test_the_readme_and_the_tutorial_count_the_learners_and_environments_that_the_comparison_runs():
+    learners, envs = NUMBER_WORDS[len(udrl.PAPER_LEARNERS)], NUMBER_WORDS[len(udrl.PAPER_TABLE4)]
+    assert f"## The comparison: {learners} learners, {envs} environments" in read(HERE / "README.md")
+    assert f"{learners} learners on {envs} environments" in markdown_of_the_tutorial()
+
+
+def test_the_readmes_flag_table_names_every_flag_of_the_command_line_and_no_other():
+    table = read(HERE / "README.md").split("## The flags")[1].split("\n\n|")[1].split("\n\n")[0]
+    named = set(re.findall(r"`(--[a-z][a-z-]*)", table))
+    accepted = set(re.findall(r"(?<![\w-])(--[a-z][a-z-]*)", udrl.build_parser().format_help())) - {"--help"}
+    assert named == accepted
+
+
+def test_every_package_udrl_imports_is_declared_and_the_versions_the_readme_names_are_declared_ones():
+    import ast
+    import importlib.metadata
+    import tomllib
+
+    project = tomllib.loads(read(HERE / "pyproject.toml"))["project"]
+    declared = project["dependencies"] + project["optional-dependencies"]["cluster"]
+    lowest = dict(re.match(r"([\w-]+)>=([\w.]+)", requirement).groups() for requirement in declared)
+    lock = dict(line.split("==") for line in read(HERE / "requirements.txt").split())
+    modules = set()
+    for node in ast.walk(ast.parse(read(HERE / "udrl.py"))):
+        if isinstance(node, ast.Import):
+            modules |= {alias.name.split(".")[0] for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+            modules.add(node.module.split(".")[0])
+    distributions = importlib.metadata.packages_distributions()
+    imported = {d.lower() for m in modules - set(sys.stdlib_module_names) - {"udrl"} for d in distributions[m]}
+    assert imported == {"numpy", "scipy", "scikit-learn", "torch", "gymnasium", "filelock", "threadpoolctl"} | {
+        "joblib",
+        "distributed",
+        "matplotlib",
+    }
+    assert imported <= set(lowest) and imported <= set(lock)  # declared as a range, and locked
+    assert set(lowest) <= set(lock)
+    readme = read(HERE / "README.md")
+    names = "|".join(map(re.escape, lowest))
+    named = re.findall(rf"\b({names})(?:==| )(\d+\.\d+\.\d+)", readme)
+    assert len(named) >= 10
+    for name, version in named:
+        assert version in (lowest[name], lock[name]), (name, version)
+
+
+def test_the_tutorials_text_types_no_duration_its_cells_print_the_measured_ones():
+    durations = r"\b(\d+|one|two|three|four|five|six|seven|eight|nine|ten)\s*(seconds?|minutes?|hours?|min)\b|\d+m\d+s"
+    assert re.findall(durations, markdown_of_the_tutorial(), flags=re.IGNORECASE) == []
 
 
 # --- The tutorial ------------------------------------------------------------------------

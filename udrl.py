@@ -1586,7 +1586,7 @@ def csv_text(header: list[str], rows) -> str:
 
 def read_json(path: Path):
     """A JSON file that udrl wrote (UTF-8, whatever the locale: cp1252 on a Windows laptop)."""
-    return read_json(path)
+    return json.loads(path.read_text(encoding="utf-8"))
 
 
 def write_atomically(path: Path, data: str | bytes) -> None:
