@@ -24,6 +24,7 @@ from sklearn.ensemble import (
     RandomForestClassifier,
 )
 from sklearn.tree import DecisionTreeClassifier
+from sklearn.utils.estimator_checks import parametrize_with_checks
 
 import udrl
 
@@ -368,7 +369,8 @@ def test_samme_r_probabilities_equal_scikit_learn_1_5_2s_adaboost():
     a scratch environment (pip install numpy==2.4.6 scipy==1.17.1 joblib threadpoolctl, then
     pip install --no-deps scikit-learn==1.5.2), by building the same X, noise and queries as
     samme_r_data and printing, for each y,
-    AdaBoostClassifier(algorithm="SAMME.R", random_state=0).fit(X, y).predict_proba(queries)."""
+    AdaBoostClassifier(algorithm="SAMME.R", random_state=0).fit(X, y).predict_proba(queries), and
+    its decision_function(queries): for two classes one column, as scikit-learn's classifiers have."""
     X, noise, queries = samme_r_data()
     two = (X[:, 0] + 0.5 * noise > 0).astype(int)
     three = np.argmax(X[:, :3] + 0.5 * noise[:, None], axis=1)
@@ -390,10 +392,29 @@ def test_samme_r_probabilities_equal_scikit_learn_1_5_2s_adaboost():
             [0.13256743038577856, 0.26079440260507325, 0.6066381670091482],
         ],
     }
+    decision = {
+        "two": [
+            -0.7609053758926035,
+            -0.8179254884863181,
+            -0.12190684485234868,
+            -0.01640452189639921,
+            -0.9456115706875294,
+            -0.1625354059371026,
+        ],
+        "three": [
+            [-3.699737994640353, 1.4837472658537325, 2.2159907287866187],
+            [-2.910342873799372, -0.286788285086484, 3.1971311588858553],
+            [-0.9119822005738747, -0.03517308257823211, 0.9471552831521063],
+            [-1.4398652975953832, 0.5759160188624004, 0.8639492787329821],
+            [-2.253861560034826, -0.17057920948561212, 2.424440769520436],
+            [-1.4649880207758965, -0.11170613503554307, 1.5766941558114385],
+        ],
+    }
     for name, y in (("two", two), ("three", three)):
         model = udrl.SAMMERAdaBoost(random_state=0).fit(X, y)
         assert len(model.estimators_) == 50
         np.testing.assert_allclose(model.predict_proba(queries), expected[name], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(model.decision_function(queries), decision[name], rtol=0, atol=1e-12)
 
 
 def test_samme_r_stops_at_a_perfect_stump_and_its_flat_version_agrees():
@@ -1043,16 +1064,18 @@ def test_a_run_a_grid_and_summarize_write_the_same_files_in_an_ascii_locale_as_i
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONIOENCODING", "LANG", "LC_CTYPE")}
         out, strict = tmp_path / name, ["-X", "warn_default_encoding", "-W", "error::EncodingWarning:udrl"]
         run = ["--env", "CartPole-v0", *TINY_FLAGS, "--out", str(out / "run"), "--explain", "--rules", "1"]
-        for args in (run, [*PORTABLE_GRID, "--out", str(out / "grid")], ["--summarize", str(out / "grid")]):
-            done = subprocess.run(
-                [sys.executable, *strict, str(HERE / "udrl.py"), *args],
-                capture_output=True,
-                encoding="utf-8",
-                cwd=HERE,
-                env={**env, **variables},
-                timeout=120,
-            )
-            assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+        grid = [*PORTABLE_GRID, "--jobs", "1", "--out", str(out / "grid")]
+        commands = (run, grid, ["--summarize", str(out / "grid")])  # in one interpreter: it starts in seconds
+        code = f"import sys, udrl; sys.exit(max(udrl.main(args) for args in {commands!r}))"
+        done = subprocess.run(
+            [sys.executable, *strict, "-c", code],
+            capture_output=True,
+            encoding="utf-8",
+            cwd=HERE,
+            env={**env, **variables},
+            timeout=120,
+        )
+        assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
         files = [p for p in sorted(out.rglob("*")) if p.is_file() and p.name != ".lock"]  # a lock holds nothing
         written[name] = {p.relative_to(out): comparable(p) for p in files}
     assert written["ascii"] == written["utf-8"]
@@ -1063,6 +1086,8 @@ HOMEWORK_LEARNERS = {
     "tree": "sklearn.tree:DecisionTreeClassifier",
     "logistic": "sklearn.linear_model:LogisticRegression",
     "bayes": "sklearn.naive_bayes:GaussianNB",  # no random_state: the factory need not take one
+    "ridge": "sklearn.linear_model:RidgeClassifier",  # no predict_proba: it acts by predict
+    "linear-svm": "sklearn.svm:LinearSVC",
 }
 
 
@@ -1078,6 +1103,38 @@ def test_a_homework_learner_registered_in_learners_trains_and_is_listed_by_help(
         e.total_return for e in agent.buffer.episodes
     )
     assert f"  {name:9s} homework" in udrl.build_parser().format_help()
+
+
+@pytest.mark.parametrize("name", ["ridge", "linear-svm"])
+def test_a_learner_without_probabilities_explains_and_distils_but_cannot_sample_its_actions(
+    name, monkeypatch, tmp_path
+):
+    import importlib
+
+    module, cls = HOMEWORK_LEARNERS[name].split(":")
+    monkeypatch.setitem(udrl.LEARNERS, name, (getattr(importlib.import_module(module), cls), "homework"))
+    done = run_main("--learner", name, *TINY_FLAGS, "--out", str(tmp_path), "--explain", "--rules", "2")
+    assert done.returncode == 0 and (tmp_path / "rules.txt").exists() and (tmp_path / "permutation.csv").exists()
+    refused = run_main("--learner", name, *TINY_FLAGS, "--exploration", "sample")
+    assert refused.returncode == 2 and refused.stderr.count("\n") == 1
+    assert (
+        f"--exploration sample draws actions from f's probabilities, and {cls} has no predict_proba" in refused.stderr
+    )
+
+
+@parametrize_with_checks([udrl.TorchBehaviour(max_iter=20), udrl.SAMMERAdaBoost()])
+def test_udrls_own_classifiers_pass_scikit_learns_estimator_checks(estimator, check):
+    check(estimator)  # max_iter=20: enough for the checks' easy tables, in a few seconds in all
+
+
+def test_the_network_learns_its_classes_from_y_unless_told_the_number_of_actions():
+    X, rng = np.zeros((6, 5)), np.random.default_rng(0)
+    X[:] = rng.normal(size=X.shape)
+    assert udrl.TorchBehaviour(max_iter=2).fit(X, ["b", "a", "c"] * 2).classes_.tolist() == ["a", "b", "c"]
+    told = udrl.TorchBehaviour(n_actions=4).partial_fit(X, [1] * 6)  # UDRL: every action, seen or not
+    assert told.classes_.tolist() == [0, 1, 2, 3] and told.predict_proba(X).shape == (6, 4)
+    given = udrl.TorchBehaviour().partial_fit(X, [0] * 6, classes=[0, 1, 2])
+    assert given.classes_.tolist() == [0, 1, 2] and given.predict_proba(X).shape == (6, 3)
 
 
 def test_a_single_decision_tree_gives_per_state_importance():
@@ -1612,6 +1669,27 @@ def test_benchmark_acting_against_physics_on_cartpole():
             f"{name:15s} {ms['sklearn']:15.3f} {ms['fast']:14.3f} {ms['env']:13.3f} "
             f"{ms['sklearn'] / ms['env']:13.1f} {ms['fast'] / ms['env']:10.1f}"
         )
+
+
+@pytest.mark.bench
+def test_benchmark_the_networks_step_with_and_without_partial_fits_checks():
+    """Microseconds per Adam step on udrl's minibatch (256 rows of CartPole inputs): partial_fit,
+    which checks the table as scikit-learn does, against adam_step, which fit_behaviour calls
+    on its own tables; medians of 5 repeats of 300 steps."""
+    udrl.limit_threads()
+    X, y = udrl.training_table(random_buffer(n=256).episodes, udrl.Settings(), np.random.default_rng(0))
+    model = udrl.TorchBehaviour(n_actions=2).partial_fit(X, y)
+    micro = {}
+    for label, step in (("partial_fit", model.partial_fit), ("adam_step", model.adam_step)):
+        repeats = []
+        for _ in range(5):
+            start = time.perf_counter()
+            for _ in range(300):
+                step(X, y)
+            repeats.append((time.perf_counter() - start) / 300 * 1e6)
+        micro[label] = float(np.median(repeats))
+    say(f"\nAdam step: partial_fit {micro['partial_fit']:.0f} us, adam_step {micro['adam_step']:.0f} us", end="")
+    say(f", ratio {micro['partial_fit'] / micro['adam_step']:.2f}")
 
 
 @pytest.mark.bench

@@ -68,6 +68,8 @@ from sklearn.ensemble import (
 from sklearn.inspection import permutation_importance
 from sklearn.neighbors import KNeighborsClassifier
 from sklearn.tree import DecisionTreeClassifier
+from sklearn.utils.multiclass import check_classification_targets
+from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
 from threadpoolctl import threadpool_limits
 
 
@@ -335,7 +337,11 @@ def fit_behaviour(model, buffer: ReplayBuffer, settings: Settings, rng: np.rando
         for _ in range(settings.nn_steps):
             picked = rng.choice(len(buffer), size=batch, replace=False)
             rows = [trailing_segment(buffer.episodes[i], rng) for i in picked]
-            model.partial_fit(*behaviour_table(rows, settings.return_scale, settings.horizon_scale))
+            X, y = behaviour_table(rows, settings.return_scale, settings.horizon_scale)
+            if hasattr(model, "net_"):
+                model.adam_step(X, y)  # udrl's own table: partial_fit's checks of it would cost a third of the step
+            else:
+                model.partial_fit(X, y)  # the first step makes the network
         return model
     X, y = training_table(buffer.episodes, settings, rng)
     if len(np.unique(y)) < 2:
@@ -405,9 +411,13 @@ def greedy_actions(policy, X: np.ndarray) -> np.ndarray:
 
     predict_proba's columns follow `classes_`, the actions seen in training: if action 1
     never occurred, column 1 is action 2, and reading the column index as the action would
-    silently shift every action after the missing one.
+    silently shift every action after the missing one. A classifier without probabilities
+    acts by its predict (epsilon-greedy exploration needs no more).
     """
-    return policy.classes_[np.argmax(policy.predict_proba(X), axis=1)]
+    if not hasattr(policy, "predict_proba"):  # RidgeClassifier, LinearSVC: the argmax of their own scores
+        return policy.predict(X)
+    p = policy.predict_proba(X)
+    return policy.classes_[np.argmax(p, axis=1)]
 
 
 def sampled_actions(policy, X: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -526,42 +536,91 @@ def make_envs(env_id: str, n: int, rng: np.random.Generator, max_steps: int | No
 class CommandNet(torch.nn.Module):
     """The authors' network: a sigmoid embedding of the state times a sigmoid embedding of the
     command (the multiplicative command interaction of Srivastava et al. 2019), then three
-    64-unit ReLU layers and one logit per action."""
+    64-unit ReLU layers and one logit per action. With n_command = 0 (a table of fewer than
+    three inputs, which is no UDRL table) the state's embedding goes on alone."""
 
-    def __init__(self, n_state: int, n_actions: int, hidden: int = 64):
+    def __init__(self, n_state: int, n_actions: int, hidden: int = 64, n_command: int = 2):
         super().__init__()
+        self.n_command = n_command
         self.state_embedding = torch.nn.Sequential(torch.nn.Linear(n_state, hidden), torch.nn.Sigmoid())
-        self.command_embedding = torch.nn.Sequential(torch.nn.Linear(2, hidden), torch.nn.Sigmoid())
+        if n_command:
+            self.command_embedding = torch.nn.Sequential(torch.nn.Linear(n_command, hidden), torch.nn.Sigmoid())
         layers = []
         for _ in range(3):
             layers += [torch.nn.Linear(hidden, hidden), torch.nn.ReLU()]
         self.head = torch.nn.Sequential(*layers, torch.nn.Linear(hidden, n_actions))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.head(self.state_embedding(x[:, :-2]) * self.command_embedding(x[:, -2:]))
+        if not self.n_command:
+            return self.head(self.state_embedding(x))
+        state, command = x[:, : -self.n_command], x[:, -self.n_command :]
+        return self.head(self.state_embedding(state) * self.command_embedding(command))
+
+
+def checked_table(model, X, y, reset: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """A training table checked as scikit-learn's own classifiers check theirs: X numbers, 2-d,
+    finite, dense and not empty, y class labels, one per row. `reset` (a fresh fit) records X's
+    number of features (n_features_in_); otherwise X must have it. A mistake is a ValueError
+    that says what is wrong. (scikit-learn 1.6's validate_data does this; written out here, it
+    also runs on the older releases that udrl supports.)"""
+    X, y = check_X_y(X, y)
+    check_classification_targets(y)
+    if reset:
+        model.n_features_in_ = X.shape[1]
+    return checked_inputs(model, X), y
+
+
+def checked_inputs(model, X) -> np.ndarray:
+    """Inputs to a fitted model, checked as its table was, with the number of features it was fitted on."""
+    check_is_fitted(model, "n_features_in_")
+    X = check_array(X)
+    if X.shape[1] != model.n_features_in_:
+        name, expected = type(model).__name__, model.n_features_in_
+        raise ValueError(f"X has {X.shape[1]} features, but {name} is expecting {expected} features as input")
+    return X
 
 
 class TorchBehaviour(ClassifierMixin, BaseEstimator):
-    """The `nn` behaviour function, with scikit-learn's partial_fit / predict_proba / classes_.
+    """The `nn` behaviour function, a scikit-learn classifier (fit, partial_fit, predict_proba).
 
     Unlike the scikit-learn learners it is not refit from scratch: each `partial_fit(X, y)`
     takes ONE Adam step (lr 1e-3, cross-entropy on the logits) on the minibatch X, y, so the
     weights carry over from one iteration to the next. The authors' code applies a softmax
-    before a cross-entropy loss, which softmaxes twice; this one does not. classes_ is every
-    action, whether it has been seen or not.
+    before a cross-entropy loss, which softmaxes twice; this one does not.
+
+    Its classes are learnt from y, as a scikit-learn classifier's are (or from partial_fit's
+    `classes` on the first call), unless `n_actions` is given, as UDRL gives it: then classes_
+    is every action 0 .. n_actions - 1, seen in y or not, one output each. The last two inputs
+    are the command (d_r, d_h). `fit` (for scikit-learn's tools; UDRL's loop calls partial_fit)
+    starts a fresh network and makes `max_iter` passes over X in minibatches of `batch_size`.
     """
 
-    def __init__(self, n_actions: int = 2, lr: float = 1e-3, random_state: int = 0):
+    def __init__(self, n_actions=None, lr=1e-3, max_iter=100, batch_size=256, random_state=0):
         self.n_actions = n_actions
         self.lr = lr
+        self.max_iter = max_iter
+        self.batch_size = batch_size
         self.random_state = random_state
 
-    def partial_fit(self, X: np.ndarray, y: np.ndarray) -> TorchBehaviour:
-        if not hasattr(self, "net_"):
+    def partial_fit(self, X, y, classes=None) -> TorchBehaviour:
+        first = not hasattr(self, "net_")
+        X, y = checked_table(self, X, y, reset=first)
+        if first:
+            if classes is None:
+                classes = np.arange(self.n_actions) if self.n_actions is not None else y
+            self.classes_ = np.unique(classes)
             torch.manual_seed(self.random_state)
-            self.net_ = CommandNet(X.shape[1] - 2, self.n_actions)
+            n_command = 2 if X.shape[1] > 2 else 0
+            self.net_ = CommandNet(X.shape[1] - n_command, len(self.classes_), n_command=n_command)
             self.optimizer_ = torch.optim.Adam(self.net_.parameters(), lr=self.lr, foreach=True)  # faster, same numbers
-            self.classes_ = np.arange(self.n_actions)
+        unknown = np.setdiff1d(y, self.classes_)
+        if len(unknown):
+            raise ValueError(f"y has labels {unknown.tolist()} that are not in classes_ {self.classes_.tolist()}")
+        return self.adam_step(X, y)
+
+    def adam_step(self, X: np.ndarray, y: np.ndarray) -> TorchBehaviour:
+        """partial_fit's step without its checks, for a table that udrl made itself (fit_behaviour:
+        the checks cost a third of a step), once partial_fit has made the network."""
         self.net_.train()
         logits = self.net_(torch.as_tensor(X, dtype=torch.float32))
         loss = torch.nn.functional.cross_entropy(logits, torch.as_tensor(np.searchsorted(self.classes_, y)))
@@ -570,19 +629,28 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         self.optimizer_.step()
         return self
 
-    def fit(self, X: np.ndarray, y: np.ndarray, batch_size: int = 256) -> TorchBehaviour:
-        """scikit-learn's fit, for tools that expect it: a fresh network, then one partial_fit
-        per minibatch of `batch_size` rows. UDRL's training loop uses partial_fit only."""
+    def fit(self, X, y) -> TorchBehaviour:
+        X, y = checked_table(self, X, y, reset=True)
         for name in ("net_", "optimizer_", "classes_"):
             self.__dict__.pop(name, None)
-        for start in range(0, len(X), batch_size):
-            self.partial_fit(X[start : start + batch_size], y[start : start + batch_size])
+        classes = y if self.n_actions is None else None  # all of y's labels, not only the first minibatch's
+        shuffle = np.random.RandomState(self.random_state)
+        for _ in range(self.max_iter):
+            rows = shuffle.permutation(len(X))
+            for start in range(0, len(X), self.batch_size):
+                picked = rows[start : start + self.batch_size]
+                self.partial_fit(X[picked], y[picked], classes=classes)  # classes: read on the first call only
+        self.n_iter_ = self.max_iter
         return self
 
-    def predict(self, X: np.ndarray) -> np.ndarray:
+    def predict(self, X) -> np.ndarray:
         return greedy_actions(self, X)
 
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+    def predict_proba(self, X) -> np.ndarray:
+        return self.probabilities(checked_inputs(self, X))
+
+    def probabilities(self, X: np.ndarray) -> np.ndarray:
+        """predict_proba without its checks of X (for acting, see fast_policy)."""
         self.net_.eval()
         with torch.no_grad():
             return torch.softmax(self.net_(torch.as_tensor(X, dtype=torch.float32)), dim=1).numpy()
@@ -700,6 +768,11 @@ def train(agent: Agent, progress=None) -> Agent:
 
     model = new_learner(s.learner, n_actions, int(rng.integers(2**31)))
     sample = s.exploration_rule == "sample"
+    if sample and not hasattr(model, "predict_proba"):
+        raise UdrlError(
+            f"--exploration sample draws actions from f's probabilities, and {type(model).__name__} has no "
+            "predict_proba: use --exploration epsilon"
+        )
     for iteration in range(1, s.iterations + 1):
         if not isinstance(model, TorchBehaviour):  # the network keeps learning; the others start anew
             model = new_learner(s.learner, n_actions, int(rng.integers(2**31)))
@@ -838,10 +911,14 @@ class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
         self.learning_rate = learning_rate
         self.random_state = random_state
 
-    def fit(self, X: np.ndarray, y: np.ndarray) -> SAMMERAdaBoost:
+    def fit(self, X, y) -> SAMMERAdaBoost:
+        X, y = checked_table(self, X, y, reset=True)
         rng = sklearn.utils.check_random_state(self.random_state)
         self.classes_ = np.unique(y)
         K, eps = len(self.classes_), np.finfo(np.float64).eps
+        if K == 1:  # one class (one sample, say): a single stump, which always predicts it
+            self.estimators_ = [DecisionTreeClassifier(max_depth=1).fit(X, y)]
+            return self
         y_coding = np.where(self.classes_ == np.asarray(y)[:, None], 1.0, -1.0 / (K - 1))
         weight = np.full(len(y), 1.0 / len(y))
         self.estimators_ = []
@@ -862,7 +939,9 @@ class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
             weight /= total
         return self
 
-    def decision_function(self, X: np.ndarray) -> np.ndarray:
+    def class_scores(self, X) -> np.ndarray:
+        """f's score per class (rows, K): the mean over the stumps of their h_m(x)."""
+        X = checked_inputs(self, X)
         K = len(self.classes_)
         score = 0
         for stump in self.estimators_:
@@ -870,10 +949,16 @@ class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
             score = score + (K - 1) * (log_p - (1 / K) * log_p.sum(axis=1, keepdims=True))
         return score / len(self.estimators_)
 
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        return samme_r_probabilities(self.decision_function(X))
+    def decision_function(self, X) -> np.ndarray:
+        """As scikit-learn's: the class scores, or for two classes one column, class 1's score
+        less class 0's (positive: class 1)."""
+        score = self.class_scores(X)
+        return score[:, 1] - score[:, 0] if score.shape[1] == 2 else score
 
-    def predict(self, X: np.ndarray) -> np.ndarray:
+    def predict_proba(self, X) -> np.ndarray:
+        return samme_r_probabilities(self.class_scores(X))
+
+    def predict(self, X) -> np.ndarray:
         return greedy_actions(self, X)
 
 
@@ -881,6 +966,8 @@ def samme_r_probabilities(score: np.ndarray) -> np.ndarray:
     """SAMME.R's score -> class probabilities, as scikit-learn 1.5.2: a softmax of score / (K - 1),
     and for two classes of +- half the difference of the two scores."""
     K = score.shape[1]
+    if K == 1:
+        return np.ones_like(score)
     if K == 2:
         margin = score[:, 1] - score[:, 0]
         score = np.column_stack([-margin, margin]) / 2
@@ -999,10 +1086,25 @@ class FlatSAMMER(FlatForest):
         return samme_r_probabilities(self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_))
 
 
+class NetPolicy:
+    """The fitted network acting: its probabilities without predict_proba's checks of the
+    input (pytest -m bench -s -k acting, CartPole-v0: 0.44 ms a lockstep step with them,
+    0.27 ms without)."""
+
+    def __init__(self, model: TorchBehaviour):
+        self.model, self.classes_ = model, model.classes_
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        return self.model.probabilities(X)
+
+
 def fast_policy(model):
     """What acts for a fitted behaviour function: the flat version of rf, et and adaboost
-    (the same probabilities in a fraction of the time), the model itself for the others
-    (measured: gradient boosting, knn and the network cost well under a millisecond a call)."""
+    (the same probabilities in a fraction of the time), the network without its input checks,
+    the model itself for the others (measured: gradient boosting and knn cost well under a
+    millisecond a call)."""
+    if isinstance(model, TorchBehaviour):
+        return NetPolicy(model)
     if isinstance(model, (RandomForestClassifier, ExtraTreesClassifier)):
         return FlatForest(model)
     if (
