@@ -6,6 +6,7 @@ import errno
 import functools
 import io
 import json
+import math
 import os
 import re
 import signal
@@ -731,6 +732,25 @@ def test_a_split_on_the_desired_return_prints_in_reward_units():
     tree = udrl.distill(agent, depth=1, rounds=2, episodes_per_round=20)
     text = udrl.rules_text(udrl.merged_rules(tree), udrl.feature_names("CartPole-v0", 4), ["left", "right"])
     assert text.splitlines() == ["d_r <= 20.5: left", "d_r > 20.5: right"]
+    assert udrl.command_entries(udrl.merged_rules(tree), udrl.feature_names("CartPole-v0", 4)) == ["d_r <= 20.5"]
+
+
+def test_the_command_enters_the_rules_where_they_split_on_d_r_or_d_h_named_with_the_conditions_above():
+    names = ["x", "y", "d_r", "d_h"]
+    rules = ("split", 0, 0.5, ("leaf", 0), ("split", 3, 10.0, ("leaf", 1), ("split", 1, 2.0, ("leaf", 0), ("leaf", 1))))
+    assert udrl.command_entries(rules, names) == ["d_h <= 10 (where x > 0.5)"]
+    assert udrl.command_entries(("split", 1, 2.0, ("leaf", 0), ("leaf", 1)), names) == []
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v0", "Acrobot-v1"])
+def test_obedience_is_measured_over_the_buffers_returns_to_go_each_with_the_steps_they_took(env_id):
+    agent = udrl.Agent(udrl.Settings(env=env_id), buffer=random_buffer(env_id, n=40))
+    returns, horizons = udrl.obedience_commands(agent)
+    to_go = np.concatenate([np.cumsum(e.rewards[::-1])[::-1] for e in agent.buffer.episodes])
+    assert len(returns) == 7 and (np.diff(returns) > 0).all()
+    np.testing.assert_allclose(returns[[0, -1]], np.percentile(to_go, [5, 95]))
+    per_step = 1 if env_id == "CartPole-v0" else -1  # CartPole pays 1 a step, Acrobot costs 1
+    assert np.abs(horizons - per_step * returns).max() <= 1.0
 
 
 def test_the_rules_return_is_evaluate_of_the_tree_with_the_agents_command_and_command_sweep_runs_on_them(
@@ -762,17 +782,31 @@ def test_rules_name_the_environments_inputs_and_actions_as_gymnasium_documents_t
     (row,), (tree,) = udrl.rules_table(agent, [2], episodes=5, rounds=2, episodes_per_round=5)
     text = udrl.rules_summary(agent, tree, row)
     assert "theta" in text and "push left" in text and "push right" in text
+    assert text.splitlines()[-1] == "the command enters through: nowhere (these rules do not read d_r or d_h)"
+    assert "no depth keeps both" not in text and math.isnan(row["obedience_error"])  # no buffer: no measure
     assert udrl.action_names("Acrobot-v1", 3) == ["torque -1", "torque 0", "torque +1"]
     assert udrl.action_names("LunarLander-v3", 4)[2] == "fire main engine"
     assert udrl.action_names("FrozenLake-v1", 4) == ["action 0", "action 1", "action 2", "action 3"]
 
 
+def rules_row(depth, return_mean, agent_return_mean, obedience_error=0.0, agent_obedience_error=0.0):
+    return dict(locals())
+
+
 def test_the_smallest_depth_within_5_percent_of_the_agent_is_chosen_else_the_largest():
-    rows = [dict(depth=d, return_mean=m, agent_return_mean=-100.0) for d, m in ((1, -130.0), (2, -104.0), (3, -90.0))]
+    rows = [rules_row(d, m, -100.0) for d, m in ((1, -130.0), (2, -104.0), (3, -90.0))]
     assert udrl.chosen_depth(rows) == 1  # depth 2: -104 is within 5% of -100
     assert udrl.chosen_depth(rows[:1]) == 0
-    rows = [dict(depth=d, return_mean=m, agent_return_mean=200.0) for d, m in ((3, 150.0), (1, 20.0))]
+    rows = [rules_row(d, m, 200.0) for d, m in ((3, 150.0), (1, 20.0))]
     assert udrl.chosen_depth(rows) == 0  # none within 5%: the largest depth
+
+
+def test_the_chosen_depth_also_obeys_within_5_percent_of_the_agents_return_else_the_best_obeying():
+    agent = dict(agent_return_mean=200.0, agent_obedience_error=11.0)  # 5% of 200: an error up to 21 keeps it
+    rows = [rules_row(d, 199.0, obedience_error=e, **agent) for d, e in ((2, 62.6), (3, 89.5), (4, 9.5), (6, 20.0))]
+    assert udrl.chosen_depth(rows) == 2  # depth 3 balances the pole as well, but whatever it is asked
+    rows = [rules_row(d, 199.0, obedience_error=e, **agent) for d, e in ((2, 62.6), (3, 40.0))]
+    assert udrl.chosen_depth(rows) == 1  # none obeys: of those that keep the return, the one nearest
 
 
 def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path):
@@ -782,6 +816,7 @@ def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path):
     with open(tmp_path / "rules" / "rules.csv", newline="", encoding="utf-8") as f:
         table = list(csv.reader(f))
     header = "depth,leaves,return_mean,return_std,agent_return_mean,agreement_on_rules_states,agreement_on_agent_states"
+    header += ",obedience_error,agent_obedience_error"
     assert table[0] == udrl.RULES_COLUMNS == header.split(",")
     assert [row[0] for row in table[1:]] == ["2", "1"]
     for row in table[1:]:

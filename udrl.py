@@ -1466,6 +1466,49 @@ def agreement(agent: Agent, tree, X: np.ndarray) -> float:
     return float(np.mean(greedy_actions(tree, X) == teacher_actions(agent, X)))
 
 
+def command_entries(rules: tuple, names: list[str]) -> list[str]:
+    """Where the command enters the rules: each split on d_r or d_h (the last two inputs), with
+    the conditions above it, e.g. "d_r <= 4.5 (where theta_dot > -0.048)"."""
+    found, n = [], len(names)
+
+    def walk(rule, path):
+        if rule[0] == "leaf":
+            return
+        _, feature, threshold, below, above = rule
+        if feature >= n - 2:
+            where = f" (where {', '.join(path)})" if path else ""
+            found.append(f"{names[feature]} <= {threshold:.4g}{where}")
+        walk(below, [*path, f"{names[feature]} <= {threshold:.4g}"])
+        walk(above, [*path, f"{names[feature]} > {threshold:.4g}"])
+
+    walk(rules, [])
+    return found
+
+
+def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray]:
+    """The commands that obedience is measured with: n desired returns spread evenly from the
+    5th to the 95th percentile of the returns still to collect at the steps of the agent's
+    buffer (the d_r of f's own training rows), each with the median number of steps that the
+    buffer's steps with about that return to go had left (the nearest 5% of them). So the
+    measure means the same on every environment: commands of the range that f learnt from,
+    with horizons that returns of that size took. On CartPole, where each step pays 1, the
+    horizon is the return itself; on Acrobot, where each step costs 1, its negative."""
+    to_go = [np.cumsum(e.rewards[::-1])[::-1] for e in agent.buffer.episodes]
+    R = np.concatenate(to_go)
+    H = np.concatenate([np.arange(len(r), 0, -1) for r in to_go]).astype(float)
+    returns = np.linspace(*np.percentile(R, [5, 95]), n)
+    nearest = max(1, len(R) // 20)
+    horizons = np.array([np.median(H[np.argsort(np.abs(R - r), kind="stable")[:nearest]]) for r in returns])
+    return returns, horizons
+
+
+def obedience_error(agent: Agent, commands, episodes: int = 20, seed: int = 0) -> float:
+    """How far what the agent achieves is from what it is asked: the mean over `commands`
+    (desired returns, horizons) of |achieved mean - desired return| (command_sweep)."""
+    swept = command_sweep(agent, *commands, episodes=episodes, seed=seed)
+    return float(np.mean([abs(row["achieved_mean"] - row["desired_return"]) for row in swept]))
+
+
 RULES_COLUMNS = [
     "depth",
     "leaves",
@@ -1474,6 +1517,8 @@ RULES_COLUMNS = [
     "agent_return_mean",
     "agreement_on_rules_states",
     "agreement_on_agent_states",
+    "obedience_error",
+    "agent_obedience_error",
 ]
 
 
@@ -1481,14 +1526,19 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
     """Distil the agent at each depth and measure the rules. Each is played greedily with the
     agent's evaluation command and episode seeds (`episodes`, default eval_episodes), so its
     return compares like with like with the agent's. Its agreement with the agent is measured
-    on the states the rules visit and on those the agent visits. Returns one row per depth
-    (RULES_COLUMNS) and the trees. `distilling` goes to distill (rounds, episodes_per_round)."""
+    on the states the rules visit and on those the agent visits. Its obedience error is the
+    agent's yardstick (obedience_error, 20 episodes for each of obedience_commands, the same
+    for the rules and for the agent; an agent without a buffer has none: NaN). Returns one row
+    per depth (RULES_COLUMNS) and the trees. `distilling` goes to distill (rounds,
+    episodes_per_round)."""
     s = agent.settings
     command, n = evaluation_command(agent), episodes or s.eval_episodes
     student = rules_agent(None, agent).settings
     agents_own = greedy_episodes(agent, command, n, s.seed + 1)
     on_agents = np.concatenate([episode_inputs(e, command, student) for e in agents_own])
     agent_mean = float(np.mean([e.total_return for e in agents_own]))
+    commands = obedience_commands(agent) if agent.buffer is not None and len(agent.buffer) else None
+    agent_error = obedience_error(agent, commands, seed=seed) if commands else math.nan
     rows, trees = [], []
     for depth in depths:
         tree = distill(agent, depth, seed=seed, **distilling)
@@ -1504,20 +1554,41 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
                 "agent_return_mean": round(agent_mean, 2),
                 "agreement_on_rules_states": round(agreement(agent, tree, on_rules), 4),
                 "agreement_on_agent_states": round(agreement(agent, tree, on_agents), 4),
+                "obedience_error": round(obedience_error(rules_agent(tree, agent), commands, seed=seed), 2)
+                if commands
+                else math.nan,
+                "agent_obedience_error": round(agent_error, 2),
             }
         )
         trees.append(tree)
     return rows, trees
 
 
+def keeps_return(row: dict, within: float = 0.05) -> bool:
+    """Do the rules come within `within` (5%) of the agent's evaluation, or above it?"""
+    return row["return_mean"] >= row["agent_return_mean"] - within * abs(row["agent_return_mean"])
+
+
+def keeps_command(row: dict, within: float = 0.05) -> bool:
+    """Do the rules obey as the agent does: an obedience error at most the agent's plus `within`
+    (5%) of the agent's evaluation return? (No measure, NaN: nothing to keep.)"""
+    if math.isnan(row["agent_obedience_error"]):
+        return True
+    return row["obedience_error"] <= row["agent_obedience_error"] + within * abs(row["agent_return_mean"])
+
+
 def chosen_depth(rows: list[dict], within: float = 0.05) -> int:
-    """The index of the smallest depth whose rules come within `within` (5%) of the agent's
-    evaluation, or score above it; if none does, of the largest depth."""
-    for k in np.argsort([r["depth"] for r in rows]):
-        r = rows[k]
-        if r["return_mean"] >= r["agent_return_mean"] - within * abs(r["agent_return_mean"]):
-            return int(k)
-    return int(np.argmax([r["depth"] for r in rows]))
+    """The index of the smallest depth whose rules keep both the agent's return and its
+    obedience (keeps_return and keeps_command). If none does, the best there is: of the depths
+    that keep the return the one that obeys best, else the largest depth."""
+    by_depth = [int(k) for k in np.argsort([r["depth"] for r in rows])]
+    for k in by_depth:
+        if keeps_return(rows[k], within) and keeps_command(rows[k], within):
+            return k
+    returning = [k for k in by_depth if keeps_return(rows[k], within)]
+    if returning:
+        return min(returning, key=lambda k: rows[k]["obedience_error"])
+    return by_depth[-1]
 
 
 def rules_summary(agent: Agent, tree, row: dict) -> str:
@@ -1531,14 +1602,28 @@ def rules_summary(agent: Agent, tree, row: dict) -> str:
         f"takes the agent's action in {100 * row['agreement_on_rules_states']:.1f}% of its own states "
         f"and {100 * row['agreement_on_agent_states']:.1f}% of the agent's"
     )
+    if not math.isnan(row["agent_obedience_error"]):
+        head += (
+            f"; asked for other returns, misses by {row['obedience_error']:.1f} on average "
+            f"(the agent: {row['agent_obedience_error']:.1f})"
+        )
+    if not (keeps_return(row) and keeps_command(row)):
+        head += "\nno depth keeps both the agent's return and its obedience (within 5%): these rules come nearest"
     names = feature_names(s.env, tree.n_features_in_ - 2)
     n_actions = make_env(s.env, s.max_steps).action_space.n
-    return head + "\n" + rules_text(rules, names, action_names(s.env, n_actions))
+    entries = command_entries(rules, names)
+    enters = "; ".join(entries) if entries else "nowhere (these rules do not read d_r or d_h)"
+    return (
+        head
+        + "\n"
+        + rules_text(rules, names, action_names(s.env, n_actions))
+        + f"\nthe command enters through: {enters}"
+    )
 
 
 def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> list[dict]:
-    """--rules: distil at each depth; print the rules of the smallest depth within 5% of the
-    agent (else of the largest), then one line per depth; with `out`, write them to
+    """--rules: distil at each depth; print the rules of the smallest depth that keeps the agent's
+    return and its obedience (chosen_depth), then one line per depth; with `out`, write them to
     out/rules.txt and the table to out/rules.csv."""
     rows, trees = rules_table(agent, depths)
     k = chosen_depth(rows)
@@ -1546,7 +1631,8 @@ def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> l
     table = [
         f"depth {r['depth']}: {r['leaves']:3d} leaves | return {r['return_mean']:8.2f} +- {r['return_std']:7.2f} "
         f"(agent {r['agent_return_mean']:.2f}) | agreement {r['agreement_on_rules_states']:.3f} on its states, "
-        f"{r['agreement_on_agent_states']:.3f} on the agent's"
+        f"{r['agreement_on_agent_states']:.3f} on the agent's | obedience error {r['obedience_error']:.1f} "
+        f"(agent {r['agent_obedience_error']:.1f})"
         for r in rows
     ]
     if out is not None:
