@@ -1,5 +1,6 @@
 """The specification of udrl.py: each test states one behaviour in its name."""
 
+import collections
 import contextlib
 import csv
 import errno
@@ -8,11 +9,13 @@ import io
 import json
 import math
 import os
+import pickle
 import re
 import signal
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -529,11 +532,74 @@ def test_the_authors_selection_picks_the_pair_with_the_best_composite_score():
 
 def test_a_saved_agent_loads_and_evaluates_exactly_as_before(tmp_path):
     agent = udrl.train(udrl.Agent(tiny()))
-    udrl.save_agent(agent, tmp_path / "agent.pkl")
-    loaded = udrl.load_agent(tmp_path / "agent.pkl")
+    udrl.save_agent(agent, tmp_path / "agent.zip")
+    loaded = udrl.load_agent(tmp_path / "agent.zip")
     assert loaded.settings == agent.settings
     before = udrl.evaluate(agent, (200, 200), 5, seed=3)
     assert udrl.evaluate(loaded, (200, 200), 5, seed=3).tolist() == before.tolist()
+
+
+@pytest.mark.parametrize("name", list(udrl.LEARNERS))
+def test_every_learners_agent_saved_as_data_and_loaded_plays_sweeps_and_distils_as_before(name, tmp_path):
+    agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=2)))
+    udrl.save_agent(agent, tmp_path / "agent.zip")
+    loaded = udrl.load_agent(tmp_path / "agent.zip")
+    assert sorted(zipfile.ZipFile(tmp_path / "agent.zip").namelist()) == sorted(
+        ["agent.json", "buffer.npz", "model.pt" if name == "nn" else "model.skops"]
+    )
+    assert (loaded.settings, loaded.history, loaded.commands) == (agent.settings, agent.history, agent.commands)
+    assert [e.total_return for e in loaded.buffer.episodes] == [e.total_return for e in agent.buffer.episodes]
+    command = udrl.evaluation_command(agent)
+    assert udrl.evaluate(loaded, command, 5, seed=3).tolist() == udrl.evaluate(agent, command, 5, seed=3).tolist()
+    assert udrl.command_sweep(loaded, [20, 60], [20, 60], 3) == udrl.command_sweep(agent, [20, 60], [20, 60], 3)
+    trees = [udrl.distill(a, depth=2, rounds=2, episodes_per_round=4) for a in (agent, loaded)]
+    assert udrl.merged_rules(trees[0]) == udrl.merged_rules(trees[1])
+
+
+def saved_with(tmp_path, member: str, data: bytes) -> Path:
+    """A saved tiny rf agent whose `member` is replaced by `data`, as a crafted file would be."""
+    udrl.save_agent(udrl.train(udrl.Agent(tiny(iterations=1))), tmp_path / "good.zip")
+    with zipfile.ZipFile(tmp_path / "good.zip") as good, zipfile.ZipFile(tmp_path / "agent.zip", "w") as crafted:
+        for name in good.namelist():
+            crafted.writestr(
+                name if name != "model.skops" else member, data if name == "model.skops" else good.read(name)
+            )
+    return tmp_path / "agent.zip"
+
+
+def test_a_crafted_agent_file_is_refused_in_one_line_naming_its_types_and_nothing_in_it_runs(tmp_path):
+    import functools
+
+    import skops.io
+    import torch
+
+    marker = tmp_path / "MARKER"
+    calls = functools.partial(os.system, f"touch {marker}")  # what loading a crafted file would do
+    for member, data in (("model.skops", skops.io.dumps(calls)), ("model.pt", pickle.dumps(calls))):
+        done = run_main("--load", str(saved_with(tmp_path, member, data)))
+        assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+        assert not marker.exists()
+    assert "holds types that udrl does not trust: functools.partial, posix.system" in run_main(
+        "--load", str(saved_with(tmp_path, "model.skops", skops.io.dumps(calls)))
+    ).stderr.replace("nt.system", "posix.system")
+    (tmp_path / "old.pkl").write_bytes(pickle.dumps(calls))  # an older udrl's agent.pkl, or one made to look so
+    done = run_main("--load", str(tmp_path / "old.pkl"))
+    assert done.returncode == 2 and not marker.exists() and "is a pickle" in done.stderr
+    assert "the same seed makes the same agent" in done.stderr
+    assert torch.load  # the network's file is read with weights_only (see load_agent)
+
+
+class HomeworkTree(DecisionTreeClassifier):
+    """A student's own learner: its class is not one udrl trusts until the student says so."""
+
+
+def test_a_students_own_learner_is_saved_and_loaded_once_its_class_is_named_as_trusted(tmp_path, monkeypatch):
+    monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))
+    udrl.save_agent(udrl.train(udrl.Agent(tiny(learner="homework"))), tmp_path / "agent.zip")
+    refused = run_main("--load", str(tmp_path / "agent.zip"))
+    assert refused.returncode == 2 and "test_udrl.HomeworkTree" in refused.stderr and "--trust" in refused.stderr
+    assert run_main("--load", str(tmp_path / "agent.zip"), "--trust", "test_udrl.HomeworkTree").returncode == 0
+    assert isinstance(udrl.load_agent(tmp_path / "agent.zip", trusted=["test_udrl.HomeworkTree"]).model, HomeworkTree)
 
 
 @pytest.fixture(scope="session")
@@ -547,11 +613,11 @@ def trained_cartpole(tmp_path_factory, worker_id):
     else:
         shared = tmp_path_factory.getbasetemp().parent  # this run's, common to its workers
         with FileLock(shared / "trained_cartpole.lock"):
-            if (shared / "trained_cartpole.pkl").exists():
-                agent = udrl.load_agent(shared / "trained_cartpole.pkl")
+            if (shared / "trained_cartpole.zip").exists():
+                agent = udrl.load_agent(shared / "trained_cartpole.zip")
             else:
                 agent = udrl.train(udrl.Agent(settings))
-                udrl.save_agent(agent, shared / "trained_cartpole.pkl")
+                udrl.save_agent(agent, shared / "trained_cartpole.zip")
     return agent, udrl.evaluate(agent, udrl.evaluation_command(agent), 50, seed=4)
 
 
@@ -810,8 +876,8 @@ def test_the_chosen_depth_also_obeys_within_5_percent_of_the_agents_return_else_
 
 
 def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path):
-    udrl.save_agent(udrl.train(udrl.Agent(tiny())), tmp_path / "agent.pkl")
-    done = run_main("--load", str(tmp_path / "agent.pkl"), "--rules", "2,1", "--out", str(tmp_path / "rules"))
+    udrl.save_agent(udrl.train(udrl.Agent(tiny())), tmp_path / "agent.zip")
+    done = run_main("--load", str(tmp_path / "agent.zip"), "--rules", "2,1", "--out", str(tmp_path / "rules"))
     assert done.returncode == 0, done.stderr
     with open(tmp_path / "rules" / "rules.csv", newline="", encoding="utf-8") as f:
         table = list(csv.reader(f))
@@ -844,7 +910,7 @@ def test_the_command_line_trains_writes_its_files_and_loads_them_for_each_learne
     assert result["machine"] == udrl.machine()  # what decides the vector kernels
     lines = (tmp_path / "curve.csv").read_text(encoding="utf-8").splitlines()
     assert lines[0] == ",".join(udrl.CURVE_COLUMNS) and len(lines) == 3
-    loaded = run_main("--load", str(tmp_path / "agent.pkl"), "--eval-episodes", "2", "--eval-command", "-50", "60")
+    loaded = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2", "--eval-command", "-50", "60")
     assert loaded.returncode == 0, loaded.stderr
     assert "d_r=-50, d_h=60" in loaded.stdout
 
@@ -858,7 +924,7 @@ BAD_INPUTS = {
     "epsilon too big": (["--epsilon", "1.5"], "--epsilon must be a probability between 0 and 1, got 1.5"),
     "unknown exploration": (["--exploration", "greedy"], "invalid choice: 'greedy' (choose from 'epsilon', 'sample')"),
     "unknown commands": (["--commands", "step"], "invalid choice: 'step' (choose from 'episode', 'iteration')"),
-    "missing agent file": (["--load", "no/such/agent.pkl"], "no such file: no/such/agent.pkl"),
+    "missing agent file": (["--load", "no/such/agent.zip"], "no such file: no/such/agent.zip"),
     "not an agent": (["--load", "requirements.txt"], "requirements.txt is not a saved udrl agent"),
 }
 
@@ -984,14 +1050,14 @@ def test_ctrl_c_during_the_evaluation_still_writes_the_agent_and_the_curve_and_n
         udrl.run_one(tiny(iterations=2), tmp_path, quiet=True)
     assert (
         "interrupted after 2 of 2 iterations; wrote "
-        + ", ".join(str(tmp_path / name) for name in ("agent.pkl", "curve.csv", "commands.csv"))
+        + ", ".join(str(tmp_path / name) for name in ("agent.zip", "curve.csv", "commands.csv"))
         in capsys.readouterr().err
     )
     assert (
         len((tmp_path / "curve.csv").read_text(encoding="utf-8").splitlines()) == 3
         and not (tmp_path / "result.json").exists()
     )
-    assert udrl.load_agent(tmp_path / "agent.pkl").history[-1]["iteration"] == 2
+    assert udrl.load_agent(tmp_path / "agent.zip").history[-1]["iteration"] == 2
 
 
 def test_ctrl_c_while_an_iterations_episodes_run_leaves_commands_and_curve_for_the_same_iterations(
@@ -1017,7 +1083,7 @@ def test_load_with_out_writes_the_new_evaluations_result_and_quiet_prints_nothin
     udrl.run_one(tiny(), tmp_path / "run", quiet=True)
     done = run_main(
         "--load",
-        str(tmp_path / "run/agent.pkl"),
+        str(tmp_path / "run/agent.zip"),
         "--eval-command",
         "50",
         "50",
@@ -1052,7 +1118,7 @@ def test_files_are_written_to_a_temporary_name_then_renamed_and_no_stale_agent_i
         "replace",
         lambda self, target: renamed.append((self.name, Path(target).name)) or real_replace(self, target),
     )
-    (tmp_path / "agent.pkl").write_bytes(b"an older run's agent")
+    (tmp_path / "agent.zip").write_bytes(b"an older run's agent")
     udrl.run_one(tiny(), tmp_path, quiet=True, save_model=False)
     assert ("result.json.tmp", "result.json") in renamed and ("curve.csv.tmp", "curve.csv") in renamed
     assert sorted(p.name for p in tmp_path.iterdir()) == ["commands.csv", "curve.csv", "result.json"]
@@ -1082,7 +1148,7 @@ def test_udrl_imports_and_runs_a_grid_where_fcntl_does_not_exist_as_on_windows(t
 
 def comparable(path: Path):
     """A file's content less what differs from one run to the next (times, pickled bytes, pixels)."""
-    if path.suffix in (".pkl", ".png"):
+    if path.suffix in (".zip", ".png"):
         return None
     if path.suffix == ".json":
         return {k: v for k, v in json.loads(path.read_text(encoding="utf-8")).items() if "seconds" not in k}
@@ -1230,11 +1296,11 @@ def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
     rest = process.communicate(timeout=60)[1]
     assert process.returncode == 130
     assert "Traceback" not in rest
-    assert f"wrote {tmp_path}/agent.pkl, {tmp_path}/curve.csv, {tmp_path}/commands.csv" in rest
+    assert f"wrote {tmp_path}/agent.zip, {tmp_path}/curve.csv, {tmp_path}/commands.csv" in rest
     rows = (tmp_path / "curve.csv").read_text(encoding="utf-8").splitlines()
     assert len(rows) >= 11  # header + at least the 10 iterations already reported
     assert len((tmp_path / "commands.csv").read_text(encoding="utf-8").splitlines()) == 1 + 15 * (len(rows) - 1)
-    assert (tmp_path / "agent.pkl").exists() and not (tmp_path / "result.json").exists()
+    assert (tmp_path / "agent.zip").exists() and not (tmp_path / "result.json").exists()
 
 
 def test_explain_writes_per_state_and_permutation_importance_and_ranks_the_inputs(tmp_path):
@@ -1283,7 +1349,7 @@ def test_the_grid_runs_every_combination_and_skips_runs_already_on_disk(tmp_path
         "CartPole-v0/rf/seed1",
         "CartPole-v0/rf/seed2",
     ]
-    assert all((p.parent / name).exists() for p in results for name in ("agent.pkl", "curve.csv", "commands.csv"))
+    assert all((p.parent / name).exists() for p in results for name in ("agent.zip", "curve.csv", "commands.csv"))
     assert not list(tmp_path.glob("*/*/cross.json"))  # CartPole: one command for every seed
     kept = {p: p.stat().st_mtime_ns for p in results}
     (tmp_path / "CartPole-v0/rf/seed2/result.json").unlink()  # as if interrupted during that run
@@ -1318,7 +1384,7 @@ def test_the_grid_cross_evaluates_a_cell_and_retrains_a_lost_agent_identically_u
     assert next(p for p in pairs if p["agent_seed"] == p["command_seed"] == 2)["returns"] == own["eval_returns"]
     curve = (cell / "seed2" / "curve.csv").read_text(encoding="utf-8")
     (cell / "cross.json").unlink()  # a fresh clone: cross.json not yet made, and no agents
-    for agent in cell.glob("seed*/agent.pkl"):
+    for agent in cell.glob("seed*/agent.zip"):
         agent.unlink()
     udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
     assert json.loads((cell / "cross.json").read_text(encoding="utf-8"))["pairs"] == pairs
@@ -1622,11 +1688,8 @@ def test_every_package_udrl_imports_is_declared_and_the_versions_the_readme_name
             modules.add(node.module.split(".")[0])
     distributions = importlib.metadata.packages_distributions()
     imported = {d.lower() for m in modules - set(sys.stdlib_module_names) - {"udrl"} for d in distributions[m]}
-    assert imported == {"numpy", "scipy", "scikit-learn", "torch", "gymnasium", "filelock", "threadpoolctl"} | {
-        "joblib",
-        "distributed",
-        "matplotlib",
-    }
+    core = {"numpy", "scipy", "scikit-learn", "torch", "gymnasium", "filelock", "threadpoolctl", "skops"}
+    assert imported == core | {"joblib", "distributed", "matplotlib"}  # the grid, the cluster, the plots
     assert imported <= set(lowest) and imported <= set(lock)  # declared as a range, and locked
     assert set(lowest) <= set(lock)
     readme = read(HERE / "README.md")
@@ -1728,6 +1791,40 @@ def test_benchmark_the_networks_step_with_and_without_partial_fits_checks():
 
 
 @pytest.mark.bench
+def test_benchmark_the_agent_file_against_a_pickle_of_the_same_agent(tmp_path):
+    """Per learner, on CartPole-v0 after 20 iterations (seed 0): the size of agent.zip (data:
+    JSON, arrays, skops, tensors) and of a pickle of the same agent (the format before), and
+    the milliseconds each takes to write and to read; medians of 5."""
+    udrl.limit_threads()
+    say("\nlearner         zip kB  pickle kB   zip save ms  pickle save ms   zip load ms  pickle load ms")
+    for name in udrl.LEARNERS:
+        agent = udrl.train(udrl.Agent(udrl.Settings(env="CartPole-v0", learner=name, iterations=20, seed=0)))
+        ms = collections.defaultdict(list)
+        for _ in range(5):
+            for label, save, load in (
+                ("zip", udrl.agent_bytes, lambda: udrl.load_agent(tmp_path / "agent.zip", quiet=True)),
+                (
+                    "pickle",
+                    lambda a: pickle.dumps({"agent": a}),
+                    lambda: pickle.loads((tmp_path / "a.pkl").read_bytes()),
+                ),
+            ):
+                start = time.perf_counter()
+                data = save(agent)
+                ms[label, "save"].append(1000 * (time.perf_counter() - start))
+                (tmp_path / ("agent.zip" if label == "zip" else "a.pkl")).write_bytes(data)
+                start = time.perf_counter()
+                load()
+                ms[label, "load"].append(1000 * (time.perf_counter() - start))
+                ms[label, "kB"] = [len(data) / 1000]
+        m = {key: float(np.median(v)) for key, v in ms.items()}
+        say(
+            f"{name:15s} {m['zip', 'kB']:6.0f} {m['pickle', 'kB']:10.0f} {m['zip', 'save']:13.1f} "
+            f"{m['pickle', 'save']:15.1f} {m['zip', 'load']:13.1f} {m['pickle', 'load']:15.1f}"
+        )
+
+
+@pytest.mark.bench
 def test_benchmark_the_quick_start_and_where_its_time_goes():
     """The quick start, `python udrl.py --env CartPole-v1 --learner rf` (seed 42), and the paper's
     CartPole-v0 with rf: each report, with the run's own time breakdown (about two minutes each
@@ -1743,27 +1840,33 @@ def test_benchmark_the_quick_start_and_where_its_time_goes():
 
 @pytest.mark.bench
 def test_benchmark_rules_distilled_from_rf_on_cartpole_and_acrobot():
-    """CartPole-v0 rf and Acrobot-v1 rf (seed 42, trained at the defaults): the rules' depth
-    table for depths 1-6, and the seconds distill() took at each depth. Goals: CartPole's rules
-    within 5% of the agent at depth 3 or less, Acrobot's within 10% at depth 4 or less, and a
-    CartPole agent distilled in 30 s or less on 2 cores."""
+    """CartPole-v0 rf seed 42 and Acrobot-v1 rf seed 44 (the paper's Acrobot command is seed
+    44's), trained at the defaults: the rules' depth table for depths 1-6 (return, agreement,
+    obedience error beside the agent's), the seconds rules_table took per depth, and the depth
+    that --rules prints (chosen_depth). Goals: on CartPole-v0 a chosen depth of at most 4 that
+    reads the command, with an obedience error at most 5 above the agent's; a few seconds a depth."""
     udrl.limit_threads()
-    for env, goal in (("CartPole-v0", 0.05), ("Acrobot-v1", 0.10)):
-        agent = udrl.train(udrl.Agent(udrl.Settings(env=env, learner="rf")))
-        seconds = []
-        for depth in range(1, 7):
-            start = time.perf_counter()
-            udrl.distill(agent, depth)
-            seconds.append(time.perf_counter() - start)
-        rows, _ = udrl.rules_table(agent, range(1, 7))  # the same trees: distill is seeded
-        say(f"\n{env} rf seed 42, the agent's evaluation {rows[0]['agent_return_mean']:.2f}")
-        say("depth  leaves  return mean +- std   agreement (rules' states, agent's)   distill s")
-        for r, s in zip(rows, seconds, strict=True):
+    for env, seed in (("CartPole-v0", 42), ("Acrobot-v1", 44)):
+        agent = udrl.train(udrl.Agent(udrl.Settings(env=env, learner="rf", seed=seed)))
+        start = time.perf_counter()
+        rows, trees = udrl.rules_table(agent, range(1, 7))
+        per_depth = (time.perf_counter() - start) / 6
+        say(f"\n{env} rf seed {seed}: the agent's evaluation {rows[0]['agent_return_mean']:.2f}, obedience error")
+        say(f"{rows[0]['agent_obedience_error']:.1f}; rules_table {per_depth:.1f} s per depth")
+        say("depth  leaves  return mean +- std   agreement (rules' states, agent's)   obedience error  reads d_r/d_h")
+        names = udrl.feature_names(env, trees[0].n_features_in_ - 2)
+        for r, tree in zip(rows, trees, strict=True):
+            reads = bool(udrl.command_entries(udrl.merged_rules(tree), names))
             say(
                 f"{r['depth']:5d} {r['leaves']:7d} {r['return_mean']:9.2f} +- {r['return_std']:6.2f}"
-                f" {r['agreement_on_rules_states']:16.3f} {r['agreement_on_agent_states']:10.3f} {s:16.1f}"
+                f" {r['agreement_on_rules_states']:16.3f} {r['agreement_on_agent_states']:10.3f}"
+                f" {r['obedience_error']:22.1f}  {'yes' if reads else 'no'}"
             )
-        near = [
-            r["depth"] for r in rows if r["return_mean"] >= r["agent_return_mean"] - goal * abs(r["agent_return_mean"])
-        ]
-        say(f"within {100 * goal:.0f}% of the agent from depth {min(near) if near else 'none of 1-6'}")
+        k = udrl.chosen_depth(rows)
+        chosen = rows[k]
+        say(
+            f"chosen: depth {chosen['depth']}, return {chosen['return_mean']:.2f} "
+            f"(agent {chosen['agent_return_mean']:.2f}), "
+            f"obedience error {chosen['obedience_error']:.1f} (agent {chosen['agent_obedience_error']:.1f}), "
+            f"keeps both: {udrl.keeps_return(chosen) and udrl.keeps_command(chosen)}"
+        )

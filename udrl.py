@@ -41,12 +41,12 @@ import functools
 import io
 import json
 import math
-import pickle
 import platform
 import sys
 import tempfile
 import time
 import warnings
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -1647,7 +1647,18 @@ def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> l
 # 13. Saving and loading
 # =========================================================================================
 
-AGENT_FORMAT = "udrl-agent-2"  # 2: agents keep every episode's command
+AGENT_FORMAT = "udrl-agent-3"  # 3: a zip of data (JSON, arrays, skops, tensors), no pickle
+AGENT_FILE = "agent.zip"
+# The types beyond skops' defaults (numpy, scikit-learn's estimators) that a saved scikit-learn f
+# holds: trees' arrays, KNN's search trees and metric, and udrl's own SAMME.R. A file that needs
+# any other is refused unless the caller trusts that type by name (load_agent's `trusted`, --trust).
+TRUSTED_TYPES = [
+    "sklearn.tree._tree.Tree",
+    "sklearn.neighbors._kd_tree.KDTree",
+    "sklearn.neighbors._ball_tree.BallTree",
+    "sklearn.metrics._dist_metrics.EuclideanDistance64",
+    "udrl.SAMMERAdaBoost",
+]
 
 
 def library_versions() -> dict:
@@ -1687,36 +1698,154 @@ def dispatch(result: dict) -> str | None:
 
 
 def save_agent(agent: Agent, path: Path) -> None:
-    """One pickle file: the agent (behaviour function, settings, env id, history) and the
-    library versions it was made with."""
+    """One file, a zip of data that runs no code when it is read (see agent_bytes)."""
     write_atomically(path, agent_bytes(agent))
 
 
 def agent_bytes(agent: Agent) -> bytes:
-    return pickle.dumps({"format": AGENT_FORMAT, "versions": library_versions(), "agent": agent})
+    """The agent as a zip: agent.json (format, library versions, settings, history, commands,
+    times), buffer.npz (the buffer's episodes as plain arrays) and the behaviour function:
+    model.skops for a scikit-learn f (skops, scikit-learn's recommended safe format), model.pt
+    for the network (its weights and Adam's state, tensors only). What acts (fast_policy) is
+    rebuilt from the model when it is loaded."""
+    meta = {
+        "format": AGENT_FORMAT,
+        "versions": library_versions(),
+        "settings": dataclasses.asdict(agent.settings),
+        "history": agent.history,
+        "commands": agent.commands,
+        "seconds": agent.seconds,
+        "env_steps": agent.env_steps,
+    }
+    files = {}
+    if isinstance(agent.model, TorchBehaviour):
+        net = agent.model.net_
+        meta["network"] = {
+            "params": agent.model.get_params(),
+            "classes": agent.model.classes_.tolist(),
+            "n_features_in": agent.model.n_features_in_,
+            "n_command": net.n_command,
+            "hidden": net.state_embedding[0].out_features,
+        }
+        weights = io.BytesIO()
+        torch.save({"net": net.state_dict(), "optimizer": agent.model.optimizer_.state_dict()}, weights)
+        files["model.pt"] = weights.getvalue()
+    elif agent.model is not None:
+        import skops.io
+
+        files["model.skops"] = skops.io.dumps(agent.model)
+    if agent.buffer is not None:
+        episodes = agent.buffer.episodes
+        arrays = io.BytesIO()
+        np.savez(
+            arrays,
+            lengths=np.array([len(e) for e in episodes], dtype=np.int64),
+            states=np.concatenate([e.states for e in episodes]) if episodes else np.zeros((0, 0)),
+            actions=np.concatenate([e.actions for e in episodes]) if episodes else np.zeros(0, dtype=np.int64),
+            rewards=np.concatenate([e.rewards for e in episodes]) if episodes else np.zeros(0),
+        )
+        files["buffer.npz"] = arrays.getvalue()
+    packed = io.BytesIO()
+    with zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        z.writestr("agent.json", json.dumps(meta, default=lambda number: number.item()))  # numpy's scalars
+        for name, data in files.items():
+            z.writestr(name, data)
+    return packed.getvalue()
 
 
-def load_agent(path: Path, quiet: bool = False) -> Agent:
-    """Read a file written by save_agent. UdrlError if it is missing or is not one.
-
-    A pickle can run code while it is read: load only agents from a source you trust.
-    """
+def load_agent(path: Path, quiet: bool = False, trusted=()) -> Agent:
+    """Read a file written by save_agent; nothing in it is run. UdrlError if it is missing,
+    is not one, or its behaviour function needs a type that udrl does not trust: scikit-learn's
+    and udrl's own (TRUSTED_TYPES) and the `trusted` type names (a student's own learner class,
+    e.g. "homework.MyTree"). An old agent.pkl (a pickle, which runs code as it is read) is
+    refused: a seed re-makes the same agent."""
     try:
-        with open(path, "rb") as f:
-            saved = pickle.load(f)
+        z = zipfile.ZipFile(path)
     except FileNotFoundError:
         raise UdrlError(f"--load: no such file: {path}") from None
-    except Exception:
-        raise UdrlError(f"--load: {path} is not a saved udrl agent (expected an agent.pkl written by --out)") from None
-    if not (isinstance(saved, dict) and saved.get("format") == AGENT_FORMAT and isinstance(saved.get("agent"), Agent)):
-        raise UdrlError(f"--load: {path} is not a saved udrl agent (expected an agent.pkl written by --out)")
-    if saved["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
+    except (zipfile.BadZipFile, OSError):
+        with open(path, "rb") as f:
+            pickled = f.read(1) == b"\x80"
+        if pickled:
+            raise UdrlError(
+                f"--load: {path} is a pickle (an older udrl's agent.pkl), which can run any code when it is read; "
+                "make it again with the command that made it (the same seed makes the same agent)"
+            ) from None
+        raise UdrlError(
+            f"--load: {path} is not a saved udrl agent (expected an {AGENT_FILE} written by --out)"
+        ) from None
+    with z:
+        names = set(z.namelist())
+        try:
+            meta = json.loads(z.read("agent.json"))
+        except (KeyError, ValueError):
+            meta = {}
+        if meta.get("format") != AGENT_FORMAT:
+            raise UdrlError(f"--load: {path} is not a saved udrl agent (expected an {AGENT_FILE} written by --out)")
+        settings = Settings(**meta["settings"])
+        if settings.eval_command is not None:
+            settings.eval_command = tuple(settings.eval_command)
+        agent = Agent(
+            settings,
+            history=meta["history"],
+            commands=[tuple(c) for c in meta["commands"]],
+            seconds=meta["seconds"],
+            env_steps=meta["env_steps"],
+        )
+        if "model.skops" in names:
+            import skops.io
+            from skops.io.exceptions import UntrustedTypesFoundException
+
+            data = z.read("model.skops")
+            try:  # skops checks every type the file names before it builds any object
+                agent.model = skops.io.loads(data, trusted=[*TRUSTED_TYPES, *trusted])
+            except UntrustedTypesFoundException:
+                untrusted = sorted(set(skops.io.get_untrusted_types(data=data)) - set(TRUSTED_TYPES) - set(trusted))
+                raise UdrlError(
+                    f"--load: {path} holds types that udrl does not trust: {', '.join(untrusted)}; nothing in it "
+                    "was run. If you made it with your own learner, name its class with --trust"
+                ) from None
+        elif "model.pt" in names:
+            try:  # weights_only: tensors and plain containers, or an error; no object is built, no code run
+                state = torch.load(io.BytesIO(z.read("model.pt")), weights_only=True)
+            except Exception as e:
+                raise UdrlError(
+                    f"--load: {path}'s model.pt holds more than tensors ({type(e).__name__}); nothing in it was run"
+                ) from None
+            agent.model = network_from(meta["network"], state)
+        if "buffer.npz" in names:
+            agent.buffer = buffer_from(np.load(io.BytesIO(z.read("buffer.npz")), allow_pickle=False), settings)
+    if agent.model is not None:
+        agent.policy = fast_policy(agent.model)
+    if meta["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
         print(
-            f"note: {path} was saved with scikit-learn {saved['versions']['scikit-learn']}, "
+            f"note: {path} was saved with scikit-learn {meta['versions']['scikit-learn']}, "
             f"this is {sklearn.__version__}",
             file=sys.stderr,
         )
-    return saved["agent"]
+    return agent
+
+
+def network_from(network: dict, state: dict) -> TorchBehaviour:
+    """The fitted network again, from its parameters (agent.json) and its tensors (model.pt)."""
+    model = TorchBehaviour(**network["params"])
+    model.classes_, model.n_features_in_ = np.array(network["classes"]), network["n_features_in"]
+    n_command = network["n_command"]
+    model.net_ = CommandNet(model.n_features_in_ - n_command, len(model.classes_), network["hidden"], n_command)
+    model.net_.load_state_dict(state["net"])
+    model.optimizer_ = torch.optim.Adam(model.net_.parameters(), lr=model.lr, foreach=True)
+    model.optimizer_.load_state_dict(state["optimizer"])
+    return model
+
+
+def buffer_from(arrays, settings: Settings) -> ReplayBuffer:
+    """The replay buffer again, from its episodes' arrays (buffer.npz), in their order."""
+    buffer = ReplayBuffer(settings.buffer_size)
+    lengths, states, actions, rewards = (arrays[name] for name in ("lengths", "states", "actions", "rewards"))
+    ends = np.cumsum(lengths)  # each array read once: an npz reads an array again at every lookup
+    for start, end in zip(ends - lengths, ends, strict=True):
+        buffer.episodes.append(Episode(states[start:end], actions[start:end], rewards[start:end]))  # sorted, best first
+    return buffer
 
 
 # =========================================================================================
@@ -1806,7 +1935,7 @@ def write_files(files: dict) -> None:
 def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: bool = True) -> list[Path]:
     """A run's files, as far as it got: curve.csv (one row per iteration), commands.csv (the
     starting command of every exploratory episode, from which any evaluation rule can be
-    recomputed), agent.pkl (once f is fitted) and result.json (once evaluated). Returns them."""
+    recomputed), agent.zip (once f is fitted) and result.json (once evaluated). Returns them."""
     per_iteration = agent.settings.episodes_per_iter
     files = {
         "curve.csv": csv_text(CURVE_COLUMNS, ([row[c] for c in CURVE_COLUMNS] for row in agent.history)),
@@ -1819,11 +1948,11 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
         files["result.json"] = json.dumps(result, indent=1) + "\n"  # last: a run is done once it is there
     saved = save_model and agent.model is not None
     if saved:
-        files = {"agent.pkl": agent_bytes(agent), **files}
+        files = {AGENT_FILE: agent_bytes(agent), **files}
     out.mkdir(parents=True, exist_ok=True)
     write_files({out / name: data for name, data in files.items()})
     if not saved:
-        (out / "agent.pkl").unlink(missing_ok=True)  # never an older run's agent beside this run's files
+        (out / AGENT_FILE).unlink(missing_ok=True)  # never an older run's agent beside this run's files
     return [out / name for name in files]
 
 
@@ -1965,7 +2094,7 @@ def cross_evaluate(agents: list[Agent]) -> list[dict]:
 
 
 def cross_pair(agent: Agent | Path, command_seed: int, command) -> dict:
-    """One (agent, command) pair of the cross-evaluation; `agent` may be its agent.pkl, so that
+    """One (agent, command) pair of the cross-evaluation; `agent` may be its agent.zip, so that
     on a cluster the pair runs as a task on a worker, which reads the agent from the shared folder."""
     if isinstance(agent, Path):
         agent = load_agent(agent, quiet=True)
@@ -2011,7 +2140,7 @@ def grid_cell(settings: Settings, out: Path, rules=None) -> tuple[Settings, dict
     kept. An exclusive lock on the run's folder keeps two grids on one --out from running the
     same run twice; the one that finds it taken leaves it to the other (result None).
     With `rules` (depths), the agent is also distilled (rules.txt, rules.csv): a finished run
-    without them is distilled from its agent.pkl, or trained again (the same agent) without one."""
+    without them is distilled from its agent.zip, or trained again (the same agent) without one."""
     limit_threads()
     run = run_dir(out, settings)
     run.mkdir(parents=True, exist_ok=True)
@@ -2023,9 +2152,9 @@ def grid_cell(settings: Settings, out: Path, rules=None) -> tuple[Settings, dict
         for stale in run.glob("*.tmp"):  # an attempt that died half-way (a killed worker, a power cut)
             stale.unlink()
         kept = stored_result(run / "result.json")
-        if kept is not None and (run / "agent.pkl").exists():  # finished before, or by another grid meanwhile
+        if kept is not None and (run / AGENT_FILE).exists():  # finished before, or by another grid meanwhile
             if rules and not (run / "rules.csv").exists():
-                distill_and_report(load_agent(run / "agent.pkl", quiet=True), rules, run, quiet=True)
+                distill_and_report(load_agent(run / AGENT_FILE, quiet=True), rules, run, quiet=True)
             return settings, kept
         return settings, run_one(settings, run, quiet=True, rules=rules)
 
@@ -2064,9 +2193,9 @@ def cross_evaluated(runs: list[Settings]) -> bool:
 
 
 def cross_evaluate_cell(out: Path, runs: list[Settings], client=None) -> None:
-    """The cell's agents (agent.pkl) cross-evaluated, into out/<env>/<learner>/cross.json. With a
+    """The cell's agents (agent.zip) cross-evaluated, into out/<env>/<learner>/cross.json. With a
     Dask `client`, each pair is a task on the cluster's workers; the pairs are the same either way."""
-    files = [run_dir(out, s) / "agent.pkl" for s in runs]
+    files = [run_dir(out, s) / AGENT_FILE for s in runs]
     if client is None:
         pairs = cross_evaluate([load_agent(f) for f in files])
     else:
@@ -2084,13 +2213,13 @@ def run_grid(
     through joblib's dask backend; `out` must then be a folder that they all see. With `rules`
     (depths), each agent is distilled too (see grid_cell).
 
-    Each run keeps its agent.pkl. As soon as a cell's seeds are all trained, and where it has
+    Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has
     one (see cross_evaluated), its cross-evaluation runs and is written: from then on the cell
     needs its agents no more, and its files hold all that the summaries read.
 
     Resumable: a run whose result.json exists is kept and skipped, so an interrupted grid
     continues where it stopped; a run cut off half-way starts again from its beginning. A kept
-    run whose agent.pkl is gone (a fresh clone: agents are not committed) is trained again if
+    run whose agent.zip is gone (a fresh clone: agents are not committed) is trained again if
     its cell still awaits its cross-evaluation: training is deterministic, so it is the same agent.
     """
     from joblib import Parallel, delayed, parallel_config
@@ -2107,7 +2236,7 @@ def run_grid(
             result = stored_result(run_dir(out, s.check()) / "result.json", quiet)
             if result is not None:
                 check_same_settings(result, s, run_dir(out, s) / "result.json")
-            lost = awaits_cross and not (run_dir(out, s) / "agent.pkl").exists()
+            lost = awaits_cross and not (run_dir(out, s) / AGENT_FILE).exists()
             if result is None or lost:
                 todo.append(s)
             elif rules and not (run_dir(out, s) / "rules.csv").exists():
@@ -2475,7 +2604,7 @@ def build_parser() -> argparse.ArgumentParser:
         "examples:\n"
         "  python udrl.py --env CartPole-v1 --learner rf\n"
         "  python udrl.py --env CartPole-v0 --learner et --iterations 100 --out runs/et\n"
-        "  python udrl.py --load runs/et/agent.pkl --eval-command 150 150\n"
+        "  python udrl.py --load runs/et/agent.zip --eval-command 150 150\n"
         "  python udrl.py --env CartPole-v0 Acrobot-v1 LunarLander-v3 --learner all --seeds 5 \\\n"
         "                 --jobs 2 --out results       # the paper's comparison (resumable)\n"
         "  python udrl.py --summarize results          # rebuild its tables and plots\n\n"
@@ -2497,9 +2626,17 @@ def build_parser() -> argparse.ArgumentParser:
             type={"int": int, "float": float}.get(kind, float if kind.startswith("tuple") else str),
         )
     parser.add_argument(
-        "--out", type=Path, metavar="DIR", help="write curve.csv, commands.csv, result.json and agent.pkl here"
+        "--out", type=Path, metavar="DIR", help="write curve.csv, commands.csv, result.json and agent.zip here"
     )
-    parser.add_argument("--load", type=Path, metavar="FILE", help="evaluate a saved agent.pkl instead of training")
+    parser.add_argument("--load", type=Path, metavar="FILE", help="evaluate a saved agent.zip instead of training")
+    parser.add_argument(
+        "--trust",
+        nargs="+",
+        default=(),
+        metavar="TYPE",
+        help="with --load: also trust these classes in the file (your own learner's, e.g. homework.MyTree); "
+        "scikit-learn's and udrl's are trusted, and a file that needs any other is refused",
+    )
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
     parser.add_argument(
         "--explain",
@@ -2558,7 +2695,14 @@ def main(argv: list[str] | None = None) -> int:
             check_out(args.out)
         if args.load is not None:
             evaluate_saved(
-                args.load, args.eval_command, args.eval_episodes, args.out, args.explain, args.quiet, args.rules
+                args.load,
+                args.eval_command,
+                args.eval_episodes,
+                args.out,
+                args.explain,
+                args.quiet,
+                args.rules,
+                args.trust,
             )
             return 0
         every = any(name.lower() == "all" for name in args.learner)
@@ -2593,10 +2737,12 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def evaluate_saved(path: Path, eval_command, episodes: int, out=None, explained=False, quiet=False, rules=None) -> dict:
+def evaluate_saved(
+    path: Path, eval_command, episodes: int, out=None, explained=False, quiet=False, rules=None, trusted=()
+) -> dict:
     """--load: evaluate a saved agent and report it; with `out`, write the evaluation's
     result.json there (and, if `explained`, the importances; with `rules`, the rules)."""
-    agent = load_agent(path, quiet)
+    agent = load_agent(path, quiet, trusted)
     if eval_command is not None:
         agent.settings.eval_command = tuple(eval_command)
     agent.settings.check()
@@ -2609,8 +2755,8 @@ def evaluate_saved(path: Path, eval_command, episodes: int, out=None, explained=
 
 
 if __name__ == "__main__":
-    # Run main() of the module `udrl`, not of `__main__`: a pickled agent then names its classes
-    # udrl.Agent, udrl.FlatForest, ..., and loads in any program that can import udrl.
+    # Run main() of the module `udrl`, not of `__main__`: a saved agent then names its classes
+    # udrl.SAMMERAdaBoost (a trusted type), and loads in any program that can import udrl.
     import udrl
 
     sys.exit(udrl.main())
