@@ -1253,9 +1253,20 @@ def test_pip_install_installs_the_module_and_a_udrl_command_and_nothing_else(tmp
     import shutil
 
     source = tmp_path / "source"  # a copy: building writes build/ and *.egg-info beside the sources
-    shutil.copytree(HERE, source, ignore=shutil.ignore_patterns(".venv", ".git", "results", "*.ipynb", "__pycache__"))
+    shutil.copytree(HERE, source, ignore=shutil.ignore_patterns(".venv*", ".git", "results", "*.ipynb", "__pycache__"))
     done = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "-w", str(tmp_path), str(source)],
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(tmp_path),
+            str(source),
+        ],
         capture_output=True,
         encoding="utf-8",
         timeout=300,

@@ -1527,8 +1527,9 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
     agent's evaluation command and episode seeds (`episodes`, default eval_episodes), so its
     return compares like with like with the agent's. Its agreement with the agent is measured
     on the states the rules visit and on those the agent visits. Its obedience error is the
-    agent's yardstick (obedience_error, 20 episodes for each of obedience_commands, the same
-    for the rules and for the agent; an agent without a buffer has none: NaN). Returns one row
+    agent's yardstick (obedience_error, 20 episodes for each of obedience_commands, or
+    `episodes` if fewer, the same for the rules and for the agent; an agent without a buffer
+    has none: NaN). Returns one row
     per depth (RULES_COLUMNS) and the trees. `distilling` goes to distill (rounds,
     episodes_per_round)."""
     s = agent.settings
@@ -1538,7 +1539,8 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
     on_agents = np.concatenate([episode_inputs(e, command, student) for e in agents_own])
     agent_mean = float(np.mean([e.total_return for e in agents_own]))
     commands = obedience_commands(agent) if agent.buffer is not None and len(agent.buffer) else None
-    agent_error = obedience_error(agent, commands, seed=seed) if commands else math.nan
+    sweep = min(20, n)  # episodes per obedience command: 20, or fewer if the evaluation has fewer
+    agent_error = obedience_error(agent, commands, sweep, seed) if commands else math.nan
     rows, trees = [], []
     for depth in depths:
         tree = distill(agent, depth, seed=seed, **distilling)
@@ -1554,7 +1556,7 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
                 "agent_return_mean": round(agent_mean, 2),
                 "agreement_on_rules_states": round(agreement(agent, tree, on_rules), 4),
                 "agreement_on_agent_states": round(agreement(agent, tree, on_agents), 4),
-                "obedience_error": round(obedience_error(rules_agent(tree, agent), commands, seed=seed), 2)
+                "obedience_error": round(obedience_error(rules_agent(tree, agent), commands, sweep, seed), 2)
                 if commands
                 else math.nan,
                 "agent_obedience_error": round(agent_error, 2),
