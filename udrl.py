@@ -610,13 +610,18 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
                 classes = np.arange(self.n_actions) if self.n_actions is not None else y
             self.classes_ = np.unique(classes)
             torch.manual_seed(self.random_state)
-            n_command = 2 if X.shape[1] > 2 else 0
-            self.net_ = CommandNet(X.shape[1] - n_command, len(self.classes_), n_command=n_command)
-            self.optimizer_ = torch.optim.Adam(self.net_.parameters(), lr=self.lr, foreach=True)  # faster, same numbers
+            self.make_network()
         unknown = np.setdiff1d(y, self.classes_)
         if len(unknown):
             raise ValueError(f"y has labels {unknown.tolist()} that are not in classes_ {self.classes_.tolist()}")
         return self.adam_step(X, y)
+
+    def make_network(self) -> None:
+        """A fresh network and its Adam for n_features_in_ inputs (the last two the command, if
+        there are more than two) and one output per class; drawn from torch's global seed."""
+        n_command = 2 if self.n_features_in_ > 2 else 0
+        self.net_ = CommandNet(self.n_features_in_ - n_command, len(self.classes_), n_command=n_command)
+        self.optimizer_ = torch.optim.Adam(self.net_.parameters(), lr=self.lr, foreach=True)  # faster, same numbers
 
     def adam_step(self, X: np.ndarray, y: np.ndarray) -> TorchBehaviour:
         """partial_fit's step without its checks, for a table that udrl made itself (fit_behaviour:
@@ -1721,16 +1726,13 @@ def agent_bytes(agent: Agent) -> bytes:
     }
     files = {}
     if isinstance(agent.model, TorchBehaviour):
-        net = agent.model.net_
         meta["network"] = {
             "params": agent.model.get_params(),
             "classes": agent.model.classes_.tolist(),
             "n_features_in": agent.model.n_features_in_,
-            "n_command": net.n_command,
-            "hidden": net.state_embedding[0].out_features,
         }
         weights = io.BytesIO()
-        torch.save({"net": net.state_dict(), "optimizer": agent.model.optimizer_.state_dict()}, weights)
+        torch.save({"net": agent.model.net_.state_dict(), "optimizer": agent.model.optimizer_.state_dict()}, weights)
         files["model.pt"] = weights.getvalue()
     elif agent.model is not None:
         import skops.io
@@ -1832,10 +1834,8 @@ def network_from(network: dict, state: dict) -> TorchBehaviour:
     """The fitted network again, from its parameters (agent.json) and its tensors (model.pt)."""
     model = TorchBehaviour(**network["params"])
     model.classes_, model.n_features_in_ = np.array(network["classes"]), network["n_features_in"]
-    n_command = network["n_command"]
-    model.net_ = CommandNet(model.n_features_in_ - n_command, len(model.classes_), network["hidden"], n_command)
+    model.make_network()
     model.net_.load_state_dict(state["net"])
-    model.optimizer_ = torch.optim.Adam(model.net_.parameters(), lr=model.lr, foreach=True)
     model.optimizer_.load_state_dict(state["optimizer"])
     return model
 
