@@ -1,5 +1,6 @@
 """The specification of udrl.py: each test states one behaviour in its name."""
 
+import ast
 import collections
 import contextlib
 import csv
@@ -52,10 +53,7 @@ def episode(rewards, actions=None, n_features=2):
 def random_episodes(env_id: str, n: int, seed: int) -> tuple:
     """n episodes of random play, made once per test process (Acrobot's take seconds)."""
     rng = np.random.default_rng(seed)
-    settings = udrl.Settings(env=env_id)
-    episodes, _ = udrl.collect_episodes(
-        udrl.make_envs(env_id, n, rng), None, (0.0, 1.0), 1.0, settings, rng, udrl.Stopwatch()
-    )
+    episodes, _ = udrl.collect_episodes(udrl.make_envs(env_id, n, rng), None, None, 1.0, rng)
     return tuple(episodes)
 
 
@@ -105,12 +103,19 @@ def test_default_settings_are_the_papers_protocol():
     s = udrl.Settings()
     assert (s.iterations, s.episodes_per_iter, s.buffer_size, s.last_few) == (500, 15, 700, 75)
     assert (s.epsilon, s.return_scale, s.horizon_scale, s.eval_episodes) == (0.2, 0.02, 0.02, 100)
-    assert s.warm_up_episodes == 50
-    assert udrl.Settings(learner="nn").warm_up_episodes == 260
-    assert s.exploration_rule == "epsilon"
-    assert udrl.Settings(learner="nn").exploration_rule == "sample"
-    assert udrl.Settings(learner="nn", exploration="epsilon").exploration_rule == "epsilon"
-    assert s.commands == "episode"
+    assert (s.warm_up, s.exploration) == (None, None)  # the learner's own, filled in by resolved
+    assert (udrl.resolved(s).warm_up, udrl.resolved(s).exploration) == (50, "epsilon")
+    nn = udrl.resolved(udrl.Settings(learner="NN"))
+    assert (nn.learner, nn.warm_up, nn.exploration) == ("nn", 260, "sample")
+    assert udrl.resolved(udrl.Settings(learner="nn", exploration="epsilon", warm_up=7)).exploration == "epsilon"
+    assert udrl.resolved(udrl.Settings(learner="nn", warm_up=7)).warm_up == 7
+    assert s.commands == "episode" and s.acting == "fast"
+
+
+def test_resolved_returns_a_copy_and_check_changes_nothing():
+    s = udrl.Settings(learner="XGBoost")
+    assert s.check() is s and s.learner == "XGBoost"
+    assert udrl.resolved(s).learner == "gb" and s.learner == "XGBoost" and s.warm_up is None
 
 
 # --- 2. The replay buffer ----------------------------------------------------------------
@@ -133,16 +138,25 @@ def test_buffer_best_k_are_the_k_highest_returns_best_first():
 # --- 3. SampleCommands -------------------------------------------------------------------
 
 
-def test_sample_command_horizon_is_mean_length_and_return_uniform_in_mean_to_mean_plus_std():
+def test_sample_commands_horizon_is_mean_length_and_return_uniform_in_mean_to_mean_plus_std():
     buffer = udrl.ReplayBuffer(capacity=10)
     for rewards in ([1] * 10, [1] * 20, [1] * 30, [-5] * 2):  # returns 10, 20, 30, -10
         buffer.add(episode(rewards))
-    rng = np.random.default_rng(0)
-    commands = np.array([udrl.sample_command(buffer, 3, rng) for _ in range(4000)])
+    d_r, d_h = udrl.sample_commands(buffer, 3, 4000, np.random.default_rng(0))
     mean, std = 20.0, np.std([10, 20, 30])  # the 3 best; the short bad episode is left out
-    assert np.all(commands[:, 1] == 20.0)
-    assert commands[:, 0].min() >= mean and commands[:, 0].max() <= mean + std
-    assert commands[:, 0].mean() == pytest.approx(mean + std / 2, abs=0.2)
+    assert d_r.shape == d_h.shape == (4000,) and np.all(d_h == 20.0)
+    assert d_r.min() >= mean and d_r.max() <= mean + std
+    assert d_r.mean() == pytest.approx(mean + std / 2, abs=0.2)
+
+
+def test_shared_commands_are_one_draw_repeated_and_the_draws_are_those_of_one_per_episode():
+    buffer = udrl.ReplayBuffer(capacity=10)
+    for rewards in ([1] * 10, [1] * 20, [1] * 30):
+        buffer.add(episode(rewards))
+    d_r, _ = udrl.sample_commands(buffer, 3, 5, np.random.default_rng(0), shared=True)
+    assert d_r.tolist() == [d_r[0]] * 5
+    each, _ = udrl.sample_commands(buffer, 3, 5, np.random.default_rng(0))
+    assert each[0] == d_r[0] and len(set(each.tolist())) == 5
 
 
 # --- 4. Train: segments and the table ----------------------------------------------------
@@ -168,14 +182,14 @@ def test_all_segments_of_the_toy_mdp_are_the_papers_table_1():
 
 
 def test_behaviour_table_scales_the_command_columns():
-    X, y = udrl.behaviour_table([(np.array([0.5, -0.5]), 100.0, 50, 1)], 0.02, 0.02)
+    X, y = udrl.behaviour_table([udrl.Segment(np.array([0.5, -0.5]), 100.0, 50, 1)], (0.02, 0.02))
     assert X.tolist() == [[0.5, -0.5, 2.0, 1.0]]
     assert y.tolist() == [1]
 
 
 def test_training_table_has_one_trailing_row_per_buffered_episode():
     episodes = [episode([1] * n) for n in (3, 5, 8)]
-    X, y = udrl.training_table(episodes, udrl.Settings(), np.random.default_rng(0))
+    X, y = udrl.training_table(episodes, (0.02, 0.02), np.random.default_rng(0))
     assert X.shape == (3, 4) and y.shape == (3,)
     # each row's horizon (unscaled) fits inside its own episode and its return equals it
     assert np.all(X[:, 3] / 0.02 <= [3, 5, 8])
@@ -202,7 +216,7 @@ def test_acting_subtracts_each_reward_from_d_r_and_floors_d_h_at_one():
     recorder = CommandRecorder()
     rng = np.random.default_rng(0)
     envs = udrl.make_envs("CartPole-v0", 1, rng)
-    (e,), steps = udrl.collect_episodes(envs, recorder, (5.0, 3.0), 0.0, udrl.Settings(), rng, udrl.Stopwatch())
+    (e,), steps = udrl.collect_episodes(envs, recorder, udrl.one_command((5.0, 3.0), 1), 0.0, rng)
     seen = np.array([c[0] for c in recorder.commands])
     T = len(e)
     assert steps == T > 4
@@ -231,14 +245,14 @@ class ReusedArrayEnv(gym.Env):
 
 def test_stored_states_are_copies_not_views_of_the_environments_array():
     rng = np.random.default_rng(0)
-    (e,), _ = udrl.collect_episodes([ReusedArrayEnv()], None, (0, 1), 1.0, udrl.Settings(), rng, udrl.Stopwatch())
+    (e,), _ = udrl.collect_episodes([ReusedArrayEnv()], None, None, 1.0, rng)
     assert e.states[:, 0].tolist() == [0, 1, 2, 3, 4, 5]
 
 
 def test_an_episode_ends_when_truncated_and_lockstep_episodes_keep_their_own_lengths():
     rng = np.random.default_rng(0)
     envs = [ReusedArrayEnv(), *udrl.make_envs("CartPole-v0", 2, rng)]
-    episodes, steps = udrl.collect_episodes(envs, None, (0, 1), 1.0, udrl.Settings(), rng, udrl.Stopwatch())
+    episodes, steps = udrl.collect_episodes(envs, None, None, 1.0, rng)
     assert len(episodes[0]) == 6
     assert steps == sum(len(e) for e in episodes)
     assert all(e.total_return == len(e) for e in episodes)
@@ -280,9 +294,13 @@ def test_every_learner_fits_on_a_udrl_table_and_acts_with_a_valid_action(name):
     buffer = random_buffer("Acrobot-v1", n=20)
     settings = udrl.Settings(env="Acrobot-v1", learner=name, nn_steps=3)
     rng = np.random.default_rng(0)
-    model = udrl.fit_behaviour(udrl.new_learner(name, 3, 0), buffer, settings, rng)
-    X, _ = udrl.training_table(buffer.episodes, settings, rng)
-    actions = udrl.greedy_actions(udrl.fast_policy(model), X)
+    model = udrl.new_learner(name, 3, 0)
+    if udrl.Learner(*udrl.LEARNERS[name]).incremental:
+        model = udrl.minibatch_steps(model, buffer.episodes, 3, 256, settings.scales, rng)
+    else:
+        model = udrl.fit_table(model, *udrl.training_table(buffer.episodes, settings.scales, rng))
+    X, _ = udrl.training_table(buffer.episodes, settings.scales, rng)
+    actions = udrl.greedy_actions(udrl.acting_policy(model), X)
     assert actions.shape == (20,) and set(actions) <= {0, 1, 2}
     assert model.predict_proba(X).sum(axis=1) == pytest.approx(np.ones(20))
 
@@ -292,25 +310,24 @@ def test_a_table_with_a_single_action_still_gives_a_behaviour_function(name):
     buffer = udrl.ReplayBuffer(10)
     for n in (3, 4):
         buffer.add(episode([1] * n, actions=[1] * n))
-    settings = udrl.Settings()
-    model = udrl.fit_behaviour(udrl.new_learner(name, 2, 0), buffer, settings, np.random.default_rng(0))
+    X, y = udrl.training_table(buffer.episodes, (0.02, 0.02), np.random.default_rng(0))
+    model = udrl.fit_table(udrl.new_learner(name, 2, 0), X, y)
     assert udrl.greedy_actions(model, np.zeros((2, 4))).tolist() == [1, 1]
 
 
 def test_the_network_carries_its_weights_over_from_one_fit_to_the_next():
     buffer = random_buffer(n=30)
-    settings = udrl.Settings(learner="nn", nn_steps=2)
     model = udrl.new_learner("nn", 2, 0)
-    udrl.fit_behaviour(model, buffer, settings, np.random.default_rng(0))
+    udrl.minibatch_steps(model, buffer.episodes, 2, 256, (0.02, 0.02), np.random.default_rng(0))
     net, weights = model.net_, model.net_.head[0].weight.detach().clone()
-    udrl.fit_behaviour(model, buffer, settings, np.random.default_rng(1))
+    udrl.minibatch_steps(model, buffer.episodes, 2, 256, (0.02, 0.02), np.random.default_rng(1))
     assert model.net_ is net and model.optimizer_.state_dict()["state"][0]["step"] == 4  # 2 + 2 steps
     assert not np.allclose(weights, model.net_.head[0].weight.detach())
 
 
 def test_xgboost_is_an_alias_of_gradient_boosting_and_unknown_learners_are_refused():
     assert udrl.learner_name("XGBoost") == "gb"
-    with pytest.raises(udrl.UdrlError, match="accepted: nn, rf, et, adaboost, adaboost-samme, gb, knn"):
+    with pytest.raises(udrl.UdrlError, match="accepted: nn, rf, et, adaboost, gb, knn, adaboost-samme"):
         udrl.learner_name("svm")
 
 
@@ -327,7 +344,7 @@ def test_flat_ensemble_probabilities_equal_scikit_learns_on_random_data(ensemble
     X, y = rng.normal(size=(300, 6)), rng.integers(n_classes, size=300)
     model = ensemble().set_params(n_estimators=30, random_state=0).fit(X, y)
     queries = rng.normal(size=(500, 6)) * 1.5
-    fast = udrl.fast_policy(model)
+    fast = udrl.acting_policy(model)
     assert isinstance(fast, udrl.FlatForest)
     np.testing.assert_array_equal(fast.predict_proba(queries), model.predict_proba(queries))
 
@@ -336,12 +353,12 @@ def test_flat_ensemble_probabilities_equal_scikit_learns_on_random_data(ensemble
 @pytest.mark.parametrize("ensemble", ENSEMBLES)
 def test_flat_ensemble_probabilities_equal_scikit_learns_on_udrl_tables(env_id, ensemble):
     buffer = random_buffer(env_id, n=40)
-    X, y = udrl.training_table(buffer.episodes, udrl.Settings(), np.random.default_rng(0))
+    X, y = udrl.training_table(buffer.episodes, (0.02, 0.02), np.random.default_rng(0))
     model = ensemble().set_params(random_state=0).fit(X, y)
-    fast = udrl.fast_policy(model)
+    fast = udrl.acting_policy(model)
     assert len(fast.classes_) == {"CartPole-v0": 2, "Acrobot-v1": 3, "LunarLander-v3": 4}[env_id]
     queries, _ = udrl.training_table(
-        random_buffer(env_id, n=40, seed=1).episodes, udrl.Settings(), np.random.default_rng(1)
+        random_buffer(env_id, n=40, seed=1).episodes, (0.02, 0.02), np.random.default_rng(1)
     )
     np.testing.assert_array_equal(fast.predict_proba(queries), model.predict_proba(queries))
 
@@ -427,7 +444,9 @@ def test_samme_r_stops_at_a_perfect_stump_and_its_flat_version_agrees():
     assert len(model.estimators_) == 1
     queries = np.array([[0.5], [2.5], [1.5]])
     assert model.predict(queries).tolist() == [0, 1, 0]
-    np.testing.assert_allclose(udrl.fast_policy(model).predict_proba(queries), model.predict_proba(queries), atol=1e-15)
+    np.testing.assert_allclose(
+        udrl.acting_policy(model).predict_proba(queries), model.predict_proba(queries), atol=1e-15
+    )
 
 
 # --- 7. The training loop, 8. evaluation, 9. saving --------------------------------------
@@ -445,6 +464,28 @@ def test_the_same_seed_gives_an_identical_curve_and_evaluation(name):
     assert runs[0]["eval_returns"] == runs[1]["eval_returns"]
 
 
+@pytest.mark.parametrize("name", ["rf", "et", "adaboost", "adaboost-samme", "nn"])
+def test_acting_with_the_fitted_model_itself_gives_the_same_curve_as_the_faster_policy(name):
+    fast = udrl.train(udrl.Agent(tiny(learner=name, iterations=4)))
+    itself = udrl.train(udrl.Agent(tiny(learner=name, iterations=4, acting="model")))
+    assert type(fast.policy) is not type(fast.model) and itself.policy is itself.model
+    assert strip_times(fast.history) == strip_times(itself.history)
+    assert fast.episode_commands == itself.episode_commands
+
+
+def test_a_learner_outside_the_papers_six_keeps_scikit_learns_check_of_its_parameters(monkeypatch):
+    monkeypatch.setitem(udrl.LEARNERS, "tiny-forest", (lambda: RandomForestClassifier(n_estimators=-3), "a mistake"))
+    with pytest.raises(ValueError, match="'n_estimators' parameter of RandomForestClassifier must be"):
+        udrl.train(udrl.Agent(tiny(learner="tiny-forest")))
+
+
+def test_an_episode_is_found_in_the_buffer_by_identity_not_by_its_arrays():
+    buffer = udrl.ReplayBuffer(5)
+    kept, twin = episode([1.0, 2.0]), episode([1.0, 2.0])
+    buffer.add(kept)
+    assert kept in buffer.episodes and twin not in buffer.episodes
+
+
 def test_different_seeds_give_different_curves():
     a, b = (udrl.train(udrl.Agent(tiny(seed=seed))) for seed in (1, 2))
     assert strip_times(a.history) != strip_times(b.history)
@@ -460,31 +501,33 @@ def test_history_records_one_row_per_iteration_with_growing_step_counts():
 
 def test_each_exploratory_episode_gets_its_own_return_and_all_share_the_horizon():
     agent = udrl.train(udrl.Agent(tiny(iterations=2)))
-    assert len(agent.commands) == 2 * 4  # iterations x episodes_per_iter
+    assert len(agent.episode_commands) == 2 * 4  # iterations x episodes_per_iter
     for row, start in zip(agent.history, (0, 4), strict=True):
-        d_r = [c[0] for c in agent.commands[start : start + 4]]
-        assert len(set(d_r)) == 4 and {c[1] for c in agent.commands[start : start + 4]} == {row["desired_horizon"]}
+        d_r = [c[0] for c in agent.episode_commands[start : start + 4]]
+        assert len(set(d_r)) == 4 and {c[1] for c in agent.episode_commands[start : start + 4]} == {
+            row["desired_horizon"]
+        }
         assert row["desired_return"] == pytest.approx(np.mean(d_r))  # curve.csv keeps their mean
 
 
 def test_with_commands_iteration_one_command_is_shared_by_an_iterations_episodes():
     agent = udrl.train(udrl.Agent(tiny(iterations=2, commands="iteration")))
     for row, start in zip(agent.history, (0, 4), strict=True):
-        assert agent.commands[start : start + 4] == [(row["desired_return"], row["desired_horizon"])] * 4
+        assert agent.episode_commands[start : start + 4] == [(row["desired_return"], row["desired_horizon"])] * 4
 
 
 def test_evaluation_command_is_max_steps_for_cartpole_and_the_given_command_overrides_every_rule():
     assert udrl.evaluation_command(udrl.Agent(udrl.Settings(env="CartPole-v0"))) == (200.0, 200.0)
     assert udrl.evaluation_command(udrl.Agent(udrl.Settings(env="CartPole-v1"))) == (500.0, 500.0)
     agent = udrl.Agent(udrl.Settings(env="Acrobot-v1", eval_command=(1.0, 2.0)))
-    agent.commands = [(-80.0, 82.0)] * 15
+    agent.episode_commands = [(-80.0, 82.0)] * 15
     assert udrl.evaluation_command(agent) == (1.0, 2.0)
 
 
 def test_the_script_rule_takes_the_most_common_cut_d_r_and_d_h_apart_over_the_last_100_iterations():
     agent = udrl.Agent(udrl.Settings(env="Acrobot-v1", episodes_per_iter=2))
-    agent.commands = [(-300.0, 300.0)] * 10  # older than the last 100 iterations (200 episodes)
-    agent.commands += [(-79.9, 82.7), (-79.2, 90.0)] * 40 + [(-75.5, 82.1)] * 60 + [(-60.0, 70.0)] * 60
+    agent.episode_commands = [(-300.0, 300.0)] * 10  # older than the last 100 iterations (200 episodes)
+    agent.episode_commands += [(-79.9, 82.7), (-79.2, 90.0)] * 40 + [(-75.5, 82.1)] * 60 + [(-60.0, 70.0)] * 60
     # d_r cut toward zero: -79 (80 times) beats -75 and -60 (60 each); d_h: 82 (100 times)
     assert udrl.evaluation_command(agent) == (-79.0, 82.0)
     agent.settings.eval_rule = "text"  # the joint mode of the last 100 episodes, rounded
@@ -494,7 +537,7 @@ def test_the_script_rule_takes_the_most_common_cut_d_r_and_d_h_apart_over_the_la
 def test_the_text_rule_takes_the_most_common_rounded_command_of_the_last_100_episodes():
     agent = udrl.Agent(udrl.Settings(env="Acrobot-v1", episodes_per_iter=15, eval_rule="text"))
     commands = [(-300.2, 290.0), (-80.4, 81.6), (-79.6, 82.4), (-90.0, 95.0), (-100.0, 90.0)]
-    agent.commands = [command for command in commands for _ in range(15)]  # 15 episodes each
+    agent.episode_commands = [command for command in commands for _ in range(15)]  # 15 episodes each
     # the last 100 episodes are the last 7 iterations' worth: (-80, 82) twice, the others once
     assert udrl.evaluation_command(agent) == (-80.0, 82.0)
 
@@ -503,7 +546,7 @@ def test_small_rewards_are_cut_to_two_significant_digits_so_the_command_is_one_t
     assert udrl.cut(np.array([-79.9, 82.7, 199.99, 10.0])).tolist() == [-79.0, 82.0, 199.0, 10.0]
     assert udrl.cut(np.array([0.38, 0.049, 7.25, -2.57, 0.0])).tolist() == [0.38, 0.049, 7.2, -2.5, 0.0]
     agent = udrl.Agent(udrl.Settings(env="FrozenLake-v1", episodes_per_iter=1))
-    agent.commands = [(0.38, 6.4), (0.386, 6.4), (0.71, 6.4)]  # whole numbers would make every d_r 0
+    agent.episode_commands = [(0.38, 6.4), (0.386, 6.4), (0.71, 6.4)]  # whole numbers would make every d_r 0
     assert udrl.evaluation_command(agent) == (0.38, 6.4)
 
 
@@ -547,7 +590,11 @@ def test_every_learners_agent_saved_as_data_and_loaded_plays_sweeps_and_distils_
     assert sorted(zipfile.ZipFile(tmp_path / "agent.zip").namelist()) == sorted(
         ["agent.json", "buffer.npz", "model.pt" if name == "nn" else "model.skops"]
     )
-    assert (loaded.settings, loaded.history, loaded.commands) == (agent.settings, agent.history, agent.commands)
+    assert (loaded.settings, loaded.history, loaded.episode_commands) == (
+        agent.settings,
+        agent.history,
+        agent.episode_commands,
+    )
     assert [e.total_return for e in loaded.buffer.episodes] == [e.total_return for e in agent.buffer.episodes]
     command = udrl.evaluation_command(agent)
     assert udrl.evaluate(loaded, command, 5, seed=3).tolist() == udrl.evaluate(agent, command, 5, seed=3).tolist()
@@ -663,7 +710,7 @@ def test_the_curves_moving_average_is_defined_from_the_first_iteration():
 @pytest.mark.parametrize("ensemble", [RandomForestClassifier, ExtraTreesClassifier, GradientBoostingClassifier])
 def test_path_importance_averaged_over_a_trees_training_samples_is_its_unnormalised_mdi(ensemble):
     buffer = random_buffer("Acrobot-v1", n=60)
-    X, y = udrl.training_table(buffer.episodes, udrl.Settings(), np.random.default_rng(0))
+    X, y = udrl.training_table(buffer.episodes, (0.02, 0.02), np.random.default_rng(0))
     model = ensemble(n_estimators=20, random_state=0).fit(X, y)
     for k, tree in enumerate(udrl.ensemble_trees(model)):
         # a forest's tree saw a bootstrap sample: each row weighted by how often it was drawn
@@ -705,9 +752,8 @@ def test_episode_inputs_rebuild_the_commands_that_f_was_given_while_acting():
     recorder = CommandRecorder()
     rng = np.random.default_rng(0)
     envs = udrl.make_envs("CartPole-v0", 1, rng)
-    settings = udrl.Settings()
-    (e,), _ = udrl.collect_episodes(envs, recorder, (12.0, 4.0), 0.0, settings, rng, udrl.Stopwatch())
-    X = udrl.episode_inputs(e, (12.0, 4.0), settings)
+    (e,), _ = udrl.collect_episodes(envs, recorder, udrl.one_command((12.0, 4.0), 1), 0.0, rng)
+    X = udrl.episode_inputs(e, (12.0, 4.0), (0.02, 0.02))
     np.testing.assert_allclose(X[:, -2:] / 0.02, np.vstack(recorder.commands))
     np.testing.assert_array_equal(X[:, :4], e.states)
 
@@ -968,8 +1014,8 @@ def test_the_python_api_refuses_the_settings_the_command_line_refuses(case):
 
 
 def test_settings_resolve_learner_aliases_and_case():
-    assert udrl.Settings(learner="XGBoost").check().learner == "gb"
-    assert udrl.Settings(learner="RF").check().learner == "rf"
+    assert udrl.resolved(udrl.Settings(learner="XGBoost")).learner == "gb"
+    assert udrl.resolved(udrl.Settings(learner="RF")).learner == "rf"
 
 
 CLI_MISTAKES = {
@@ -1021,9 +1067,7 @@ gym.register("NoTimeLimit-v0", entry_point=NoTimeLimit)
 
 def test_an_environment_without_a_time_limit_is_capped_at_1000_steps_or_at_max_steps(capsys):
     rng = np.random.default_rng(0)
-    (e,), _ = udrl.collect_episodes(
-        udrl.make_envs("NoTimeLimit-v0", 1, rng), None, (0, 1), 1.0, tiny(), rng, udrl.Stopwatch()
-    )
+    (e,), _ = udrl.collect_episodes(udrl.make_envs("NoTimeLimit-v0", 1, rng), None, None, 1.0, rng)
     assert len(e) == udrl.DEFAULT_MAX_STEPS == 1000
     result = udrl.run_one(tiny(env="NoTimeLimit-v0", max_steps=30, iterations=1), None, quiet=False)
     assert result["eval_returns"] == [30.0] * 5
@@ -1240,7 +1284,7 @@ def test_the_network_learns_its_classes_from_y_unless_told_the_number_of_actions
 
 def test_a_single_decision_tree_gives_per_state_importance():
     agent = udrl.train(udrl.Agent(tiny()))
-    X, y = udrl.training_table(agent.buffer.episodes, agent.settings, np.random.default_rng(0))
+    X, y = udrl.training_table(agent.buffer.episodes, agent.settings.scales, np.random.default_rng(0))
     tree = DecisionTreeClassifier(random_state=0).fit(X, y)
     mean, std = udrl.path_importance(tree, X)
     assert mean.shape == X.shape and np.all(std == 0)  # one tree: nothing to disagree with
@@ -1719,6 +1763,45 @@ def test_the_tutorials_text_types_no_duration_its_cells_print_the_measured_ones(
 # --- The tutorial ------------------------------------------------------------------------
 
 
+def tutorial_function(name: str):
+    """A function as the tutorial defines it in one of its cells, run here as the notebook runs it."""
+    notebook = json.loads(read(HERE / "tutorial.ipynb"))
+    (cell,) = [c for c in notebook["cells"] if "".join(c["source"]).startswith(f"def {name}(")]
+    code = "".join(cell["source"]).split("\n\n\n")[0]  # the definition, not the demonstration after it
+    namespace = {"np": np, "udrl": udrl}
+    exec(compile(code, "tutorial.ipynb", "exec"), namespace)
+    return namespace[name], code
+
+
+@pytest.mark.parametrize("name", ["rf", "nn"])
+def test_the_tutorials_algorithm_1_by_hand_gives_exactly_the_curve_of_train(name):
+    algorithm_1, code = tutorial_function("algorithm_1")
+    assert len(code.splitlines()) <= 40
+    settings = tiny(learner=name, iterations=4, warm_up=None if name == "nn" else 10)
+    trained = udrl.train(udrl.Agent(settings))
+    assert algorithm_1(settings) == [row["return_mean"] for row in trained.history]
+
+
+def test_the_algorithms_sections_use_no_name_before_it_is_defined():
+    source = read(HERE / "udrl.py")
+    tree = ast.parse(source)
+    end = source[: source.index("# 9. The network")].count("\n")  # sections 1-8 end on this line
+    assert end <= 810
+    defined = {}  # each module-level name: the line of its definition
+    for node in tree.body:
+        for target in node.targets if isinstance(node, ast.Assign) else [node]:
+            if isinstance(target, (ast.Name, ast.FunctionDef, ast.ClassDef)):
+                defined.setdefault(target.id if isinstance(target, ast.Name) else target.name, node.lineno)
+    ahead = sorted(
+        (node.id, node.lineno)
+        for top in tree.body
+        if 80 < top.lineno <= end
+        for node in ast.walk(top)
+        if isinstance(node, ast.Name) and isinstance(node.ctx, ast.Load) and defined.get(node.id, 0) > top.lineno
+    )
+    assert ahead == []
+
+
 def test_the_tutorial_runs_top_to_bottom_with_a_quick_budget(monkeypatch):
     import nbclient
     import nbformat
@@ -1753,14 +1836,14 @@ def test_benchmark_acting_against_physics_on_cartpole():
     say("\nlearner         sklearn ms/step   fast ms/step   env ms/step   sklearn/env   fast/env")
     for name in udrl.LEARNERS:
         agent = udrl.train(udrl.Agent(udrl.Settings(env="CartPole-v0", learner=name, iterations=20, seed=0)))
-        fast, timings = udrl.fast_policy(agent.model), {"sklearn": [], "fast": [], "env": []}
+        fast, timings = udrl.acting_policy(agent.model), {"sklearn": [], "fast": [], "env": []}
         rng = np.random.default_rng(1)
         envs = udrl.make_envs("CartPole-v0", 15, rng)
         for _ in range(10):
             obs = [env.reset(seed=int(rng.integers(2**31)))[0] for env in envs]
             running, d = list(range(15)), np.full(15, 200.0)
             while running:
-                X = udrl.command_inputs(np.array([obs[i] for i in running]), d[running], d[running], agent.settings)
+                X = udrl.behaviour_inputs([obs[i] for i in running], d[running], d[running], agent.settings.scales)
                 for label, policy in (("sklearn", agent.model), ("fast", fast)):
                     start = time.perf_counter()
                     actions = udrl.greedy_actions(policy, X)
@@ -1786,7 +1869,7 @@ def test_benchmark_the_networks_step_with_and_without_partial_fits_checks():
     which checks the table as scikit-learn does, against adam_step, which fit_behaviour calls
     on its own tables; medians of 5 repeats of 300 steps."""
     udrl.limit_threads()
-    X, y = udrl.training_table(random_buffer(n=256).episodes, udrl.Settings(), np.random.default_rng(0))
+    X, y = udrl.training_table(random_buffer(n=256).episodes, (0.02, 0.02), np.random.default_rng(0))
     model = udrl.TorchBehaviour(n_actions=2).partial_fit(X, y)
     micro = {}
     for label, step in (("partial_fit", model.partial_fit), ("adam_step", model.adam_step)):

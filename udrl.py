@@ -13,27 +13,29 @@ The module reads in the order of the paper's Algorithm 1 (Appendix), then what s
 
     1. Settings                      the protocol's hyperparameters, one place
     2. Episodes and the buffer       M: the highest-return episodes seen so far
-    3. SampleCommands                an exploratory command (d_r, d_h) from the best episodes
+    3. SampleCommands                exploratory commands (d_r, d_h) from the best episodes
     4. Train                         the supervised table, and refitting f on it
     5. CollectEpisode                acting with f (epsilon-greedy or sampled), episodes in lockstep
-    6. The learner registry          the paper's six behaviour functions
+    6. The learner registry          the behaviour functions, by name, and what acts for each
     7. The training loop             warm-up, then refit / sample / collect, repeated
     8. Evaluation                    greedy episodes with one fixed command (paper Table 3)
-       -- the algorithm ends here; the rest is how two learners work inside, and tooling --
-    9. SAMME.R                       AdaBoost as the paper ran it (scikit-learn has removed it)
-   10. Acting faster                 forests' probabilities without a Python call per tree
-   11. Why did it act?               per-state importance, and does the agent obey its command
-   12. The policy in a few rules     any agent distilled into one small decision tree (DAgger)
-   13. Saving and loading            one file per trained agent
-   14. One run, start to finish      train, evaluate, report, write the run's files
-   15. The comparison               the paper's grid, and the authors' cross-evaluation (Table 4)
-   16. The command line              python udrl.py --env CartPole-v1 --learner rf (--help: the flags)
+       -- the algorithm ends here; it uses nothing written below it --
+    9. The network                   the `nn` behaviour function (PyTorch), a scikit-learn classifier
+   10. SAMME.R                       AdaBoost as the paper ran it (scikit-learn has removed it)
+   11. Acting faster                 forests' probabilities without a Python call per tree
+   12. Why did it act?               per-state importance, and does the agent obey its command
+   13. The policy in a few rules     any agent distilled into one small decision tree (DAgger)
+   14. Saving and loading            one file per trained agent
+   15. One run, start to finish      train, evaluate, report, write the run's files
+   16. The comparison               the paper's grid, and the authors' cross-evaluation (Table 4)
+   17. The command line              python udrl.py --env CartPole-v1 --learner rf (--help: the flags)
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import csv
 import dataclasses
 import errno
@@ -49,6 +51,7 @@ import warnings
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -93,6 +96,8 @@ class Settings:
 
     Each field is also a command-line flag (--episodes-per-iter for episodes_per_iter), with
     this help text; `check` validates them, for the command line and the Python API alike.
+    Two fields default to None, "the learner's own": `resolved` (section 6) gives a run's
+    settings with each filled in, so that inside `train` every setting has one value.
     """
 
     env: str = setting("CartPole-v0", "Gymnasium environment id(s), discrete actions; the paper's is v0", metavar="ID")
@@ -103,7 +108,9 @@ class Settings:
     warm_up: int | None = setting(None, "random episodes before the first fit (default 50; 260 for nn, as the authors)")
     buffer_size: int = setting(700, "replay buffer: how many highest-return episodes it keeps")
     last_few: int = setting(75, "best episodes in the buffer that commands are sampled from (at most --buffer-size)")
-    epsilon: float = setting(0.2, "probability of a random action while training (0..1)", metavar="P")
+    epsilon: float = setting(
+        0.2, "probability of a random action while training (0..1); unused with --exploration sample", metavar="P"
+    )
     exploration: str | None = setting(
         None,
         "'epsilon' (random action with probability --epsilon) or 'sample' (draw from f's probabilities); "
@@ -120,11 +127,18 @@ class Settings:
     horizon_scale: float = setting(0.02, "d_h is multiplied by this before it enters f", metavar="X")
     segments: str = setting(
         "trailing",
-        "training rows: 'trailing' (one per episode, Algorithm 1) or 'all' (every segment)",
+        "training rows of a refit: 'trailing' (one per episode, Algorithm 1) or 'all' (every segment); "
+        "not for nn, which steps on minibatches of trailing segments",
         choices=("trailing", "all"),
     )
     nn_steps: int = setting(100, "nn only: Adam steps per iteration")
     nn_batch: int = setting(256, "nn only: episodes per Adam step, one segment each")
+    acting: str = setting(
+        "fast",
+        "what acts: 'fast' (f's probabilities, computed faster for forests, AdaBoost and nn: the same "
+        "numbers) or 'model' (f's own predict_proba, slower: to step into it in a debugger)",
+        choices=("fast", "model"),
+    )
     max_steps: int | None = setting(
         None, "cap episodes at N steps (default: the environment's time limit, or 1000 where it has none)"
     )
@@ -141,9 +155,14 @@ class Settings:
         None, "evaluate with this (d_r, d_h) instead of the rule", metavar=("R", "H")
     )
 
+    @property
+    def scales(self) -> tuple[float, float]:
+        """(return_scale, horizon_scale): what d_r and d_h are multiplied by in f's input."""
+        return self.return_scale, self.horizon_scale
+
     def check(self) -> Settings:
         """Raise UdrlError, naming the field and what is accepted, for a value no run can use;
-        resolve the learner's name (case, aliases). train() calls it, so every way in is checked."""
+        changes nothing. (The learner's name is checked by `resolved`, with the registry.)"""
 
         def refuse(name, accepted, value):
             raise UdrlError(f"--{name.replace('_', '-')} must be {accepted}, got {value!r}")
@@ -175,25 +194,7 @@ class Settings:
             command = tuple(self.eval_command)
             if len(command) != 2 or not all(math.isfinite(v) for v in command) or command[1] < 1:
                 refuse("eval_command", "two finite numbers R H with the horizon H at least 1", command)
-        self.learner = learner_name(self.learner)
         return self
-
-    @property
-    def warm_up_episodes(self) -> int:
-        """The authors' network samples batches of 256 episodes without replacement, so it
-        starts from 260 random episodes; every other learner starts from 50."""
-        if self.warm_up is not None:
-            return self.warm_up
-        return 260 if self.learner == "nn" else 50
-
-    @property
-    def exploration_rule(self) -> str:
-        """How training episodes explore. The paper's text says epsilon-greedy for every
-        learner; the authors' code, which produced its numbers, samples the network's actions
-        from its softmax and is epsilon-greedy for the others. The defaults follow the code."""
-        if self.exploration is not None:
-            return self.exploration
-        return "sample" if self.learner == "nn" else "epsilon"
 
 
 # =========================================================================================
@@ -201,7 +202,7 @@ class Settings:
 # =========================================================================================
 
 
-@dataclass
+@dataclass(eq=False)  # compared by identity: `episode in buffer.episodes` asks "this very episode?"
 class Episode:
     """One episode: states[t], actions[t] and rewards[t] for t = 0 .. T-1.
 
@@ -252,19 +253,22 @@ class ReplayBuffer:
 # =========================================================================================
 
 
-def sample_command(buffer: ReplayBuffer, last_few: int, rng: np.random.Generator) -> tuple[float, float]:
-    """SampleCommands(M) of Algorithm 1: an exploratory command for the next episodes.
+def sample_commands(
+    buffer: ReplayBuffer, last_few: int, n: int, rng: np.random.Generator, shared: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """SampleCommands(M) of Algorithm 1, for n episodes: arrays d_r and d_h, one per episode.
 
     Among the `last_few` best episodes in the buffer, d_h is their mean length and d_r is drawn
-    uniformly from [M, M + S], M and S being the mean and (population) standard deviation of
-    their returns. Asking for a little more than the best episodes achieved is what drives
-    improvement; as the buffer only improves, so do the commands.
+    uniformly from [R, R + sigma], R and sigma being the mean and (population) standard
+    deviation of their returns (the paper's R-bar and sigma_R). Asking for a little more than
+    the best episodes achieved is what drives improvement; as the buffer only improves, so do
+    the commands. Each episode draws its own d_r, or with `shared` all n get one draw.
     """
     best = buffer.best(last_few)
     returns = np.array([e.total_return for e in best])
-    d_h = float(np.mean([len(e) for e in best]))
-    d_r = float(rng.uniform(returns.mean(), returns.mean() + returns.std()))
-    return d_r, d_h
+    d_h = np.full(n, np.mean([len(e) for e in best]))
+    d_r = rng.uniform(returns.mean(), returns.mean() + returns.std(), size=1 if shared else n)
+    return np.repeat(d_r, n) if shared else d_r, d_h
 
 
 # =========================================================================================
@@ -272,7 +276,16 @@ def sample_command(buffer: ReplayBuffer, last_few: int, rng: np.random.Generator
 # =========================================================================================
 
 
-def trailing_segment(episode: Episode, rng: np.random.Generator) -> tuple[np.ndarray, float, int, int]:
+class Segment(NamedTuple):
+    """One training row: in `state`, the agent collected d_r in d_h steps, starting with `action`."""
+
+    state: np.ndarray
+    d_r: float
+    d_h: int
+    action: int
+
+
+def trailing_segment(episode: Episode, rng: np.random.Generator) -> Segment:
     """One training row from one episode, as Algorithm 1's Train makes it.
 
     Pick t1 uniformly in {0, ..., T-1} and let the segment run to the end (t2 = T). The row says:
@@ -281,10 +294,10 @@ def trailing_segment(episode: Episode, rng: np.random.Generator) -> tuple[np.nda
     that the last, often decisive, action of an episode can be learnt too.)
     """
     t1 = int(rng.integers(len(episode)))
-    return episode.states[t1], float(episode.rewards[t1:].sum()), len(episode) - t1, int(episode.actions[t1])
+    return Segment(episode.states[t1], float(episode.rewards[t1:].sum()), len(episode) - t1, int(episode.actions[t1]))
 
 
-def all_segments(episode: Episode) -> list[tuple[np.ndarray, float, int, int]]:
+def all_segments(episode: Episode) -> list[Segment]:
     """Every segment (t1, t2) with 0 <= t1 < t2 <= T as a row: the complete behaviour table.
 
     This is how the paper's Table 1 is made from the toy MDP of its Figure 1. There are
@@ -294,59 +307,59 @@ def all_segments(episode: Episode) -> list[tuple[np.ndarray, float, int, int]]:
     rows = []
     for t1 in range(len(episode)):
         for t2 in range(t1 + 1, len(episode) + 1):
-            rows.append((episode.states[t1], float(episode.rewards[t1:t2].sum()), t2 - t1, int(episode.actions[t1])))
+            rows.append(
+                Segment(episode.states[t1], float(episode.rewards[t1:t2].sum()), t2 - t1, int(episode.actions[t1]))
+            )
     return rows
 
 
-def behaviour_table(rows, return_scale: float, horizon_scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """Rows (state, d_r, d_h, action) -> X = [state, d_r * return_scale, d_h * horizon_scale], y.
+def behaviour_inputs(states, d_r, d_h, scales: tuple[float, float]) -> np.ndarray:
+    """f's input rows [state, d_r * return_scale, d_h * horizon_scale], one per state: the one
+    place they are built, for training and for acting alike. The scales bring the command to
+    roughly the range of the state (the protocol's 0.02)."""
+    states = np.asarray(states, dtype=np.float64).reshape(len(d_r), -1)
+    return np.column_stack([states, np.asarray(d_r) * scales[0], np.asarray(d_h) * scales[1]])
 
-    The scales bring the command to roughly the range of the state (the protocol's 0.02).
-    The same scaling is applied when acting (see `command_inputs`).
-    """
-    states = np.array([r[0] for r in rows], dtype=np.float64).reshape(len(rows), -1)
-    commands = np.array([[r[1] * return_scale, r[2] * horizon_scale] for r in rows]).reshape(len(rows), 2)
-    return np.hstack([states, commands]), np.array([r[3] for r in rows])
+
+def behaviour_table(rows: list[Segment], scales: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (state, d_r, d_h, action) -> the table X (behaviour_inputs), y (the actions)."""
+    d_r, d_h = [r.d_r for r in rows], [r.d_h for r in rows]
+    return behaviour_inputs([r.state for r in rows], d_r, d_h, scales), np.array([r.action for r in rows])
 
 
 def training_table(
-    episodes: list[Episode], settings: Settings, rng: np.random.Generator
+    episodes: list[Episode], scales: tuple[float, float], rng: np.random.Generator, segments: str = "trailing"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The table for one refit: one trailing segment per buffered episode (<= buffer_size rows),
-    or every segment of every episode when settings.segments == 'all'."""
-    if settings.segments == "all":
+    """Train(episodes) of Algorithm 1: one trailing segment per episode (<= buffer_size rows),
+    or every segment of every episode with segments='all'."""
+    if segments == "all":
         rows = [row for e in episodes for row in all_segments(e)]
     else:
         rows = [trailing_segment(e, rng) for e in episodes]
-    return behaviour_table(rows, settings.return_scale, settings.horizon_scale)
+    return behaviour_table(rows, scales)
 
 
-def fit_behaviour(model, buffer: ReplayBuffer, settings: Settings, rng: np.random.Generator):
-    """Train(episodes) and UpdateBehaviorFunction of Algorithm 1: returns the fitted f.
-
-    The scikit-learn learners are refit from scratch on a fresh table each iteration, as in
-    the authors' code. The network instead keeps its weights and takes `nn_steps` Adam steps,
-    each on `nn_batch` episodes drawn without replacement with one trailing segment each (the
-    authors' protocol; fewer while the buffer holds fewer episodes).
+def fit_table(model, X: np.ndarray, y: np.ndarray):
+    """UpdateBehaviorFunction of Algorithm 1 for a learner refit from scratch (every one but
+    the network, as in the authors' code): returns the fitted f.
 
     Edge case: a table with a single action (possible early, with few episodes) cannot be fit
     by every classifier (gradient boosting refuses it), so f then always predicts that action.
     """
-    if isinstance(model, TorchBehaviour):
-        batch = min(settings.nn_batch, len(buffer))
-        for _ in range(settings.nn_steps):
-            picked = rng.choice(len(buffer), size=batch, replace=False)
-            rows = [trailing_segment(buffer.episodes[i], rng) for i in picked]
-            X, y = behaviour_table(rows, settings.return_scale, settings.horizon_scale)
-            if hasattr(model, "net_"):
-                model.adam_step(X, y)  # udrl's own table: partial_fit's checks of it would cost a third of the step
-            else:
-                model.partial_fit(X, y)  # the first step makes the network
-        return model
-    X, y = training_table(buffer.episodes, settings, rng)
     if len(np.unique(y)) < 2:
         return DummyClassifier(strategy="most_frequent").fit(X, y)
     return model.fit(X, y)
+
+
+def minibatch_steps(model, episodes: list[Episode], steps: int, batch: int, scales, rng: np.random.Generator):
+    """UpdateBehaviorFunction for an incremental learner (the network): f keeps its weights and
+    takes `steps` partial_fit steps, each on `batch` episodes drawn without replacement with
+    one trailing segment each (the authors' protocol; fewer while fewer episodes are kept)."""
+    batch = min(batch, len(episodes))
+    for _ in range(steps):
+        picked = rng.choice(len(episodes), size=batch, replace=False)
+        model.partial_fit(*behaviour_table([trailing_segment(episodes[i], rng) for i in picked], scales))
+    return model
 
 
 # =========================================================================================
@@ -395,15 +408,18 @@ def make_env(env_id: str, max_steps: int | None = None, render_mode: str | None 
     return env
 
 
+def make_envs(env_id: str, n: int, rng: np.random.Generator, max_steps: int | None = None) -> list[gym.Env]:
+    """n copies of the environment, each with its own seeded action space (for random actions)."""
+    envs = [make_env(env_id, max_steps) for _ in range(n)]
+    for env in envs:
+        env.action_space.seed(int(rng.integers(2**31)))
+    return envs
+
+
 def encode_state(space: gym.Space, obs) -> np.ndarray:
     """An observation as a flat float vector, always a fresh copy (gymnasium.spaces.flatten):
     Box -> flattened, Discrete -> one-hot, Tuple and Dict -> their parts', concatenated."""
     return np.asarray(gym.spaces.flatten(space, obs), dtype=np.float32)  # flatten makes a new array
-
-
-def command_inputs(states: np.ndarray, d_r: np.ndarray, d_h: np.ndarray, settings: Settings) -> np.ndarray:
-    """The behaviour function's input rows [state, d_r * return_scale, d_h * horizon_scale]."""
-    return np.column_stack([states, d_r * settings.return_scale, d_h * settings.horizon_scale])
 
 
 def greedy_actions(policy, X: np.ndarray) -> np.ndarray:
@@ -439,49 +455,53 @@ class Stopwatch:
     def __init__(self):
         self.seconds = collections.defaultdict(float)
 
+    @contextlib.contextmanager
     def __call__(self, name: str):
-        self._name = name
-        return self
+        start = time.perf_counter()
+        yield
+        self.seconds[name] += time.perf_counter() - start
 
-    def __enter__(self):
-        self._start = time.perf_counter()
 
-    def __exit__(self, *exc):
-        self.seconds[self._name] += time.perf_counter() - self._start
+def one_command(command: tuple[float, float], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """One command (d_r, d_h) for n episodes, as collect_episodes takes commands: two arrays."""
+    return np.full(n, float(command[0])), np.full(n, float(command[1]))
 
 
 def collect_episodes(
     envs: list[gym.Env],
     policy,
-    command: tuple[float, float],
+    commands: tuple[np.ndarray, np.ndarray] | None,
     epsilon: float,
-    settings: Settings,
     rng: np.random.Generator,
-    watch: Stopwatch,
+    scales: tuple[float, float] = (0.02, 0.02),
     sample: bool = False,
+    watch: Stopwatch | None = None,
 ) -> tuple[list[Episode], int]:
     """CollectEpisode(d_r, d_h) of Algorithm 1 for len(envs) episodes at once, in lockstep.
 
-    Each environment plays one episode. At every step the states of all still-running
-    episodes go to the behaviour function in ONE call (calling it once per environment would
-    cost len(envs) times as much: for a forest, a call costs milliseconds whatever the batch).
-    Each episode then acts epsilon-greedily: a random action with probability epsilon, else
-    f's most probable action (so only the episodes that act greedily this step are sent to f).
-    With `sample=True` every episode instead draws its action from f's probabilities and
-    epsilon is not used. `policy=None` acts at random (the warm-up).
+    `commands` is (d_r, d_h): two arrays, episode i starting with d_r[i] and d_h[i] (see
+    sample_commands, one_command). Each environment plays one episode. At every step the
+    states of all still-running episodes go to the behaviour function in ONE call (calling it
+    once per environment would cost len(envs) times as much: for a forest, a call costs
+    milliseconds whatever the batch). Each episode then acts epsilon-greedily: a random action
+    with probability epsilon, else f's most probable action (so only the episodes that act
+    greedily this step are sent to f). With `sample=True` every episode instead draws its
+    action from f's probabilities and epsilon is not used. `policy=None` acts at random (the
+    warm-up; `commands` may then be None). `scales` are the command's (Settings.scales), and
+    `watch` adds up the time spent acting and in the environment.
 
     After each step the command is updated as in the paper: d_r <- d_r - r (the return still
     to collect) and d_h <- max(d_h - 1, 1) (the horizon never reaches zero, so a late episode
     still asks for "the rest in one step"). An episode ends when the environment says
     terminated or truncated (time limit); it is not reset, so no step of a next episode leaks in.
 
-    `command` is (d_r, d_h); each may also be an array, one starting value per environment.
-
     Returns the episodes, in the order of envs, and the number of environment steps taken.
     """
     n = len(envs)
-    d_r = np.full(n, command[0], dtype=np.float64)
-    d_h = np.full(n, command[1], dtype=np.float64)
+    watch = watch or Stopwatch()
+    d_r, d_h = (np.zeros(n), np.ones(n)) if commands is None else (np.array(c, dtype=np.float64) for c in commands)
+    if d_r.shape != (n,) or d_h.shape != (n,):
+        raise ValueError(f"commands must be two arrays of {n} values (one per environment), got {d_r.shape}")
     obs = [encode_state(env.observation_space, env.reset(seed=int(rng.integers(2**31)))[0]) for env in envs]
     states, actions, rewards = ([[] for _ in range(n)] for _ in range(3))
     running = list(range(n))
@@ -494,7 +514,7 @@ def collect_episodes(
             explore = rng.random(len(running)) < epsilon
             asked = [i for j, i in enumerate(running) if not explore[j]] if policy is not None else []
         if asked:
-            X = command_inputs(np.array([obs[i] for i in asked]), d_r[asked], d_h[asked], settings)
+            X = behaviour_inputs([obs[i] for i in asked], d_r[asked], d_h[asked], scales)
             with watch("act"):
                 found = sampled_actions(policy, X, rng) if sample else greedy_actions(policy, X)
                 chosen = dict(zip(asked, found, strict=True))
@@ -520,17 +540,275 @@ def collect_episodes(
     return episodes, steps
 
 
-def make_envs(env_id: str, n: int, rng: np.random.Generator, max_steps: int | None = None) -> list[gym.Env]:
-    """n copies of the environment, each with its own seeded action space (for random actions)."""
-    envs = [make_env(env_id, max_steps) for _ in range(n)]
-    for env in envs:
-        env.action_space.seed(int(rng.integers(2**31)))
-    return envs
-
-
 # =========================================================================================
 # 6. The learner registry
 # =========================================================================================
+
+
+class Learner(NamedTuple):
+    """A registered behaviour function. `make()` gives an unfitted classifier with scikit-learn's
+    API; `about` is its line in --help; `incremental`: refit anew each iteration (fit_table), or
+    kept and stepped on (minibatch_steps); `defaults`: its values for settings left at None."""
+
+    make: object
+    about: str
+    incremental: bool = False
+    defaults: dict | None = None
+
+
+# The paper's learners that scikit-learn has, with its defaults, as in the paper (100 trees,
+# k = 5). The other two, the network (nn) and SAMME.R AdaBoost (removed from scikit-learn), are
+# udrl's own classes; each is added where it is written, as your own can be (see the README):
+#     udrl.LEARNERS["tree"] = (DecisionTreeClassifier, "a single decision tree")
+LEARNERS = {
+    "rf": Learner(RandomForestClassifier, "random forest"),
+    "et": Learner(ExtraTreesClassifier, "extremely randomized trees (extra-trees)"),
+    "gb": Learner(GradientBoostingClassifier, "gradient boosting, the paper's 'XGBoost' (alias: xgboost)"),
+    "knn": Learner(KNeighborsClassifier, "k-nearest neighbours, k = 5"),
+}
+ALIASES = {"xgboost": "gb"}
+PAPER_LEARNERS = ["nn", "rf", "et", "adaboost", "gb", "knn"]  # what --learner all runs
+
+
+def learner_names() -> list[str]:
+    """The registered learners' names: the paper's six first, in the paper's order."""
+    return [*(n for n in PAPER_LEARNERS if n in LEARNERS), *(n for n in LEARNERS if n not in PAPER_LEARNERS)]
+
+
+def learner_name(name: str) -> str:
+    """A learner's registry name, aliases resolved; UdrlError for an unknown one."""
+    name = ALIASES.get(name.lower(), name.lower())
+    if name not in LEARNERS:
+        raise UdrlError(f"unknown learner {name!r}; accepted: {', '.join(learner_names())} (xgboost = gb)")
+    return name
+
+
+def new_learner(name: str, n_actions: int, random_state: int):
+    """A fresh, unfitted behaviour function: the registry's factory called without arguments,
+    then given `random_state` and `n_actions` where it has such parameters (its get_params).
+    KNN has no random_state (it is deterministic). "XGBoost" in the paper is scikit-learn's
+    GradientBoostingClassifier, not the xgboost package."""
+    model = Learner(*LEARNERS[name]).make()
+    wanted = {"random_state": random_state, "n_actions": n_actions}
+    return model.set_params(**{key: value for key, value in wanted.items() if key in model.get_params()})
+
+
+def resolved(settings: Settings) -> Settings:
+    """The settings a run uses (a copy): checked, the learner's name as registered, and each
+    setting left at None given its value: 50 warm-up episodes and epsilon-greedy exploration,
+    or the learner's own (the network: 260 and 'sample', as the authors' code; the paper's text
+    says epsilon-greedy for all). A learner without predict_proba cannot sample: refused."""
+    s = settings.check()
+    name = learner_name(s.learner)
+    learner = Learner(*LEARNERS[name])
+    own = {"warm_up": 50, "exploration": "epsilon", **(learner.defaults or {})}
+    s = dataclasses.replace(s, learner=name, **{k: v for k, v in own.items() if getattr(s, k) is None})
+    if s.exploration == "sample" and not hasattr(learner.make(), "predict_proba"):
+        raise UdrlError(
+            f"--exploration sample draws actions from f's probabilities, and {type(learner.make()).__name__} "
+            "has no predict_proba: use --exploration epsilon"
+        )
+    return s
+
+
+# What acts for a fitted f, by its class: f itself, unless a faster object with the same
+# probabilities is registered here (udrl's, for forests, AdaBoost and the network).
+FASTER_POLICIES = {}
+
+
+def acting_policy(model, acting: str = "fast"):
+    """What acts for the fitted `model`: with acting='fast', the faster equivalent registered
+    for its class (or a parent class) in FASTER_POLICIES, if any; else the model itself."""
+    if acting == "fast":
+        for cls in type(model).__mro__:
+            if cls in FASTER_POLICIES:
+                return FASTER_POLICIES[cls](model)
+    return model
+
+
+# =========================================================================================
+# 7. The training loop
+# =========================================================================================
+
+
+@dataclass
+class Agent:
+    """A behaviour function and how it was made: what `train` fills in and `save_agent` keeps.
+
+    settings: as given, the learner's name as registered (resolved(settings): the values used)
+    model:    the fitted behaviour function (scikit-learn API), None before the first fit
+    policy:   what acts: acting_policy(model, settings.acting)
+    history:  one dict per iteration (see CURVE_COLUMNS)
+    episode_commands: the starting command (d_r, d_h) of every exploratory episode, in order
+    buffer:   the replay buffer as training left it, for inspection (agent.buffer.best(5))
+    """
+
+    settings: Settings
+    model: object = None
+    policy: object = None
+    history: list = field(default_factory=list)
+    episode_commands: list = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)
+    env_steps: int = 0
+    buffer: ReplayBuffer | None = None
+
+
+CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "desired_horizon", "env_steps", "seconds"]
+
+
+def train(agent: Agent, progress=None) -> Agent:
+    """Algorithm 1: warm-up, then `iterations` times: refit f, sample commands, collect.
+
+    Fills in agent.model, agent.policy and agent.history as it goes, so an interrupted run
+    (Ctrl-C) holds all learnt so far. `progress(agent)` is called after each iteration.
+
+    Each exploratory episode gets its own command (settings.commands == 'episode'), as in the
+    authors' code. Departure: their code samples each command from a buffer that already
+    holds the episodes before it; here an iteration's episodes run in lockstep
+    (collect_episodes), so all their commands come from the buffer as the iteration starts.
+    They share d_h (the best episodes' mean length) and differ in d_r. With 'iteration', one
+    command is shared by all (on CartPole-v0: lower for rf, gb, adaboost; see results/).
+
+    scikit-learn's check of a learner's parameters at every fit is skipped for the paper's six
+    (valid, and ~10% of a gb, adaboost or knn refit); any other keeps it, and its messages.
+    """
+    s = resolved(agent.settings)
+    agent.settings = dataclasses.replace(agent.settings, learner=s.learner)  # kept: None stays "the learner's"
+    learner = Learner(*LEARNERS[s.learner])
+    rng = np.random.default_rng(s.seed)
+    watch = Stopwatch()
+    agent.seconds = watch.seconds
+    start = time.perf_counter()
+    envs = make_envs(s.env, s.episodes_per_iter, rng, s.max_steps)
+    n_actions = envs[0].action_space.n
+    agent.buffer = buffer = ReplayBuffer(s.buffer_size)
+
+    warm_envs = make_envs(s.env, s.warm_up, rng, s.max_steps)
+    episodes, steps = collect_episodes(warm_envs, None, None, 1.0, rng, s.scales, watch=watch)
+    agent.env_steps += steps
+    for episode in episodes:
+        buffer.add(episode)
+
+    # Algorithm 1 starts from f with random parameters. Only an incremental f keeps them; the
+    # others start anew each iteration, yet the seed is drawn for every learner: results/ was
+    # made with this draw, and without it every later random number would shift.
+    first_seed = int(rng.integers(2**31))
+    model = new_learner(s.learner, n_actions, first_seed) if learner.incremental else None
+    sample = s.exploration == "sample"
+    with sklearn.config_context(skip_parameter_validation=s.learner in PAPER_LEARNERS):
+        for iteration in range(1, s.iterations + 1):
+            if not learner.incremental:
+                model = new_learner(s.learner, n_actions, int(rng.integers(2**31)))
+            with watch("fit"):
+                if learner.incremental:
+                    model = minibatch_steps(model, buffer.episodes, s.nn_steps, s.nn_batch, s.scales, rng)
+                else:
+                    model = fit_table(model, *training_table(buffer.episodes, s.scales, rng, s.segments))
+                agent.model, agent.policy = model, acting_policy(model, s.acting)
+            d_r, d_h = sample_commands(buffer, s.last_few, len(envs), rng, shared=s.commands == "iteration")
+            episodes, steps = collect_episodes(envs, agent.policy, (d_r, d_h), s.epsilon, rng, s.scales, sample, watch)
+            agent.env_steps += steps
+            for episode in episodes:
+                buffer.add(episode)
+            returns = [e.total_return for e in episodes]
+            # an iteration's commands and its curve row are kept together, once its episodes are
+            # done: interrupted halfway, commands.csv and curve.csv describe the same iterations
+            agent.episode_commands += list(zip(d_r.tolist(), d_h.tolist(), strict=True))
+            agent.history.append(
+                dict(
+                    iteration=iteration,
+                    return_mean=float(np.mean(returns)),
+                    return_std=float(np.std(returns)),
+                    desired_return=float(d_r[0] if s.commands == "iteration" else np.mean(d_r)),  # [0]: exact
+                    desired_horizon=float(d_h[0]),  # the same for every episode
+                    env_steps=agent.env_steps,
+                    seconds=time.perf_counter() - start,
+                )
+            )
+            if progress is not None:
+                progress(agent)
+    return agent
+
+
+# =========================================================================================
+# 8. Evaluation
+# =========================================================================================
+
+
+def fixed_command(env_id: str) -> bool:
+    """CartPole is evaluated with (max steps, max steps), whatever the agent was asked in training."""
+    return env_id.startswith("CartPole")
+
+
+def cut(values: np.ndarray) -> np.ndarray:
+    """Values cut toward zero to whole numbers, as the authors' script does (`astype(int)`).
+
+    Edge case: below 10 in magnitude they are cut to two significant digits instead. Where an
+    episode's return is small (FrozenLake's lies in [0, 1]) whole numbers would turn every
+    d_r the agent was asked for into 0, a command it never saw.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    step = np.minimum(1.0, 10.0 ** (np.floor(np.log10(np.maximum(np.abs(v), 1e-9))) - 1))
+    return np.round(np.trunc(np.round(v / step, 6)) * step, 9)
+
+
+def most_common(values: np.ndarray) -> float:
+    """The mode; among equally common values, the smallest (as numpy's unique and scipy's mode)."""
+    found, counts = np.unique(values, return_counts=True)
+    return float(found[np.argmax(counts)])
+
+
+def evaluation_command(agent: Agent) -> tuple[float, float]:
+    """The fixed command (d_r, d_h) of the final evaluation (paper Table 3).
+
+    CartPole: (max steps, max steps), the most the environment can give (200 for v0).
+    Otherwise, from the starting commands of the last exploratory episodes, so that the agent
+    is asked for something it was asked for in training:
+      'script' (default): the rule of the authors' inference script, which produced the paper's
+          Table 3: over the last 100 iterations' episodes (1,500), the most common d_r and,
+          separately, the most common d_h, each cut to a whole number (see `cut`);
+      'text':   the paper's text: the most common command (d_r, d_h), rounded, of the last 100
+          episodes; ties go to the most recent.
+    settings.eval_command, if set, overrides both.
+    """
+    s = agent.settings
+    if s.eval_command is not None:
+        return tuple(float(v) for v in s.eval_command)
+    if fixed_command(s.env):
+        horizon = float(s.max_steps or gym.spec(s.env).max_episode_steps)
+        return horizon, horizon
+    if s.eval_rule == "script":
+        recent = np.array(agent.episode_commands[-100 * s.episodes_per_iter :])
+        return most_common(cut(recent[:, 0])), most_common(cut(recent[:, 1]))
+    recent = [(round(d_r), round(d_h)) for d_r, d_h in agent.episode_commands[-100:]]
+    counts = collections.Counter(recent)
+    best = max(counts.values())
+    latest = next(c for c in reversed(recent) if counts[c] == best)
+    return float(latest[0]), float(latest[1])
+
+
+def greedy_episodes(agent: Agent, command: tuple[float, float], episodes: int, seed: int) -> list[Episode]:
+    """Greedy episodes (epsilon = 0) with one fixed command, all in lockstep."""
+    rng = np.random.default_rng(seed)
+    envs = make_envs(agent.settings.env, episodes, rng, agent.settings.max_steps)
+    found, _ = collect_episodes(envs, agent.policy, one_command(command, episodes), 0.0, rng, agent.settings.scales)
+    for env in envs:
+        env.close()
+    return found
+
+
+def evaluate(agent: Agent, command: tuple[float, float], episodes: int, seed: int) -> np.ndarray:
+    """The returns of `episodes` greedy episodes with one fixed command (see greedy_episodes)."""
+    return np.array([e.total_return for e in greedy_episodes(agent, command, episodes, seed)])
+
+
+# =========================================================================================
+# 9. The network: the `nn` behaviour function
+# =========================================================================================
+
+# The algorithm ends above. What follows are the two of the paper's learners that scikit-learn
+# does not have (the network, SAMME.R AdaBoost), faster acting for the tree ensembles, then the
+# tooling around it: importance, rules, saving, whole runs, the comparison grid and the command line.
 
 
 class CommandNet(torch.nn.Module):
@@ -591,8 +869,8 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
     Its classes are learnt from y, as a scikit-learn classifier's are (or from partial_fit's
     `classes` on the first call), unless `n_actions` is given, as UDRL gives it: then classes_
     is every action 0 .. n_actions - 1, seen in y or not, one output each. The last two inputs
-    are the command (d_r, d_h). `fit` (for scikit-learn's tools; UDRL's loop calls partial_fit)
-    starts a fresh network and makes `max_iter` passes over X in minibatches of `batch_size`.
+    are the command (d_r, d_h). `fit` (for scikit-learn's tools; UDRL's loop calls partial_fit,
+    see minibatch_steps) starts a fresh network and makes `max_iter` passes over X in minibatches of `batch_size`.
     """
 
     def __init__(self, n_actions=None, lr=1e-3, max_iter=100, batch_size=256, random_state=0):
@@ -603,8 +881,15 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         self.random_state = random_state
 
     def partial_fit(self, X, y, classes=None) -> TorchBehaviour:
+        """One Adam step on the minibatch X, y (the first call makes the network).
+
+        Edge case, for speed: scikit-learn's checks of a table cost a third of a step. A table
+        that cannot fail them, as udrl makes it (a finite 2-d float64 array with
+        n_features_in_ columns, one whole-number label per row), skips them after the first
+        call; any other goes through them (checked_table) and gets their messages."""
         first = not hasattr(self, "net_")
-        X, y = checked_table(self, X, y, reset=first)
+        if first or not self.plain_table(X, y):
+            X, y = checked_table(self, X, y, reset=first)
         if first:
             if classes is None:
                 classes = np.arange(self.n_actions) if self.n_actions is not None else y
@@ -616,6 +901,20 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
             raise ValueError(f"y has labels {unknown.tolist()} that are not in classes_ {self.classes_.tolist()}")
         return self.adam_step(X, y)
 
+    def plain_table(self, X, y) -> bool:
+        """Is X, y a table that scikit-learn's checks would pass as it is (see partial_fit)?"""
+        return (
+            type(X) is np.ndarray
+            and X.dtype == np.float64
+            and X.ndim == 2
+            and X.shape[1] == self.n_features_in_
+            and 0 < len(X)
+            and type(y) is np.ndarray
+            and y.dtype.kind in "iu"
+            and y.shape == (len(X),)
+            and bool(np.isfinite(X).all())
+        )
+
     def make_network(self) -> None:
         """A fresh network and its Adam for n_features_in_ inputs (the last two the command, if
         there are more than two) and one output per class; drawn from torch's global seed."""
@@ -624,8 +923,7 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         self.optimizer_ = torch.optim.Adam(self.net_.parameters(), lr=self.lr, foreach=True)  # faster, same numbers
 
     def adam_step(self, X: np.ndarray, y: np.ndarray) -> TorchBehaviour:
-        """partial_fit's step without its checks, for a table that udrl made itself (fit_behaviour:
-        the checks cost a third of a step), once partial_fit has made the network."""
+        """partial_fit's step, on a checked table, once partial_fit has made the network."""
         self.net_.train()
         logits = self.net_(torch.as_tensor(X, dtype=torch.float32))
         loss = torch.nn.functional.cross_entropy(logits, torch.as_tensor(np.searchsorted(self.classes_, y)))
@@ -655,243 +953,35 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         return self.probabilities(checked_inputs(self, X))
 
     def probabilities(self, X: np.ndarray) -> np.ndarray:
-        """predict_proba without its checks of X (for acting, see fast_policy)."""
+        """predict_proba without its checks of X (for acting: NetPolicy)."""
         self.net_.eval()
         with torch.no_grad():
             return torch.softmax(self.net_(torch.as_tensor(X, dtype=torch.float32)), dim=1).numpy()
 
 
-def new_learner(name: str, n_actions: int, random_state: int):
-    """A fresh, unfitted behaviour function: the registry's factory called without arguments,
-    then given `random_state` and `n_actions` where it has such parameters (its get_params).
+class NetPolicy:
+    """The fitted network acting: its probabilities without predict_proba's checks of the
+    input (pytest -m bench -s -k acting, CartPole-v0: 0.44 ms a lockstep step with them,
+    0.27 ms without)."""
 
-    scikit-learn's defaults throughout, as in the paper (100 trees, 50 boosting rounds, k = 5);
-    KNN has no random_state (it is deterministic). "XGBoost" in the paper is scikit-learn's
-    GradientBoostingClassifier, not the xgboost package.
-    """
-    model = LEARNERS[name][0]()
-    wanted = {"random_state": random_state, "n_actions": n_actions}
-    return model.set_params(**{key: value for key, value in wanted.items() if key in model.get_params()})
+    def __init__(self, model: TorchBehaviour):
+        self.model, self.classes_ = model, model.classes_
 
-
-def samme_adaboost() -> AdaBoostClassifier:
-    """scikit-learn's AdaBoost with SAMME: its default from scikit-learn 1.6 on; before 1.6 the
-    default was SAMME.R (the paper's, see SAMMERAdaBoost), so it is asked for by name there."""
-    model = AdaBoostClassifier()
-    if model.get_params().get("algorithm") == "SAMME.R":
-        model.set_params(algorithm="SAMME")
-    return model
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        return self.model.probabilities(X)
 
 
-# name -> (factory of an unfitted scikit-learn classifier, what it is); what acts for a fitted one
-# is fast_policy(f) (section 10: the same probabilities, faster). To add your own, e.g.
-#     udrl.LEARNERS["tree"] = (DecisionTreeClassifier, "a single decision tree")
-# then udrl.main(["--learner", "tree"]) or train(Agent(Settings(learner="tree"))) (see the README).
-LEARNERS = {
-    "nn": (TorchBehaviour, "neural network (PyTorch), weights carried over between iterations"),
-    "rf": (RandomForestClassifier, "random forest"),
-    "et": (ExtraTreesClassifier, "extremely randomized trees (extra-trees)"),
-    # SAMMERAdaBoost is written after the algorithm (section 9); the lambda finds it when called
-    "adaboost": (lambda: SAMMERAdaBoost(), "AdaBoost (SAMME.R) with decision stumps, as the paper ran it"),
-    "adaboost-samme": (samme_adaboost, "scikit-learn's AdaBoost (SAMME), which has replaced SAMME.R"),
-    "gb": (GradientBoostingClassifier, "gradient boosting, the paper's 'XGBoost' (alias: xgboost)"),
-    "knn": (KNeighborsClassifier, "k-nearest neighbours, k = 5"),
-}
-ALIASES = {"xgboost": "gb"}
-PAPER_LEARNERS = ["nn", "rf", "et", "adaboost", "gb", "knn"]  # what --learner all runs
-
-
-def learner_name(name: str) -> str:
-    """A learner's registry name, aliases resolved; UdrlError for an unknown one."""
-    name = ALIASES.get(name.lower(), name.lower())
-    if name not in LEARNERS:
-        raise UdrlError(f"unknown learner {name!r}; accepted: {', '.join(LEARNERS)} (xgboost = gb)")
-    return name
+LEARNERS["nn"] = Learner(
+    TorchBehaviour,
+    "neural network (PyTorch), weights carried over between iterations",
+    incremental=True,
+    defaults={"warm_up": 260, "exploration": "sample"},  # the authors' code: see Settings, resolved
+)
+FASTER_POLICIES[TorchBehaviour] = NetPolicy
 
 
 # =========================================================================================
-# 7. The training loop
-# =========================================================================================
-
-
-@dataclass
-class Agent:
-    """A behaviour function and how it was made: what `train` fills in and `save_agent` keeps.
-
-    model:   the fitted behaviour function (scikit-learn API), None before the first fit
-    policy:  what acts: fast_policy(model), the same probabilities, faster
-    history: one dict per iteration (see CURVE_COLUMNS)
-    commands: the starting command (d_r, d_h) of every exploratory episode, in order
-    buffer:  the replay buffer as training left it, for inspection (agent.buffer.best(5))
-    """
-
-    settings: Settings
-    model: object = None
-    policy: object = None
-    history: list = field(default_factory=list)
-    commands: list = field(default_factory=list)
-    seconds: dict = field(default_factory=dict)
-    env_steps: int = 0
-    buffer: ReplayBuffer | None = None
-
-
-CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "desired_horizon", "env_steps", "seconds"]
-
-
-# scikit-learn checks an estimator's parameters at every fit and predict; the registry's are
-# fixed and valid, and skipping the check saves about 10% of a gb, adaboost or knn refit.
-@sklearn.config_context(skip_parameter_validation=True)
-def train(agent: Agent, progress=None) -> Agent:
-    """Algorithm 1: warm-up, then `iterations` times: refit f, sample a command, collect.
-
-    Fills in agent.model, agent.policy (fast_policy(model): what acts) and agent.history as it
-    goes, so an interrupted run (Ctrl-C) holds all learnt so far. `progress(agent)` is called
-    after each iteration.
-
-    Each exploratory episode gets its own command (settings.commands == 'episode'), as in the
-    authors' code. Departure: their code samples each command from a buffer that already
-    holds the episodes before it; here an iteration's episodes run in lockstep
-    (collect_episodes), so all their commands come from the buffer as the iteration starts.
-    They share d_h (the best episodes' mean length) and differ in d_r. With 'iteration', one
-    command is shared by all (on CartPole-v0: lower for rf, gb, adaboost; see results/).
-    """
-    s = agent.settings.check()
-    rng = np.random.default_rng(s.seed)
-    torch.manual_seed(s.seed)
-    watch = Stopwatch()
-    agent.seconds = watch.seconds
-    start = time.perf_counter()
-    envs = make_envs(s.env, s.episodes_per_iter, rng, s.max_steps)
-    n_actions = envs[0].action_space.n
-    agent.buffer = buffer = ReplayBuffer(s.buffer_size)
-
-    warm_envs = make_envs(s.env, s.warm_up_episodes, rng, s.max_steps)
-    episodes, steps = collect_episodes(warm_envs, None, (0.0, 1.0), 1.0, s, rng, watch)
-    agent.env_steps += steps
-    for episode in episodes:
-        buffer.add(episode)
-
-    model = new_learner(s.learner, n_actions, int(rng.integers(2**31)))
-    sample = s.exploration_rule == "sample"
-    if sample and not hasattr(model, "predict_proba"):
-        raise UdrlError(
-            f"--exploration sample draws actions from f's probabilities, and {type(model).__name__} has no "
-            "predict_proba: use --exploration epsilon"
-        )
-    for iteration in range(1, s.iterations + 1):
-        if not isinstance(model, TorchBehaviour):  # the network keeps learning; the others start anew
-            model = new_learner(s.learner, n_actions, int(rng.integers(2**31)))
-        with watch("fit"):
-            agent.model = fit_behaviour(model, buffer, s, rng)
-            agent.policy = fast_policy(agent.model)
-        if s.commands == "episode":
-            drawn = [sample_command(buffer, s.last_few, rng) for _ in envs]
-            command = (np.array([d_r for d_r, _ in drawn]), drawn[0][1])
-        else:
-            command = sample_command(buffer, s.last_few, rng)
-        episodes, steps = collect_episodes(envs, agent.policy, command, s.epsilon, s, rng, watch, sample)
-        agent.env_steps += steps
-        for episode in episodes:
-            buffer.add(episode)
-        returns = [e.total_return for e in episodes]
-        # an iteration's commands and its curve row are kept together, once its episodes are done:
-        # interrupted halfway, commands.csv and curve.csv still describe the same iterations
-        agent.commands += [(float(d_r), command[1]) for d_r in np.broadcast_to(command[0], len(envs))]
-        agent.history.append(
-            dict(
-                iteration=iteration,
-                return_mean=float(np.mean(returns)),
-                return_std=float(np.std(returns)),
-                desired_return=float(np.mean(command[0])),
-                desired_horizon=command[1],
-                env_steps=agent.env_steps,
-                seconds=time.perf_counter() - start,
-            )
-        )
-        if progress is not None:
-            progress(agent)
-    return agent
-
-
-# =========================================================================================
-# 8. Evaluation
-# =========================================================================================
-
-
-def fixed_command(env_id: str) -> bool:
-    """CartPole is evaluated with (max steps, max steps), whatever the agent was asked in training."""
-    return env_id.startswith("CartPole")
-
-
-def cut(values: np.ndarray) -> np.ndarray:
-    """Values cut toward zero to whole numbers, as the authors' script does (`astype(int)`).
-
-    Edge case: below 10 in magnitude they are cut to two significant digits instead. Where an
-    episode's return is small (FrozenLake's lies in [0, 1]) whole numbers would turn every
-    d_r the agent was asked for into 0, a command it never saw.
-    """
-    v = np.asarray(values, dtype=np.float64)
-    step = np.minimum(1.0, 10.0 ** (np.floor(np.log10(np.maximum(np.abs(v), 1e-9))) - 1))
-    return np.round(np.trunc(np.round(v / step, 6)) * step, 9)
-
-
-def most_common(values: np.ndarray) -> float:
-    """The mode; among equally common values, the smallest (as numpy's unique and scipy's mode)."""
-    found, counts = np.unique(values, return_counts=True)
-    return float(found[np.argmax(counts)])
-
-
-def evaluation_command(agent: Agent) -> tuple[float, float]:
-    """The fixed command (d_r, d_h) of the final evaluation (paper Table 3).
-
-    CartPole: (max steps, max steps), the most the environment can give (200 for v0).
-    Otherwise, from the starting commands of the last exploratory episodes, so that the agent
-    is asked for something it was asked for in training:
-      'script' (default): the rule of the authors' inference script, which produced the paper's
-          Table 3: over the last 100 iterations' episodes (1,500), the most common d_r and,
-          separately, the most common d_h, each cut to a whole number (see `cut`);
-      'text':   the paper's text: the most common command (d_r, d_h), rounded, of the last 100
-          episodes; ties go to the most recent.
-    settings.eval_command, if set, overrides both.
-    """
-    s = agent.settings
-    if s.eval_command is not None:
-        return tuple(float(v) for v in s.eval_command)
-    if fixed_command(s.env):
-        horizon = float(s.max_steps or gym.spec(s.env).max_episode_steps)
-        return horizon, horizon
-    if s.eval_rule == "script":
-        recent = np.array(agent.commands[-100 * s.episodes_per_iter :])
-        return most_common(cut(recent[:, 0])), most_common(cut(recent[:, 1]))
-    recent = [(round(d_r), round(d_h)) for d_r, d_h in agent.commands[-100:]]
-    counts = collections.Counter(recent)
-    best = max(counts.values())
-    latest = next(c for c in reversed(recent) if counts[c] == best)
-    return float(latest[0]), float(latest[1])
-
-
-def greedy_episodes(agent: Agent, command: tuple[float, float], episodes: int, seed: int) -> list[Episode]:
-    """Greedy episodes (epsilon = 0) with one fixed command, all in lockstep."""
-    rng = np.random.default_rng(seed)
-    envs = make_envs(agent.settings.env, episodes, rng, agent.settings.max_steps)
-    found, _ = collect_episodes(envs, agent.policy, command, 0.0, agent.settings, rng, Stopwatch())
-    for env in envs:
-        env.close()
-    return found
-
-
-def evaluate(agent: Agent, command: tuple[float, float], episodes: int, seed: int) -> np.ndarray:
-    """The returns of `episodes` greedy episodes with one fixed command (see greedy_episodes)."""
-    return np.array([e.total_return for e in greedy_episodes(agent, command, episodes, seed)])
-
-
-# The algorithm ends here. What follows are two learners' inner workings (SAMME.R, and faster
-# acting for the tree ensembles), then the tooling around it: importance, rules, saving, whole
-# runs, the comparison grid and the command line.
-
-
-# =========================================================================================
-# 9. AdaBoost as the paper ran it: SAMME.R
+# 10. AdaBoost as the paper ran it: SAMME.R
 # =========================================================================================
 
 
@@ -982,8 +1072,21 @@ def samme_r_probabilities(score: np.ndarray) -> np.ndarray:
     return score / score.sum(axis=1, keepdims=True)
 
 
+def samme_adaboost() -> AdaBoostClassifier:
+    """scikit-learn's AdaBoost with SAMME: its default from scikit-learn 1.6 on; before 1.6 the
+    default was SAMME.R (the paper's), so it is asked for by name there."""
+    model = AdaBoostClassifier()
+    if model.get_params().get("algorithm") == "SAMME.R":
+        model.set_params(algorithm="SAMME")
+    return model
+
+
+LEARNERS["adaboost"] = Learner(SAMMERAdaBoost, "AdaBoost (SAMME.R) with decision stumps, as the paper ran it")
+LEARNERS["adaboost-samme"] = Learner(samme_adaboost, "scikit-learn's AdaBoost (SAMME), which has replaced SAMME.R")
+
+
 # =========================================================================================
-# 10. Acting faster: the same probabilities, without scikit-learn's per-call overhead
+# 11. Acting faster: the same probabilities, without scikit-learn's per-call overhead
 # =========================================================================================
 
 # Measured (pytest -m bench -s, CartPole-v0, 15 episodes in lockstep): scikit-learn's forest
@@ -1091,40 +1194,27 @@ class FlatSAMMER(FlatForest):
         return samme_r_probabilities(self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_))
 
 
-class NetPolicy:
-    """The fitted network acting: its probabilities without predict_proba's checks of the
-    input (pytest -m bench -s -k acting, CartPole-v0: 0.44 ms a lockstep step with them,
-    0.27 ms without)."""
-
-    def __init__(self, model: TorchBehaviour):
-        self.model, self.classes_ = model, model.classes_
-
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        return self.model.probabilities(X)
-
-
-def fast_policy(model):
-    """What acts for a fitted behaviour function: the flat version of rf, et and adaboost
-    (the same probabilities in a fraction of the time), the network without its input checks,
-    the model itself for the others (measured: gradient boosting and knn cost well under a
-    millisecond a call)."""
-    if isinstance(model, TorchBehaviour):
-        return NetPolicy(model)
-    if isinstance(model, (RandomForestClassifier, ExtraTreesClassifier)):
-        return FlatForest(model)
-    if (
-        isinstance(model, AdaBoostClassifier)
-        and len(model.classes_) > 1
-        and model.get_params().get("algorithm") != "SAMME.R"
-    ):
+def flat_adaboost(model: AdaBoostClassifier):
+    """FlatAdaBoost for SAMME with two classes or more; scikit-learn's own AdaBoost otherwise
+    (one class, or SAMME.R before scikit-learn 1.6)."""
+    if len(model.classes_) > 1 and model.get_params().get("algorithm") != "SAMME.R":
         return FlatAdaBoost(model)
-    if isinstance(model, SAMMERAdaBoost):
-        return FlatSAMMER(model)
     return model
 
 
+# Measured: gradient boosting and knn cost well under a millisecond a call; they act as they are.
+FASTER_POLICIES.update(
+    {
+        RandomForestClassifier: FlatForest,
+        ExtraTreesClassifier: FlatForest,
+        AdaBoostClassifier: flat_adaboost,
+        SAMMERAdaBoost: FlatSAMMER,
+    }
+)
+
+
 # =========================================================================================
-# 11. Why did it act, and does it obey?
+# 12. Why did it act, and does it obey?
 # =========================================================================================
 
 FEATURE_NAMES = {  # the observation order of each Gymnasium environment; the paper's symbols
@@ -1142,13 +1232,13 @@ def feature_names(env_id: str, n_state: int) -> list[str]:
     return [*names, "d_r", "d_h"]
 
 
-def episode_inputs(episode: Episode, command: tuple[float, float], settings: Settings) -> np.ndarray:
+def episode_inputs(episode: Episode, command: tuple[float, float], scales: tuple[float, float]) -> np.ndarray:
     """The inputs f was given at each step of an episode played with `command`: the state and
     the command as updated after every step (d_r minus the rewards so far, d_h counting down
     to 1), scaled as in training."""
     collected = np.concatenate([[0.0], np.cumsum(episode.rewards)[:-1]])
     d_h = np.maximum(command[1] - np.arange(len(episode)), 1.0)
-    return command_inputs(episode.states, command[0] - collected, d_h, settings)
+    return behaviour_inputs(episode.states, command[0] - collected, d_h, scales)
 
 
 def ensemble_trees(model) -> list:
@@ -1212,14 +1302,13 @@ def held_out_table(agent: Agent, episodes: int, seed: int) -> tuple[np.ndarray, 
     that the importances of different learners are measured on the same kind of table."""
     rng = np.random.default_rng(seed)
     envs = make_envs(agent.settings.env, episodes, rng, agent.settings.max_steps)
-    found, _ = collect_episodes(
-        envs, agent.policy, evaluation_command(agent), agent.settings.epsilon, agent.settings, rng, Stopwatch()
-    )
+    commands = one_command(evaluation_command(agent), episodes)
+    found, _ = collect_episodes(envs, agent.policy, commands, agent.settings.epsilon, rng, agent.settings.scales)
     rows = []
     for e in found:
         returns_to_go = np.cumsum(e.rewards[::-1])[::-1]
-        rows += [(e.states[t], returns_to_go[t], len(e) - t, e.actions[t]) for t in range(len(e))]
-    return behaviour_table(rows, agent.settings.return_scale, agent.settings.horizon_scale)
+        rows += [Segment(e.states[t], returns_to_go[t], len(e) - t, e.actions[t]) for t in range(len(e))]
+    return behaviour_table(rows, agent.settings.scales)
 
 
 def permutation_importances(agent: Agent, episodes: int = 20, repeats: int = 10, seed: int = 0):
@@ -1258,10 +1347,9 @@ def explain(agent: Agent, out: Path) -> str:
     s = agent.settings
     command = evaluation_command(agent)
     rng = np.random.default_rng(s.seed + 2)
-    (episode,), _ = collect_episodes(
-        make_envs(s.env, 1, rng, s.max_steps), agent.policy, command, 0.0, s, rng, Stopwatch()
-    )
-    X = episode_inputs(episode, command, s)
+    envs = make_envs(s.env, 1, rng, s.max_steps)
+    (episode,), _ = collect_episodes(envs, agent.policy, one_command(command, 1), 0.0, rng, s.scales)
+    X = episode_inputs(episode, command, s.scales)
     names = feature_names(s.env, X.shape[1] - 2)
     lines = []
     try:
@@ -1300,7 +1388,7 @@ def explain(agent: Agent, out: Path) -> str:
 
 
 # =========================================================================================
-# 12. The policy in a few rules: one small decision tree
+# 13. The policy in a few rules: one small decision tree
 # =========================================================================================
 
 ACTION_NAMES = {  # each environment's actions, as Gymnasium documents them
@@ -1318,19 +1406,20 @@ def action_names(env_id: str, n_actions: int) -> list[str]:
     return names
 
 
+UNSCALED = (1.0, 1.0)  # the command scales of the rules' inputs: d_r in reward, d_h in steps
+
+
 def rules_agent(tree, agent: Agent) -> Agent:
-    """The agent with `tree` as its behaviour function, for evaluate, command_sweep and
-    collect_episodes. The tree reads unscaled inputs [state, d_r, d_h], so this agent's settings
-    are the agent's with both command scales 1; its commands and buffer are the agent's own."""
-    settings = dataclasses.replace(agent.settings, return_scale=1.0, horizon_scale=1.0)
+    """The agent with `tree` as its behaviour function, for evaluate and command_sweep. The
+    tree reads unscaled inputs [state, d_r, d_h], so this agent's settings are the agent's with
+    both command scales 1; its commands and buffer are the agent's own."""
+    settings = dataclasses.replace(agent.settings, return_scale=UNSCALED[0], horizon_scale=UNSCALED[1])
     return dataclasses.replace(agent, settings=settings, model=tree, policy=tree)
 
 
 def teacher_actions(agent: Agent, X: np.ndarray) -> np.ndarray:
     """The agent's greedy actions for unscaled inputs X = [state, d_r, d_h] (scaled for it here)."""
-    scale = np.ones(X.shape[1])
-    scale[-2:] = agent.settings.return_scale, agent.settings.horizon_scale
-    return greedy_actions(agent.policy, X * scale)
+    return greedy_actions(agent.policy, behaviour_inputs(X[:, :-2], X[:, -2], X[:, -1], agent.settings.scales))
 
 
 def student_commands(agent: Agent, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -1371,24 +1460,23 @@ def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: i
     """
     rng = np.random.default_rng(seed)
     s = agent.settings
-    student = rules_agent(None, agent)
     n = episodes_per_round
     envs = make_envs(s.env, n, rng, s.max_steps)
     n_eval = math.ceil(n / 2) if agent.buffer is not None and len(agent.buffer) else n  # see student_commands
 
-    def play(policy, settings):
+    def play(policy, scales):
         commands = student_commands(agent, n, rng)
-        found, _ = collect_episodes(envs, policy, (commands[:, 0], commands[:, 1]), 0.0, settings, rng, Stopwatch())
-        X = np.concatenate([episode_inputs(e, c, student.settings) for e, c in zip(found, commands, strict=True)])
+        found, _ = collect_episodes(envs, policy, (commands[:, 0], commands[:, 1]), 0.0, rng, scales)
+        X = np.concatenate([episode_inputs(e, c, UNSCALED) for e, c in zip(found, commands, strict=True)])
         return X, float(np.mean([e.total_return for e in found[:n_eval]]))
 
-    X, _ = play(agent.policy, s)
+    X, _ = play(agent.policy, s.scales)
     inputs, labels = [X], [teacher_actions(agent, X)]
     best, best_return = None, -np.inf
     for _ in range(rounds):
         tree = DecisionTreeClassifier(max_depth=depth, random_state=seed)
         tree.fit(np.concatenate(inputs), np.concatenate(labels))
-        X, own_return = play(tree, student.settings)
+        X, own_return = play(tree, UNSCALED)
         inputs.append(X)
         labels.append(teacher_actions(agent, X))
         if own_return >= best_return:
@@ -1539,9 +1627,8 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
     episodes_per_round)."""
     s = agent.settings
     command, n = evaluation_command(agent), episodes or s.eval_episodes
-    student = rules_agent(None, agent).settings
     agents_own = greedy_episodes(agent, command, n, s.seed + 1)
-    on_agents = np.concatenate([episode_inputs(e, command, student) for e in agents_own])
+    on_agents = np.concatenate([episode_inputs(e, command, UNSCALED) for e in agents_own])
     agent_mean = float(np.mean([e.total_return for e in agents_own]))
     commands = obedience_commands(agent) if agent.buffer is not None and len(agent.buffer) else None
     sweep = min(20, n)  # episodes per obedience command: 20, or fewer if the evaluation has fewer
@@ -1551,7 +1638,7 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
         tree = distill(agent, depth, seed=seed, **distilling)
         own = greedy_episodes(rules_agent(tree, agent), command, n, s.seed + 1)
         returns = np.array([e.total_return for e in own])
-        on_rules = np.concatenate([episode_inputs(e, command, student) for e in own])
+        on_rules = np.concatenate([episode_inputs(e, command, UNSCALED) for e in own])
         rows.append(
             {
                 "depth": depth,
@@ -1651,7 +1738,7 @@ def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> l
 
 
 # =========================================================================================
-# 13. Saving and loading
+# 14. Saving and loading
 # =========================================================================================
 
 AGENT_FORMAT = "udrl-agent-3"  # 3: a zip of data (JSON, arrays, skops, tensors), no pickle
@@ -1713,14 +1800,14 @@ def agent_bytes(agent: Agent) -> bytes:
     """The agent as a zip: agent.json (format, library versions, settings, history, commands,
     times), buffer.npz (the buffer's episodes as plain arrays) and the behaviour function:
     model.skops for a scikit-learn f (skops, scikit-learn's recommended safe format), model.pt
-    for the network (its weights and Adam's state, tensors only). What acts (fast_policy) is
+    for the network (its weights and Adam's state, tensors only). What acts (acting_policy) is
     rebuilt from the model when it is loaded."""
     meta = {
         "format": AGENT_FORMAT,
         "versions": library_versions(),
         "settings": dataclasses.asdict(agent.settings),
         "history": agent.history,
-        "commands": agent.commands,
+        "commands": agent.episode_commands,
         "seconds": agent.seconds,
         "env_steps": agent.env_steps,
     }
@@ -1792,7 +1879,7 @@ def load_agent(path: Path, quiet: bool = False, trusted=()) -> Agent:
         agent = Agent(
             settings,
             history=meta["history"],
-            commands=[tuple(c) for c in meta["commands"]],
+            episode_commands=[tuple(c) for c in meta["commands"]],
             seconds=meta["seconds"],
             env_steps=meta["env_steps"],
         )
@@ -1820,7 +1907,7 @@ def load_agent(path: Path, quiet: bool = False, trusted=()) -> Agent:
         if "buffer.npz" in names:
             agent.buffer = buffer_from(np.load(io.BytesIO(z.read("buffer.npz")), allow_pickle=False), settings)
     if agent.model is not None:
-        agent.policy = fast_policy(agent.model)
+        agent.policy = acting_policy(agent.model, settings.acting)
     if meta["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
         print(
             f"note: {path} was saved with scikit-learn {meta['versions']['scikit-learn']}, "
@@ -1851,7 +1938,7 @@ def buffer_from(arrays, settings: Settings) -> ReplayBuffer:
 
 
 # =========================================================================================
-# 14. One run, start to finish
+# 15. One run, start to finish
 # =========================================================================================
 
 
@@ -1943,7 +2030,7 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
         "curve.csv": csv_text(CURVE_COLUMNS, ([row[c] for c in CURVE_COLUMNS] for row in agent.history)),
         "commands.csv": csv_text(
             ["episode", "iteration", "desired_return", "desired_horizon"],
-            ([k, k // per_iteration + 1, d_r, d_h] for k, (d_r, d_h) in enumerate(agent.commands)),
+            ([k, k // per_iteration + 1, d_r, d_h] for k, (d_r, d_h) in enumerate(agent.episode_commands)),
         ),
     }
     if result is not None:
@@ -1958,6 +2045,12 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
     return [out / name for name in files]
 
 
+def resolved_name(settings: Settings) -> Settings:
+    """The settings as given, with the learner's name as registered (xgboost: gb), checked as a
+    run checks them (resolved); the settings left at None stay None, as result.json keeps them."""
+    return dataclasses.replace(settings, learner=resolved(settings).learner)
+
+
 def run_one(
     settings: Settings, out: Path | None, quiet: bool, save_model: bool = True, explained=False, rules=None
 ) -> dict:
@@ -1968,7 +2061,7 @@ def run_one(
     Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files
     so far are written (a finished training's agent too) and named, then the interrupt goes on.
     """
-    agent = Agent(settings.check())
+    agent = Agent(resolved_name(settings))
     make_env(settings.env, settings.max_steps).close()  # a bad id fails here, before anything is written
     if not quiet and settings.max_steps is None and gym.spec(settings.env).max_episode_steps is None:
         print(f"note: {settings.env} has no time limit: episodes end at {DEFAULT_MAX_STEPS} steps (--max-steps)")
@@ -2053,7 +2146,7 @@ def report(result: dict) -> str:
 
 
 # =========================================================================================
-# 15. The comparison: the paper's grid of environments x learners x seeds
+# 16. The comparison: the paper's grid of environments x learners x seeds
 # =========================================================================================
 
 # The paper's Table 4: mean +- std of 100 greedy episodes (its LunarLander is v2, removed from
@@ -2227,7 +2320,7 @@ def run_grid(
     from joblib import Parallel, delayed, parallel_config
 
     cells = {
-        (env, learner): [dataclasses.replace(base, env=env, learner=learner, seed=k) for k in seeds]
+        (env, learner): [resolved_name(dataclasses.replace(base, env=env, learner=learner, seed=k)) for k in seeds]
         for env in envs
         for learner in learners
     }
@@ -2235,7 +2328,7 @@ def run_grid(
     for runs in cells.values():
         awaits_cross = cross_evaluated(runs) and not (run_dir(out, runs[0]).parent / "cross.json").exists()
         for s in runs:
-            result = stored_result(run_dir(out, s.check()) / "result.json", quiet)
+            result = stored_result(run_dir(out, s) / "result.json", quiet)
             if result is not None:
                 check_same_settings(result, s, run_dir(out, s) / "result.json")
             lost = awaits_cross and not (run_dir(out, s) / AGENT_FILE).exists()
@@ -2399,7 +2492,7 @@ def summarize(out: Path, quiet: bool = False) -> None:
         )
     paper_order = {env: i for i, env in enumerate(PAPER_TABLE4)}
     envs = sorted({env for env, _ in runs}, key=lambda env: (paper_order.get(env, len(paper_order)), env))
-    learners = [name for name in LEARNERS if any(name == learner for _, learner in runs)]
+    learners = [name for name in learner_names() if any(name == learner for _, learner in runs)]
 
     rows = []
     for env in envs:
@@ -2561,7 +2654,7 @@ def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
 
 
 # =========================================================================================
-# 16. The command line
+# 17. The command line
 # =========================================================================================
 
 
@@ -2596,7 +2689,7 @@ def depths(text: str) -> list[int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    learners = "\n".join(f"  {name:9s} {what}" for name, (_, what) in LEARNERS.items())
+    learners = "\n".join(f"  {name:9s} {Learner(*LEARNERS[name]).about}" for name in learner_names())
     parser = Parser(
         prog="udrl.py",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -2712,7 +2805,7 @@ def main(argv: list[str] | None = None) -> int:
         values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)}
         values.update(env=args.env[0], learner=learners[0])
         values.update(eval_command=tuple(args.eval_command) if args.eval_command else None)
-        settings = Settings(**values).check()
+        settings = resolved_name(Settings(**values))
         for env_id in args.env:
             make_env(env_id, settings.max_steps).close()  # fail early, before any training, on a bad env
         if len(args.env) == 1 and len(learners) == 1 and args.seeds is None:
