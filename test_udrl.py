@@ -1171,8 +1171,8 @@ def test_files_are_written_to_a_temporary_name_then_renamed_and_no_stale_agent_i
 def test_a_run_locked_by_another_grid_is_left_to_it(tmp_path):
     run = tmp_path / "CartPole-v0/knn/seed2"
     run.mkdir(parents=True)
-    with FileLock(run / ".lock"):  # another grid is running seed 2
-        udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=2, quiet=True)
+    with FileLock(run / ".lock"):  # another grid is running seed 2 (the system's lock: a second one fails here too)
+        udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
     assert (tmp_path / "CartPole-v0/knn/seed1/result.json").exists()
     assert not (run / "result.json").exists()
 
@@ -1180,14 +1180,6 @@ def test_a_run_locked_by_another_grid_is_left_to_it(tmp_path):
 # What a student's laptop meets: Windows has no fcntl; a Windows or POSIX locale need not be UTF-8.
 PORTABLE_GRID = ["--env", "CartPole-v0", "--learner", "knn", "--seeds", "2", *TINY_FLAGS]
 ASCII_LOCALE = {"LC_ALL": "C", "PYTHONCOERCECLOCALE": "0", "PYTHONUTF8": "0"}  # text files default to ASCII
-
-
-def test_udrl_imports_and_runs_a_grid_where_fcntl_does_not_exist_as_on_windows(tmp_path):
-    grid = [*PORTABLE_GRID, "--jobs", "1", "--out", str(tmp_path)]  # one process: all of it without fcntl
-    code = f"import sys; sys.modules['fcntl'] = None; import udrl; sys.exit(udrl.main({grid!r}))"
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, encoding="utf-8", cwd=HERE, timeout=120)
-    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
-    assert len(list(tmp_path.glob("CartPole-v0/knn/seed*/result.json"))) == 2 and (tmp_path / "summary.md").exists()
 
 
 def comparable(path: Path):
@@ -1203,28 +1195,38 @@ def comparable(path: Path):
     return path.read_text(encoding="utf-8")
 
 
-def test_a_run_a_grid_and_summarize_write_the_same_files_in_an_ascii_locale_as_in_utf_8(tmp_path):
-    written = {}
-    for name, variables in (("ascii", ASCII_LOCALE), ("utf-8", {"LC_ALL": "C.UTF-8", "PYTHONUTF8": "1"})):
-        env = {k: v for k, v in os.environ.items() if k not in ("PYTHONIOENCODING", "LANG", "LC_CTYPE")}
-        out, strict = tmp_path / name, ["-X", "warn_default_encoding", "-W", "error::EncodingWarning:udrl"]
+def test_without_fcntl_and_in_an_ascii_locale_as_on_windows_a_run_a_grid_and_summarize_write_what_they_write_here(
+    tmp_path,
+):
+    def commands(out):  # a run with everything that writes text, a grid, its summary
         run = ["--env", "CartPole-v0", *TINY_FLAGS, "--out", str(out / "run"), "--explain", "--rules", "1"]
-        grid = [*PORTABLE_GRID, "--jobs", "1", "--out", str(out / "grid")]
-        commands = (run, grid, ["--summarize", str(out / "grid")])  # in one interpreter: it starts in seconds
-        code = f"import sys, udrl; sys.exit(max(udrl.main(args) for args in {commands!r}))"
-        done = subprocess.run(
-            [sys.executable, *strict, "-c", code],
-            capture_output=True,
-            encoding="utf-8",
-            cwd=HERE,
-            env={**env, **variables},
-            timeout=120,
-        )
-        assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
-        files = [p for p in sorted(out.rglob("*")) if p.is_file() and p.name != ".lock"]  # a lock holds nothing
-        written[name] = {p.relative_to(out): comparable(p) for p in files}
-    assert written["ascii"] == written["utf-8"]
-    assert len(written["ascii"]) == 8 + 2 * 4 + 4 and "\u2713" in written["ascii"][Path("grid/summary.md")]
+        grid = [*PORTABLE_GRID, "--jobs", "1", "--out", str(out / "grid")]  # one process: all of it without fcntl
+        return run, grid, ["--summarize", str(out / "grid")]
+
+    # Windows' interpreter, as near as Linux comes: no fcntl, text files ASCII by default, and a
+    # text file opened without an encoding an error. All three commands in one interpreter.
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONIOENCODING", "LANG", "LC_CTYPE")}
+    strict = ["-X", "warn_default_encoding", "-W", "error::EncodingWarning:udrl"]
+    code = (
+        "import sys; sys.modules['fcntl'] = None; import udrl; "
+        f"sys.exit(max(udrl.main(args) for args in {commands(tmp_path / 'windows')!r}))"
+    )
+    done = subprocess.run(
+        [sys.executable, *strict, "-c", code],
+        capture_output=True,
+        encoding="utf-8",
+        cwd=HERE,
+        env={**env, **ASCII_LOCALE},
+        timeout=120,
+    )
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    assert all(run_main(*args).returncode == 0 for args in commands(tmp_path / "here"))  # this interpreter, as it is
+    written = {}
+    for name in ("windows", "here"):
+        files = [p for p in sorted((tmp_path / name).rglob("*")) if p.is_file() and p.name != ".lock"]  # holds nothing
+        written[name] = {p.relative_to(tmp_path / name): comparable(p) for p in files}
+    assert written["windows"] == written["here"]
+    assert len(written["windows"]) == 8 + 2 * 4 + 4 and "\u2713" in written["windows"][Path("grid/summary.md")]
 
 
 HOMEWORK_LEARNERS = {
@@ -1326,18 +1328,20 @@ def test_pip_install_installs_the_module_and_a_udrl_command_and_nothing_else(tmp
     assert "udrl = udrl:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
 
 
-def test_lunar_lander_without_box2d_says_how_to_install_it():
-    code = "import sys; sys.modules['Box2D'] = None; import udrl; sys.exit(udrl.main(['--env', 'LunarLander-v3']))"
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, encoding="utf-8", cwd=HERE, timeout=60)
-    assert done.returncode == 2 and "Traceback" not in done.stderr
-    assert done.stderr.count("\n") == 1
+def test_lunar_lander_without_box2d_says_how_to_install_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "Box2D", None)  # import Box2D fails, as where it is not installed
+    for name in [m for m in sys.modules if m.startswith("gymnasium.envs.box2d")]:
+        monkeypatch.delitem(sys.modules, name)  # imported again (and failing) when LunarLander is made
+    done = run_main("--env", "LunarLander-v3")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
     assert "LunarLander-v3 needs Box2D, which is not installed: pip install 'gymnasium[box2d]'" in done.stderr
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="Windows sends Ctrl-C to a console, not SIGINT to a process")
 def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
+    run = ["--env", "CartPole-v0", "--learner", "knn", "--iterations", "100", "--out", str(tmp_path)]  # knn: fits fast
     process = subprocess.Popen(
-        [sys.executable, str(HERE / "udrl.py"), "--env", "CartPole-v0", "--iterations", "100", "--out", str(tmp_path)],
+        [sys.executable, str(HERE / "udrl.py"), *run],
         stderr=subprocess.PIPE,
         encoding="utf-8",
         cwd=HERE,
@@ -1540,27 +1544,6 @@ def test_the_authors_statistic_is_the_selected_pairs_median_and_std_with_a_cross
     assert "pooled 0 of 1 cells, authors' statistic 1 of 1." in table
 
 
-def test_the_grid_runs_on_a_dask_cluster_of_two_worker_processes_and_resumes_there(tmp_path, capsys):
-    from distributed import LocalCluster
-
-    base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2, max_steps=60)  # short episodes: the cluster is tested
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
-        udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, 1, False, cluster.scheduler_address)
-        udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, 1, False, cluster.scheduler_address)
-    udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path / "local", 1, True)
-    # the cross-evaluation's 4 pairs ran as tasks on the workers; the same pairs as a local grid's
-    cross = (tmp_path / "Acrobot-v1/knn/cross.json").read_text(encoding="utf-8")
-    assert cross == (tmp_path / "local/Acrobot-v1/knn/cross.json").read_text(encoding="utf-8")
-    err = capsys.readouterr().err
-    assert "grid: 2 runs, 0 already on disk, 2 to go, on the cluster at tcp://" in err and "(2 workers)" in err
-    assert (
-        "runs 2/2 | last: Acrobot-v1 knn seed" in err and "cross-evaluated Acrobot-v1 knn: 2 agents x 2 commands" in err
-    )
-    assert "grid: 2 runs, 2 already on disk, 0 to go" in err
-    assert len(json.loads((tmp_path / "Acrobot-v1/knn/cross.json").read_text(encoding="utf-8"))["pairs"]) == 4
-    assert "| Acrobot-v1 | knn | 2 |" in (tmp_path / "summary.md").read_text(encoding="utf-8")
-
-
 @contextlib.contextmanager
 def lab_cluster(folder: Path, workers: int):
     """A Dask scheduler and `workers` single-threaded workers, each a process of its own, started
@@ -1594,7 +1577,8 @@ def lab_cluster(folder: Path, workers: int):
 
 
 def same_runs(a: Path, b: Path) -> None:
-    """Every run of two grid folders has the same curve (less its seconds) and evaluation."""
+    """Every run of two grid folders has the same curve (less its seconds) and evaluation, and
+    every cell the same cross-evaluation."""
     runs = sorted(p.parent.relative_to(a) for p in a.glob("*/*/seed*/result.json"))
     assert runs and runs == sorted(p.parent.relative_to(b) for p in b.glob("*/*/seed*/result.json"))
     for run in runs:
@@ -1607,13 +1591,36 @@ def same_runs(a: Path, b: Path) -> None:
             json.loads((d / run / "result.json").read_text(encoding="utf-8"))["eval_returns"] for d in (a, b)
         ]
         assert evaluations[0] == evaluations[1], run
+    cells = sorted(p.relative_to(a) for p in a.glob("*/*/cross.json"))
+    assert cells == sorted(p.relative_to(b) for p in b.glob("*/*/cross.json"))
+    assert all((a / c).read_text(encoding="utf-8") == (b / c).read_text(encoding="utf-8") for c in cells)
     assert not list(a.glob("**/*.tmp")) and not list(b.glob("**/*.tmp"))
 
 
-LAB_GRID = ["--env", "CartPole-v0", "--learner", "rf", "knn", "--seeds", "2", *TINY_FLAGS[2:], "--iterations", "6"]
+# Acrobot: its seeds have commands of their own, so each cell is cross-evaluated too (episodes
+# cut at 60 steps: what is tested is the grid, not Acrobot)
+LAB_GRID = ["--env", "Acrobot-v1", "--learner", "rf", "knn", "--seeds", "2", *TINY_FLAGS[2:], "--iterations", "6"]
+LAB_GRID += ["--max-steps", "60"]
 
 
-def test_the_lab_path_runs_on_processes_started_outside_the_checkout_and_survives_a_killed_worker(tmp_path):
+@pytest.fixture(scope="session")
+def lab_grid_reference(tmp_path_factory, worker_id):
+    """LAB_GRID's folder as a grid run here writes it, one run at a time and uninterrupted: what a
+    grid on a cluster, or one killed and started again, must match. Run once per test run, in
+    the temporary folder its parallel workers share (as trained_cartpole is); a test asks for it
+    at its end (request.getfixturevalue), when another test may have run it already."""
+    shared = tmp_path_factory.getbasetemp()
+    shared = shared if worker_id == "master" else shared.parent
+    out = shared / "lab_grid_reference"
+    with FileLock(shared / "lab_grid_reference.lock"):
+        if not (out / "summary.md").exists():  # the grid's last file
+            assert run_main(*LAB_GRID, "--out", str(out), "--quiet").returncode == 0
+    return out
+
+
+def test_the_lab_path_runs_on_processes_started_outside_the_checkout_survives_a_killed_worker_and_resumes(
+    tmp_path, request
+):
     with lab_cluster(tmp_path / "lab", workers=2) as (address, workers):
         grid = subprocess.Popen(
             [
@@ -1630,14 +1637,16 @@ def test_the_lab_path_runs_on_processes_started_outside_the_checkout_and_survive
             cwd=HERE,
         )
         lines = [grid.stderr.readline(), grid.stderr.readline()]
-        assert "on the cluster at" in lines[0] and "(2 workers)" in lines[0]
-        assert lines[1].startswith("runs 1/4"), lines  # one run is in: the others are under way
+        assert lines[0].startswith(f"grid: 4 runs, 0 already on disk, 4 to go, on the cluster at {address}")
+        assert lines[0].endswith("(2 workers)\n") and lines[1].startswith("runs 1/4 | last: Acrobot-v1 "), lines
         workers[1].kill()  # a lab machine goes down mid-grid; Dask gives its run to the other worker
         rest = grid.communicate(timeout=120)[1]
-    assert grid.returncode == 0 and "Traceback" not in rest, rest
-    assert "runs 4/4" in rest
-    assert run_main(*LAB_GRID, "--out", str(tmp_path / "local"), "--quiet").returncode == 0
-    same_runs(tmp_path / "cluster", tmp_path / "local")
+        assert grid.returncode == 0 and "Traceback" not in rest, rest
+        assert "runs 4/4" in rest and "cross-evaluated Acrobot-v1 knn: 2 agents x 2 commands" in rest
+        again = run_main(*LAB_GRID, "--out", str(tmp_path / "cluster"), "--scheduler", address)
+    assert again.returncode == 0 and "grid: 4 runs, 4 already on disk, 0 to go, on the cluster at" in again.stderr
+    assert "| Acrobot-v1 | knn | 2 |" in (tmp_path / "cluster/summary.md").read_text(encoding="utf-8")
+    same_runs(tmp_path / "cluster", request.getfixturevalue("lab_grid_reference"))  # cross-evaluations too
 
 
 def test_a_cluster_that_cannot_run_the_grid_is_one_line_within_a_bounded_time(tmp_path, monkeypatch):
@@ -1653,7 +1662,7 @@ def test_a_cluster_that_cannot_run_the_grid_is_one_line_within_a_bounded_time(tm
     assert f"--scheduler: no worker joined the cluster at {cluster.scheduler_address} within 2 s" in done.stderr
 
 
-def test_a_grid_killed_outright_then_started_again_finishes_as_an_uninterrupted_one(tmp_path):
+def test_a_grid_killed_outright_then_started_again_finishes_as_an_uninterrupted_one(tmp_path, request):
     flags = [*LAB_GRID, "--out", str(tmp_path / "killed")]  # one run at a time: one process to kill
     grid = subprocess.Popen(
         [sys.executable, str(HERE / "udrl.py"), *flags],
@@ -1666,9 +1675,8 @@ def test_a_grid_killed_outright_then_started_again_finishes_as_an_uninterrupted_
     grid.kill()  # a power cut: no clean-up (SIGKILL; on Windows, TerminateProcess)
     grid.wait()
     assert len(list((tmp_path / "killed").glob("*/*/seed*/result.json"))) < 4
-    assert run_cli(*flags, "--quiet").returncode == 0  # the same command again
-    assert run_main(*LAB_GRID, "--out", str(tmp_path / "whole"), "--quiet").returncode == 0  # one at a time, here
-    same_runs(tmp_path / "killed", tmp_path / "whole")
+    assert run_main(*flags, "--quiet").returncode == 0  # the same command again, here
+    same_runs(tmp_path / "killed", request.getfixturevalue("lab_grid_reference"))
 
 
 def test_a_full_disk_is_one_line_naming_the_file_and_leaves_the_earlier_run_as_it_was(tmp_path, monkeypatch):
