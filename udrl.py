@@ -490,6 +490,11 @@ def collect_episodes(
     warm-up; `commands` may then be None). `scales` are the command's (Settings.scales), and
     `watch` adds up the time spent acting and in the environment.
 
+    `policy` is anything with predict_proba and classes_ (or predict). With Settings.acting
+    'model', train passes the fitted f itself: step into an action in a debugger and you are in
+    scikit-learn. By default ('fast') it passes acting_policy's equivalent (section 6), which
+    computes the same probabilities faster: the same curve (test_udrl.py checks it per learner).
+
     After each step the command is updated as in the paper: d_r <- d_r - r (the return still
     to collect) and d_h <- max(d_h - 1, 1) (the horizon never reaches zero, so a late episode
     still asks for "the rest in one step"). An episode ends when the environment says
