@@ -1,6 +1,7 @@
 """Does a re-run reproduce the runs it repeats? Each curve.csv of a grid folder against the same
 run's committed curve (at a git revision) or against another folder's, all columns but the last
-(seconds, which is wall time).
+(seconds, which is wall time). Where both sides have them, also the run's exploratory commands
+(commands.csv) and its evaluation's returns (result.json's eval_returns).
 
 Training is deterministic per seed, so a re-run of an unchanged learner on the same kind of
 machine must give the same curve, row for row; a shorter re-run (--iterations N) is compared on
@@ -11,12 +12,13 @@ Usage, from the checkout:
   python results/probes/same_curves.py DIR OTHER     against the grid folder OTHER
 """
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
 
-def other_curve(against: str, run: Path) -> str | None:
+def other_file(against: str, run: Path) -> str | None:
     if Path(against).is_dir():
         path = Path(against) / run
         return path.read_text(encoding="utf-8") if path.exists() else None
@@ -30,19 +32,33 @@ def main(folder: Path, against: str) -> None:
     same = differ = 0
     for curve in sorted(folder.glob("*/*/seed*/curve.csv")):
         run = curve.relative_to(folder)
-        theirs = other_curve(against, run)
+        theirs = other_file(against, run)
         if theirs is None:
             print(f"{run}: not in {against}")
             continue
         ours = [row.rsplit(",", 1)[0] for row in curve.read_text(encoding="utf-8").splitlines()]
         theirs = [row.rsplit(",", 1)[0] for row in theirs.splitlines()][: len(ours)]
-        if ours == theirs:
-            same += 1
-            print(f"{run}: identical ({len(ours) - 1} iterations)")
-        else:
+        if ours != theirs:
             differ += 1
             first = next(i for i, (a, b) in enumerate(zip(ours, theirs, strict=False)) if a != b)
             print(f"{run}: DIFFERS from iteration {first}")
+            continue
+        also, other = [], []  # what else was compared, and what of it differs
+        if len(ours) == len(theirs) and (theirs_commands := other_file(against, run.with_name("commands.csv"))):
+            also.append("commands")
+            if (folder / run.with_name("commands.csv")).read_text(encoding="utf-8") != theirs_commands:
+                other.append("commands")
+        if len(ours) == len(theirs) and (theirs_result := other_file(against, run.with_name("result.json"))):
+            also.append("evaluation")
+            mine = json.loads((folder / run.with_name("result.json")).read_text(encoding="utf-8"))
+            if mine["eval_returns"] != json.loads(theirs_result)["eval_returns"]:
+                other.append("evaluation")
+        if other:
+            differ += 1
+            print(f"{run}: the same curve, but its {' and '.join(other)} DIFFER")
+        else:
+            same += 1
+            print(f"{run}: identical ({len(ours) - 1} iterations{''.join(', ' + a for a in also)})")
     print(f"{same} identical, {differ} different")
 
 
