@@ -2240,7 +2240,15 @@ def grid_cell(settings: Settings, out: Path, rules=None) -> tuple[Settings, dict
     kept. An exclusive lock on the run's folder keeps two grids on one --out from running the
     same run twice; the one that finds it taken leaves it to the other (result None).
     With `rules` (depths), the agent is also distilled (rules.txt, rules.csv): a finished run
-    without them is distilled from its agent.zip, or trained again (the same agent) without one."""
+    without them is distilled from its agent.zip, or trained again (the same agent) without one.
+
+    The run is also one thread for joblib: in a task of joblib's dask backend (--scheduler), that
+    backend is the default of scikit-learn's own joblib calls too (a forest's trees, k-NN's
+    neighbour queries), each of which would then go through the cluster's scheduler: on two
+    workers, rf's refits took 5 to 7 times and knn's acting 50 to 75 times as long, with the
+    same curves (results/probes/cluster_joblib.py, run twice)."""
+    from joblib import parallel_config
+
     limit_threads()
     run = run_dir(out, settings)
     run.mkdir(parents=True, exist_ok=True)
@@ -2248,7 +2256,7 @@ def grid_cell(settings: Settings, out: Path, rules=None) -> tuple[Settings, dict
         held = FileLock(run / ".lock").acquire(timeout=0)
     except Timeout:
         return settings, None
-    with held:
+    with held, parallel_config(backend="sequential"):
         for stale in run.glob("*.tmp"):  # an attempt that died half-way (a killed worker, a power cut)
             stale.unlink()
         kept = stored_result(run / "result.json")
