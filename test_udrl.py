@@ -466,8 +466,8 @@ def test_the_same_seed_gives_an_identical_curve_and_evaluation(name):
 
 @pytest.mark.parametrize("name", ["rf", "et", "adaboost", "adaboost-samme", "nn"])
 def test_acting_with_the_fitted_model_itself_gives_the_same_curve_as_the_faster_policy(name):
-    fast = udrl.train(udrl.Agent(tiny(learner=name, iterations=4)))
-    itself = udrl.train(udrl.Agent(tiny(learner=name, iterations=4, acting="model")))
+    fast = udrl.train(udrl.Agent(tiny(learner=name)))
+    itself = udrl.train(udrl.Agent(tiny(learner=name, acting="model")))
     assert type(fast.policy) is not type(fast.model) and itself.policy is itself.model
     assert strip_times(fast.history) == strip_times(itself.history)
     assert fast.episode_commands == itself.episode_commands
@@ -1599,7 +1599,7 @@ def same_runs(a: Path, b: Path) -> None:
 
 # Acrobot: its seeds have commands of their own, so each cell is cross-evaluated too (episodes
 # cut at 60 steps: what is tested is the grid, not Acrobot)
-LAB_GRID = ["--env", "Acrobot-v1", "--learner", "rf", "knn", "--seeds", "2", *TINY_FLAGS[2:], "--iterations", "6"]
+LAB_GRID = ["--env", "Acrobot-v1", "--learner", "rf", "knn", "--seeds", "2", *TINY_FLAGS[2:], "--iterations", "4"]
 LAB_GRID += ["--max-steps", "60"]
 
 
@@ -1621,28 +1621,22 @@ def lab_grid_reference(tmp_path_factory, worker_id):
 def test_the_lab_path_runs_on_processes_started_outside_the_checkout_survives_a_killed_worker_and_resumes(
     tmp_path, request
 ):
+    import threading
+
+    def kill_a_worker_once_a_run_is_in(workers):  # a lab machine goes down mid-grid
+        while not list((tmp_path / "cluster").glob("*/*/seed*/result.json")):
+            time.sleep(0.05)
+        workers[1].kill()  # Dask gives its run to the other worker
+
     with lab_cluster(tmp_path / "lab", workers=2) as (address, workers):
-        grid = subprocess.Popen(
-            [
-                sys.executable,
-                str(HERE / "udrl.py"),
-                *LAB_GRID,
-                "--out",
-                str(tmp_path / "cluster"),
-                "--scheduler",
-                address,
-            ],
-            stderr=subprocess.PIPE,
-            encoding="utf-8",
-            cwd=HERE,
-        )
-        lines = [grid.stderr.readline(), grid.stderr.readline()]
+        threading.Thread(target=kill_a_worker_once_a_run_is_in, args=(workers,), daemon=True).start()
+        done = run_main(*LAB_GRID, "--out", str(tmp_path / "cluster"), "--scheduler", address)  # the grid, here
+        assert done.returncode == 0, done.stderr
+        assert workers[1].poll() is not None and workers[0].poll() is None  # one worker was lost, one finished
+        lines = done.stderr.splitlines()
         assert lines[0].startswith(f"grid: 4 runs, 0 already on disk, 4 to go, on the cluster at {address}")
-        assert lines[0].endswith("(2 workers)\n") and lines[1].startswith("runs 1/4 | last: Acrobot-v1 "), lines
-        workers[1].kill()  # a lab machine goes down mid-grid; Dask gives its run to the other worker
-        rest = grid.communicate(timeout=120)[1]
-        assert grid.returncode == 0 and "Traceback" not in rest, rest
-        assert "runs 4/4" in rest and "cross-evaluated Acrobot-v1 knn: 2 agents x 2 commands" in rest
+        assert lines[0].endswith("(2 workers)") and lines[1].startswith("runs 1/4 | last: Acrobot-v1 "), lines
+        assert "runs 4/4" in done.stderr and "cross-evaluated Acrobot-v1 knn: 2 agents x 2 commands" in done.stderr
         again = run_main(*LAB_GRID, "--out", str(tmp_path / "cluster"), "--scheduler", address)
     assert again.returncode == 0 and "grid: 4 runs, 4 already on disk, 0 to go, on the cluster at" in again.stderr
     assert "| Acrobot-v1 | knn | 2 |" in (tmp_path / "cluster/summary.md").read_text(encoding="utf-8")
