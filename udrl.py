@@ -2245,8 +2245,8 @@ def grid_cell(settings: Settings, out: Path, rules=None) -> tuple[Settings, dict
     The run is also one thread for joblib: in a task of joblib's dask backend (--scheduler), that
     backend is the default of scikit-learn's own joblib calls too (a forest's trees, k-NN's
     neighbour queries), each of which would then go through the cluster's scheduler: on two
-    workers, rf's refits took 5 to 7 times and knn's acting 50 to 75 times as long, with the
-    same curves (results/probes/cluster_joblib.py, run twice)."""
+    workers, rf's refits took 4.8 to 7.2 times and knn's acting 52 to 75 times as long, with
+    the same curves (results/probes/cluster_joblib.py, run twice)."""
     from joblib import parallel_config
 
     limit_threads()
