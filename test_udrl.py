@@ -692,11 +692,51 @@ def test_progress_line_rate_and_eta_follow_the_recent_pace():
     seconds = [1.0] * 10 + [3.0] * 10  # iterations 11-20 take three times as long as 1-10
     agent.history = [
         dict(iteration=i, return_mean=1.0, desired_return=1.0, desired_horizon=1.0, seconds=float(sum(seconds[:i])))
+        | dict(env_steps=100 * i)  # as many steps every iteration: the pace is all there is to go by
         for i in range(1, 21)
     ]
     out = io.StringIO()
     udrl.ProgressLine(out)(agent)
     assert out.getvalue().endswith("| 0.33 it/s | ETA 1m00s\n")  # 20 more at the last 5's pace, 3 s each
+
+
+def committed_curve(path: str) -> list[dict]:
+    with open(HERE / path, newline="", encoding="utf-8") as f:
+        return [
+            {k: int(v) if k in ("iteration", "env_steps") else float(v) for k, v in row.items()}
+            for row in csv.DictReader(f)
+        ]
+
+
+def eta_seconds(line: str) -> int:
+    minutes, seconds = re.search(r"ETA (?:(\d+)m)?(\d+)s", line).groups()
+    return 60 * int(minutes or 0) + int(seconds)
+
+
+def test_the_eta_at_a_fifth_of_the_quick_start_says_it_is_a_lower_bound_and_the_rest_took_longer():
+    rows = committed_curve("results/CartPole-v1/rf/seed42/curve.csv")  # the quick start's run, as committed
+    line = udrl.ProgressLine(io.StringIO()).line(rows[:100], len(rows))  # 20% done
+    remained = rows[-1]["seconds"] - rows[99]["seconds"]  # 341 s: its episodes grew from 112 to 500 steps
+    assert line.endswith("or more (episodes are lengthening)")  # no past pace tells it: the line says so
+    assert eta_seconds(line) < remained
+
+
+@pytest.mark.parametrize("done", [250, 400])
+def test_once_episodes_stop_lengthening_the_eta_is_within_30_percent_of_what_remained(done):
+    rows = committed_curve("results/CartPole-v0/rf/seed42/curve.csv")  # the paper's CartPole agent
+    line = udrl.ProgressLine(io.StringIO()).line(rows[:done], len(rows))
+    remained = rows[-1]["seconds"] - rows[done - 1]["seconds"]
+    assert "or more" not in line and "or less" not in line
+    assert abs(eta_seconds(line) - remained) <= 0.3 * remained
+
+
+def test_the_progress_line_goes_to_stderr_as_it_is_when_the_line_is_printed():
+    agent = udrl.Agent(udrl.Settings(iterations=1))
+    agent.history = [dict(iteration=1, return_mean=1.0, desired_return=1.0, desired_horizon=1.0, seconds=1.0)]
+    progress, err = udrl.ProgressLine(), io.StringIO()
+    with contextlib.redirect_stderr(err):
+        progress(agent)
+    assert err.getvalue().startswith("iteration 1/1 | return 1.0")
 
 
 def test_the_curves_moving_average_is_defined_from_the_first_iteration():
@@ -832,10 +872,28 @@ def test_merged_rules_decide_as_the_tree_on_10000_random_inputs_and_print_fewer_
     rules = udrl.merged_rules(tree)
     assert udrl.rule_count(rules) < tree.get_n_leaves()
     inputs = rng.normal(scale=2.0, size=(10_000, 4))
-    assert (udrl.rules_decide(rules, inputs) == tree.predict(inputs)).all()
+    assert [udrl.rule_in_force(rules, x)[1] for x in inputs] == tree.predict(inputs).tolist()
     text = udrl.rules_text(rules, ["a", "b", "c", "d"], ["left", "stay", "right"])
     assert len(text.splitlines()) < len(export_text(tree).splitlines())
     assert text.splitlines()[0].startswith("a <= ")
+
+
+def test_watch_it_decide_writes_an_animated_gif_whose_captions_give_the_command_and_the_rule_that_acts(tmp_path):
+    from PIL import Image
+
+    agent = hand_written_agent(balance, buffer=random_buffer())
+    agent.settings.max_steps = 12  # a short episode
+    tree = udrl.distill(agent, depth=2, rounds=2, episodes_per_round=4)
+    captions = udrl.watch_it_decide(agent, tree, tmp_path / "watch.gif", every=3)
+    (episode,) = udrl.greedy_episodes(agent, (12.0, 12.0), 1, seed=0)  # the same episode
+    X = udrl.episode_inputs(episode, (12.0, 12.0), udrl.UNSCALED)
+    names, actions = udrl.feature_names("CartPole-v0", 4), ["push left", "push right"]
+    assert len(captions) == len(range(0, len(episode), 3)) == Image.open(tmp_path / "watch.gif").n_frames > 1
+    for k, caption in enumerate(captions):
+        t = 3 * k
+        conditions, action = udrl.rule_in_force(udrl.merged_rules(tree), X[t])
+        assert caption.startswith(f"step {t + 1} of {len(episode)}: d_r = {12 - t}, d_h = {12 - t}\n")
+        assert f"{udrl.condition(names, *conditions[-1])}: {actions[action]}" in caption.replace("\n", " ")
 
 
 def test_a_split_on_the_desired_return_prints_in_reward_units():
@@ -1686,7 +1744,8 @@ def test_a_full_disk_is_one_line_naming_the_file_and_leaves_the_earlier_run_as_i
 
     monkeypatch.setattr(Path, "write_bytes", disk_fills_at_result)
     done = run_main("--env", "CartPole-v0", *TINY_FLAGS, "--seed", "7", "--out", str(tmp_path))
-    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    after_training = [line for line in done.stderr.splitlines() if not line.startswith("iteration ")]
+    assert done.returncode == 2 and len(after_training) == 1  # the progress lines, then one line
     assert f"the disk is full: {tmp_path}/result.json could not be written" in done.stderr
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # no new file, no temporary one
 
@@ -1717,15 +1776,21 @@ def markdown_of_the_tutorial() -> str:
 
 def test_the_readme_and_the_tutorial_count_the_learners_and_environments_that_the_comparison_runs():
     learners, envs = NUMBER_WORDS[len(udrl.PAPER_LEARNERS)], NUMBER_WORDS[len(udrl.PAPER_TABLE4)]
-    assert f"## The comparison: {learners} learners, {envs} environments" in read(HERE / "README.md")
+    assert f"## Results: {learners} learners, {envs} environments" in read(HERE / "README.md")
     assert f"{learners} learners on {envs} environments" in markdown_of_the_tutorial()
 
 
-def test_the_readmes_flag_table_names_every_flag_of_the_command_line_and_no_other():
-    table = read(HERE / "README.md").split("## The flags")[1].split("\n\n|")[1].split("\n\n")[0]
+def test_the_readmes_everyday_flags_exist_and_every_flag_has_a_help_text():
+    table = read(HERE / "README.md").split("## Everyday flags")[1].split("\n\n|")[1].split("\n\n")[0]
     named = set(re.findall(r"`(--[a-z][a-z-]*)", table))
-    accepted = set(re.findall(r"(?<![\w-])(--[a-z][a-z-]*)", udrl.build_parser().format_help())) - {"--help"}
-    assert named == accepted
+    text = udrl.build_parser().format_help().split("\noptions:\n")[1]
+    accepted = set(re.findall(r"(?<![\w-])(--[a-z][a-z-]*)", text))
+    rows = [line for line in table.splitlines() if line.startswith("| `--")]
+    assert 5 <= len(rows) <= 10 and named <= accepted  # at most ten everyday flags, each one that exists
+    # each option's entry: its flags, then its help text beside them (two spaces on) or on the lines below
+    entries = re.split(r"\n(?=  -)", text.strip("\n"))
+    without = [e for e in entries if not re.search(r"\S {2,}\S", e.split("\n")[0]) and "\n                  " not in e]
+    assert len(entries) == len(accepted) and without == []
 
 
 def test_every_package_udrl_imports_is_declared_and_the_versions_the_readme_names_are_declared_ones():
@@ -1752,14 +1817,61 @@ def test_every_package_udrl_imports_is_declared_and_the_versions_the_readme_name
     readme = read(HERE / "README.md")
     names = "|".join(map(re.escape, lowest))
     named = re.findall(rf"\b({names})(?:==| )(\d+\.\d+\.\d+)", readme)
-    assert len(named) >= 10
+    assert len(named) >= 5
     for name, version in named:
         assert version in (lowest[name], lock[name]), (name, version)
 
 
-def test_the_tutorials_text_types_no_duration_its_cells_print_the_measured_ones():
+def test_the_tutorials_text_gives_only_the_durations_that_its_committed_run_printed():
+    notebook = json.loads(read(HERE / "tutorial.ipynb"))
+    outputs = [o for c in notebook["cells"] if c["cell_type"] == "code" for o in c["outputs"]]
+    printed = "".join("".join(o.get("text", "")) for o in outputs)  # a stream's text is stored as a list of lines
     durations = r"\b(\d+|one|two|three|four|five|six|seven|eight|nine|ten)\s*(seconds?|minutes?|hours?|min)\b|\d+m\d+s"
-    assert re.findall(durations, markdown_of_the_tutorial(), flags=re.IGNORECASE) == []
+    said = re.sub(r"(notebook ran|solution ran) in (\d+m\d+s|\d+s)", "", markdown_of_the_tutorial())
+    assert re.findall(durations, said, flags=re.IGNORECASE) == []  # none typed but those below
+    (total,) = re.findall(r"the notebook ran in (\d+m\d+s)", printed)
+    assert f"the notebook ran in {total} on a\n2-core machine" in markdown_of_the_tutorial()
+    minutes, seconds = map(int, re.fullmatch(r"(\d+)m(\d+)s", total).groups())
+    assert 60 * minutes + seconds <= 5 * 60  # one class period's lesson: 5 minutes at most on 2 cores
+    for n, time_taken in re.findall(r"\(exercise (\d+): (\w+)\)", printed):
+        assert re.search(
+            rf"\n{n}\. \*\*.*?its solution ran in {time_taken}\)", markdown_of_the_tutorial(), flags=re.DOTALL
+        )
+    assert len(re.findall(r"its solution ran in", markdown_of_the_tutorial())) == 10
+    assert f"ran in\n{total} on 2 cores" in read(HERE / "README.md") or f"ran in {total} on 2 cores" in read(
+        HERE / "README.md"
+    )
+
+
+# --- The committed agents ----------------------------------------------------------------
+
+COMMITTED_AGENTS = sorted((HERE / "results" / "agents").glob("*/agent.zip"))
+
+
+@pytest.mark.parametrize("path", COMMITTED_AGENTS, ids=lambda path: path.parent.name)
+def test_each_committed_agent_loads_and_evaluates_to_the_returns_recorded_beside_it(path):
+    recorded = json.loads(read(path.parent / "result.json"))
+    agent = udrl.load_agent(path, quiet=True)
+    assert agent.settings.seed == recorded["seed"] and len(agent.history) == recorded["settings"]["iterations"]
+    command = udrl.evaluation_command(agent)
+    assert list(command) == recorded["eval_command"]
+    returns = udrl.evaluate(agent, command, len(recorded["eval_returns"]), seed=agent.settings.seed + 1)
+    assert returns.tolist() == recorded["eval_returns"]
+
+
+def test_the_tutorials_agents_are_committed_within_20_mb_and_the_readmes_gif_is_animated_within_2_mb():
+    from PIL import Image
+
+    assert {p.parent.name for p in COMMITTED_AGENTS} == {
+        "CartPole-v0-rf-seed42",
+        "CartPole-v0-rf-seed42-iteration100",
+        "Acrobot-v1-rf-seed44",
+        "CartPole-v1-rf-seed44",
+    }
+    assert sum(f.stat().st_size for f in (HERE / "results" / "agents").rglob("*") if f.is_file()) <= 20e6
+    gif = HERE / "results" / "agents" / "CartPole-v1-rf-seed44" / "watch.gif"
+    assert gif.stat().st_size <= 2e6 and Image.open(gif).n_frames > 50
+    assert "results/agents/CartPole-v1-rf-seed44/watch.gif" in read(HERE / "README.md")
 
 
 # --- The tutorial ------------------------------------------------------------------------
@@ -1817,7 +1929,9 @@ def test_the_tutorial_runs_top_to_bottom_with_a_quick_budget(monkeypatch):
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs)
     assert "f(s0, 2, 1), f(s0, 1, 1), f(s0, 1, 2), f(s1, -1, 1) = a1, a2, a1, a3" in text
-    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 8
+    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 9
+    assert sum("image/gif" in o.get("data", {}) for o in outputs) == 1  # watch it decide
+    assert [int(n) for n in re.findall(r"\(exercise (\d+): \w+\)", text)] == list(range(1, 11))  # every solution ran
 
 
 # --- Benchmark (not a test: pytest -m bench -s prints it) ---------------------------------

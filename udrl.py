@@ -19,7 +19,7 @@ The module reads in the order of the paper's Algorithm 1 (Appendix), then what s
     6. The learner registry          the behaviour functions, by name, and what acts for each
     7. The training loop             warm-up, then refit / sample / collect, repeated
     8. Evaluation                    greedy episodes with one fixed command (paper Table 3)
-       -- the algorithm ends here; it uses nothing written below it --
+       -- the algorithm ends here: it names nothing below; 9-11 add to LEARNERS and FASTER_POLICIES --
     9. The network                   the `nn` behaviour function (PyTorch), a scikit-learn classifier
    10. SAMME.R                       AdaBoost as the paper ran it (scikit-learn has removed it)
    11. Acting faster                 forests' probabilities without a Python call per tree
@@ -866,10 +866,8 @@ def checked_inputs(model, X) -> np.ndarray:
 class TorchBehaviour(ClassifierMixin, BaseEstimator):
     """The `nn` behaviour function, a scikit-learn classifier (fit, partial_fit, predict_proba).
 
-    Unlike the scikit-learn learners it is not refit from scratch: each `partial_fit(X, y)`
-    takes ONE Adam step (lr 1e-3, cross-entropy on the logits) on the minibatch X, y, so the
-    weights carry over from one iteration to the next. The authors' code applies a softmax
-    before a cross-entropy loss, which softmaxes twice; this one does not.
+    Not refit from scratch: each `partial_fit(X, y)` takes ONE Adam step (lr 1e-3, cross-entropy
+    on the logits; the authors' code softmaxes twice) on the minibatch, so the weights carry over.
 
     Its classes are learnt from y, as a scikit-learn classifier's are (or from partial_fit's
     `classes` on the first call), unless `n_actions` is given, as UDRL gives it: then classes_
@@ -993,10 +991,9 @@ FASTER_POLICIES[TorchBehaviour] = NetPolicy
 class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
     """AdaBoost as the paper ran it: SAMME.R (Zhu et al. 2009, Algorithm 4) on decision stumps.
 
-    Why it is here: the authors' scikit-learn (1.5.2) boosted with SAMME.R by default; 1.6
-    removed it, and today's AdaBoostClassifier (`adaboost-samme`) has only SAMME, which on
-    Acrobot-v1 learns far less (see results/README.md). This is scikit-learn 1.5.2's arithmetic, step
-    for step, so that its probabilities are equal to that version's (tested to 1e-12).
+    Why it is here: the authors' scikit-learn (1.5.2) boosted with SAMME.R by default; 1.6 removed
+    it, and SAMME (`adaboost-samme`) learns far less on Acrobot-v1 (results/README.md). This is
+    1.5.2's arithmetic, step for step: its probabilities equal that version's (tested to 1e-12).
 
     SAMME.R boosts on each stump's class probabilities p(k | x) instead of its votes. Round m
     fits a stump to the weighted rows, and its contribution at x is
@@ -1094,18 +1091,14 @@ LEARNERS["adaboost-samme"] = Learner(samme_adaboost, "scikit-learn's AdaBoost (S
 # 11. Acting faster: the same probabilities, without scikit-learn's per-call overhead
 # =========================================================================================
 
-# Measured (pytest -m bench -s, CartPole-v0, 15 episodes in lockstep): scikit-learn's forest
-# predict_proba costs 6.6 ms a step, whatever the batch, a Python call per tree; the flat
-# version below 0.53 ms, and the environment's own physics 0.20 ms. Without it, acting would
-# cost a forest's run 34 times its physics; with it, 2.7 times (results/README.md).
+# What it saves, measured: results/README.md ("Performance"), and `pytest -m bench -s -k acting`.
 
 
 class FlatForest:
     """A fitted random forest or extra-trees, flattened into NumPy arrays for fast acting.
 
-    scikit-learn's `predict_proba` walks the trees one at a time, a Python call per tree, so a
-    100-tree forest costs milliseconds per call however few rows it gets; inside the episode
-    loop that dwarfs the simulator. Here all trees are walked at once.
+    scikit-learn's `predict_proba` makes a Python call per tree, milliseconds for 100 trees
+    however few rows: inside the episode loop that dwarfs the simulator. Here all at once.
 
     How a fitted tree is stored (`tree_` of each estimator): node i is either a split, "go
     left if x[feature[i]] <= threshold[i], else right", with children children_left[i] and
@@ -1156,12 +1149,10 @@ class FlatForest:
 
 
 class FlatAdaBoost(FlatForest):
-    """A fitted AdaBoost (SAMME) classifier on the same flat arrays.
-
-    Its trees are stumps; each votes with its weight w for the class its leaf predicts and
-    with -w / (K - 1) for the K - 1 others; the weighted votes, divided by the total weight,
-    go through a softmax (Zhu et al. 2009, eq. 15). That is scikit-learn's arithmetic, in
-    its order, so the probabilities are equal to its own.
+    """A fitted AdaBoost (SAMME) classifier on the same flat arrays (its trees, of any depth).
+    Each tree votes with its weight w for the class its leaf predicts and with -w / (K - 1) for
+    the others; the votes over the total weight go through SAMME.R's softmax (Zhu et al. 2009,
+    eq. 15): scikit-learn's arithmetic, in its order, so the probabilities equal its own.
     """
 
     def __init__(self, model: AdaBoostClassifier):
@@ -1174,15 +1165,7 @@ class FlatAdaBoost(FlatForest):
         K = len(self.classes_)
         votes_for = self.leaf_class_.take(self.leaves(X))[:, :, None] == np.arange(K)  # (rows, trees, K)
         votes = np.where(votes_for, self.weights_[:, None], (-1 / (K - 1) * self.weights_)[:, None])
-        decision = votes.sum(axis=1) / self.total_weight_
-        if K == 2:
-            decision[:, 0] *= -1
-            margin = decision.sum(axis=1)
-            decision = np.vstack([-margin, margin]).T / 2
-        else:
-            decision /= K - 1
-        decision = np.exp(decision - decision.max(axis=1, keepdims=True))
-        return decision / decision.sum(axis=1, keepdims=True)
+        return samme_r_probabilities(votes.sum(axis=1) / self.total_weight_)  # SAMME's softmax is SAMME.R's
 
 
 class FlatSAMMER(FlatForest):
@@ -1288,10 +1271,8 @@ def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     mean decrease in impurity (scikit-learn's feature_importances_ before normalisation), so
     this is MDI "for one state". Drops can be negative: a child can be less pure than its parent.
 
-    The paper (Figures 4-6) sums the drops over trees; the mean over trees has the same
-    ranking and, with the std, shows how much the trees agree. For gradient boosting the
-    impurity is the regression trees' (friedman) MSE of the gradients, not Gini; for AdaBoost
-    the stumps' Gini under that round's sample weights.
+    The paper (Figures 4-6) sums the drops over trees: the same ranking. For gradient boosting
+    the impurity is the regression trees' MSE of the gradients; for AdaBoost the stumps' Gini.
     """
     drops = np.stack([path_drops(tree, X) for tree in ensemble_trees(model)])
     return drops.mean(axis=0), drops.std(axis=0)
@@ -1300,11 +1281,8 @@ def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def held_out_table(agent: Agent, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """A UDRL table that f was not trained on: fresh epsilon-greedy episodes with the
     evaluation command, every trailing segment of each (state, return-to-go, steps-to-go)
-    labelled with the action taken.
-
-    The probe explores epsilon-greedily for every learner, nn included, whatever rule
-    training used: it is a fixed way of visiting states near the greedy policy's own, so
-    that the importances of different learners are measured on the same kind of table."""
+    labelled with the action taken. Epsilon-greedy for every learner, nn included, so that
+    every learner's importances are measured on the same kind of table."""
     rng = np.random.default_rng(seed)
     envs = make_envs(agent.settings.env, episodes, rng, agent.settings.max_steps)
     commands = one_command(evaluation_command(agent), episodes)
@@ -1362,13 +1340,14 @@ def explain(agent: Agent, out: Path) -> str:
     except UdrlError as e:
         lines.append(f"no per-state importance: {e}")
     else:
-        with open(out / "importance.csv", "w", newline="", encoding="utf-8") as f:
-            writer = csv.writer(f)
-            writer.writerow(["step", *names, "action"] + [f"{n}_{stat}" for n in names for stat in ("mean", "std")])
-            unscaled = X / np.array([1.0] * (len(names) - 2) + [s.return_scale, s.horizon_scale])
-            for t in range(len(X)):
-                values = [round(float(v), 6) for pair in zip(mean[t], std[t], strict=True) for v in pair]
-                writer.writerow([t, *np.round(unscaled[t], 6), int(episode.actions[t]), *values])
+        header = ["step", *names, "action"] + [f"{n}_{stat}" for n in names for stat in ("mean", "std")]
+        unscaled = X / np.array([1.0] * (len(names) - 2) + [s.return_scale, s.horizon_scale])
+        table = (
+            [t, *np.round(unscaled[t], 6), int(episode.actions[t])]
+            + [round(float(v), 6) for pair in zip(mean[t], std[t], strict=True) for v in pair]
+            for t in range(len(X))
+        )
+        write_atomically(out / "importance.csv", csv_text(header, table))
         lines.append(
             f"inputs by per-state importance, averaged over the {len(X)} steps of one greedy episode "
             f"(return {episode.total_return:g}; {out}/importance.csv):"
@@ -1378,12 +1357,8 @@ def explain(agent: Agent, out: Path) -> str:
             for rank, i in enumerate(np.argsort(-mean.mean(axis=0)), 1)
         ]
     p_mean, p_std = permutation_importances(agent, seed=s.seed + 3)
-    with open(out / "permutation.csv", "w", newline="", encoding="utf-8") as f:
-        writer = csv.writer(f)
-        writer.writerow(["input", "accuracy_drop_mean", "accuracy_drop_std"])
-        writer.writerows(
-            [n, round(float(m), 6), round(float(d), 6)] for n, m, d in zip(names, p_mean, p_std, strict=True)
-        )
+    rows = ([n, round(float(m), 6), round(float(d), 6)] for n, m, d in zip(names, p_mean, p_std, strict=True))
+    write_atomically(out / "permutation.csv", csv_text(["input", "accuracy_drop_mean", "accuracy_drop_std"], rows))
     lines.append(f"inputs by permutation importance (accuracy drop on a held-out UDRL table; {out}/permutation.csv):")
     lines += [
         f"  {rank:2d}. {names[i]:18s} {p_mean[i]:+.4f} +- {p_std[i]:.4f}"
@@ -1515,22 +1490,21 @@ def rule_count(rules: tuple) -> int:
     return 1 if rules[0] == "leaf" else rule_count(rules[3]) + rule_count(rules[4])
 
 
-def rules_decide(rules: tuple, X: np.ndarray) -> np.ndarray:
-    """The action that `rules` (see merged_rules) takes for each row of X. The rows are compared
-    in float32, then widened, as scikit-learn's trees compare them, so it agrees exactly."""
-    X = np.asarray(X, dtype=np.float32).astype(np.float64)
-    actions = np.zeros(len(X), dtype=np.int64)
+def condition(names: list[str], feature: int, below: bool, threshold: float) -> str:
+    """One split's side as a person reads it: "theta <= 0.02" (below) or "theta > 0.02"."""
+    return f"{names[feature]} {'<=' if below else '>'} {threshold:.4g}"
 
-    def walk(rule, rows):
-        if rule[0] == "leaf":
-            actions[rows] = rule[1]
-            return
-        below = X[rows, rule[1]] <= rule[2]
-        walk(rule[3], rows[below])
-        walk(rule[4], rows[~below])
 
-    walk(rules, np.arange(len(X)))
-    return actions
+def rule_in_force(rules: tuple, x: np.ndarray) -> tuple[list[tuple], int]:
+    """The rule of `rules` (see merged_rules) that decides for one unscaled input x: the
+    conditions on its path, each (feature, below, threshold) as `condition` takes them, and its
+    action. x is compared in float32, as scikit-learn's trees compare it: it decides as the tree."""
+    x, path = np.asarray(x, dtype=np.float32).astype(np.float64), []
+    while rules[0] == "split":
+        _, feature, threshold, below, above = rules
+        path.append((feature, bool(x[feature] <= threshold), threshold))
+        rules = below if path[-1][1] else above
+    return path, rules[1]
 
 
 def rules_text(rules: tuple, names: list[str], actions: list[str]) -> str:
@@ -1543,17 +1517,17 @@ def rules_text(rules: tuple, names: list[str], actions: list[str]) -> str:
     """
     lines = []
 
-    def write(rule, indent, condition):
+    def write(rule, indent, said):
         if rule[0] == "leaf":
-            lines.append(f"{indent}{condition}{': ' if condition else ''}{actions[rule[1]]}")
+            lines.append(f"{indent}{said}{': ' if said else ''}{actions[rule[1]]}")
             return
         inner = indent
-        if condition:
-            lines.append(f"{indent}{condition}:")
+        if said:
+            lines.append(f"{indent}{said}:")
             inner = indent + "    "
         _, feature, threshold, below, above = rule
-        write(below, inner, f"{names[feature]} <= {threshold:.4g}")
-        write(above, inner, f"{names[feature]} > {threshold:.4g}")
+        write(below, inner, condition(names, feature, True, threshold))
+        write(above, inner, condition(names, feature, False, threshold))
 
     write(rules, "", "")
     return "\n".join(lines)
@@ -1575,12 +1549,49 @@ def command_entries(rules: tuple, names: list[str]) -> list[str]:
         _, feature, threshold, below, above = rule
         if feature >= n - 2:
             where = f" (where {', '.join(path)})" if path else ""
-            found.append(f"{names[feature]} <= {threshold:.4g}{where}")
-        walk(below, [*path, f"{names[feature]} <= {threshold:.4g}"])
-        walk(above, [*path, f"{names[feature]} > {threshold:.4g}"])
+            found.append(condition(names, feature, True, threshold) + where)
+        walk(below, [*path, condition(names, feature, True, threshold)])
+        walk(above, [*path, condition(names, feature, False, threshold)])
 
     walk(rules, [])
     return found
+
+
+def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 5) -> list[str]:
+    """A GIF of the greedy episode that greedy_episodes(agent, its evaluation command, 1, seed)
+    plays: every `every`-th frame, under it the command as it stands (d_r counting down, d_h),
+    the rule of `tree` (see distill) that decides there, and the agent's action where it differs.
+    Returns the frames' captions. Needs matplotlib and Pillow (which matplotlib installs)."""
+    import textwrap
+
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.figure import Figure  # no pyplot: nothing shown, no backend switched
+
+    s, command = agent.settings, evaluation_command(agent)
+    env = gym.wrappers.RenderCollection(make_env(s.env, s.max_steps, render_mode="rgb_array"))
+    rng = np.random.default_rng(seed)
+    env.action_space.seed(int(rng.integers(2**31)))  # as make_envs seeds it
+    (episode,), _ = collect_episodes([env], agent.policy, one_command(command, 1), 0.0, rng, s.scales)
+    frames, X, rules = np.array(env.render()), episode_inputs(episode, command, UNSCALED), merged_rules(tree)
+    drawn = np.flatnonzero((frames != frames[0, 0, 0]).any(axis=(0, 2, 3))) if len(frames) else []  # not background
+    frames = frames[:, max(drawn[0] - 40, 0) : drawn[-1] + 40] if len(drawn) else frames
+    names, actions = feature_names(s.env, X.shape[1] - 2), action_names(s.env, env.action_space.n)
+    env.close()
+    captions = []
+    for t in range(0, len(episode), every):
+        conditions, action = rule_in_force(rules, X[t])
+        tightest = {(f, below): (f, below, threshold) for f, below, threshold in conditions}.values()  # the deeper
+        rule = " and ".join(condition(names, *c) for c in tightest) or "always"
+        differs = "" if action == episode.actions[t] else f" (the agent: {actions[episode.actions[t]]})"
+        captions.append(f"step {t + 1} of {len(episode)}: d_r = {X[t, -2]:.0f}, d_h = {X[t, -1]:.0f}\n")
+        captions[-1] += textwrap.fill(f"{rule}: {actions[action]}{differs}", 64)
+    inches = 4.8 * frames.shape[1] / frames.shape[2]  # the frame's height at 4.8 inches wide; the text below
+    fig = Figure(figsize=(4.8, inches + 0.9), dpi=80)
+    ax = fig.add_axes((0.0, 0.9 / (inches + 0.9), 1.0, inches / (inches + 0.9)), frameon=False, xticks=[], yticks=[])
+    image, text = ax.imshow(frames[0]), fig.text(0.5, 0.03, "", ha="center", fontsize=8, family="monospace")
+    draw = lambda k: (image.set_data(frames[k * every]), text.set_text(captions[k]))  # noqa: E731
+    FuncAnimation(fig, draw, frames=len(captions)).save(path, writer=PillowWriter(fps=8))
+    return captions
 
 
 def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray]:
@@ -1955,15 +1966,16 @@ def format_seconds(seconds: float) -> str:
 class ProgressLine:
     """Prints `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`:
     rewritten in place on a terminal, one line per 10% of the run otherwise (logs, notebooks).
-    The rate and ETA are over the last fifth of the iterations so far (at least 5): measured on
-    the committed grid's curves, they come within 30% of the time that remained more often than
-    the run's mean pace (Acrobot-v1: 80% of the time, against 59%). In place means a carriage
-    return and the line padded over the previous one, which every console shows (an ANSI escape
-    code would print as text in an older Windows console)."""
+    The rate and ETA are the pace of the last fifth of the iterations so far (at least 5).
 
-    def __init__(self, stream=sys.stderr):
-        self.stream = stream
-        self.in_place = stream.isatty()
+    Edge case: an iteration costs as long as its episodes, which grow as the agent learns
+    (CartPole) or shrink (Acrobot). Where the newer half of that fifth took 10% more (or fewer)
+    steps than the older, no past pace tells the rest, and the line says so: "ETA 2m36s or more
+    (episodes are lengthening)". In place: "\\r" and padding (old Windows consoles print ANSI codes)."""
+
+    def __init__(self, stream=None):
+        self.stream = stream  # None: sys.stderr as it is at each call (redirect_stderr sees it)
+        self.in_place = (stream or sys.stderr).isatty()
         self.width = 0  # of the line last printed in place
 
     def __call__(self, agent: Agent) -> None:
@@ -1971,20 +1983,28 @@ class ProgressLine:
         i = row["iteration"]
         if not self.in_place and i % math.ceil(total / 10) and i != total:
             return
-        window = min(max(5, i // 5), len(agent.history) - 1)  # the last fifth of the run so far
-        if window > 0:  # the recent pace: iterations slow down as the episodes grow longer
-            rate = window / (row["seconds"] - agent.history[-1 - window]["seconds"])
-        else:
-            rate = i / row["seconds"]
+        end = "" if self.in_place and i != total else "\n"
+        print(self.line(agent.history, total), end=end, file=self.stream or sys.stderr, flush=True)
+
+    def line(self, history: list[dict], total: int) -> str:
+        """The line for the curve rows so far (see CURVE_COLUMNS) of a run of `total` iterations."""
+        row, i = history[-1], history[-1]["iteration"]
+        window = min(max(5, i // 5), len(history) - 1)  # the last fifth of the run so far
+        start = history[-1 - window] if window else {"seconds": 0.0, "env_steps": 0}
+        rate = (window or i) / (row["seconds"] - start["seconds"])
+        eta = f"ETA {format_seconds((total - i) / rate)}"
+        if window >= 2 and i < total:
+            h = window // 2
+            newer, older = (history[-1 - k]["env_steps"] - history[-1 - k - h]["env_steps"] for k in (0, h))
+            if newer > 1.1 * older or newer < older / 1.1:
+                eta += " or more (episodes are lengthening)" if newer > older else " or less (episodes are shortening)"
         line = (
             f"iteration {i}/{total} | return {row['return_mean']:.1f} | "
-            f"command ({row['desired_return']:.1f}, {row['desired_horizon']:.1f}) | "
-            f"{rate:.2f} it/s | ETA {format_seconds((total - i) / rate)}"
+            f"command ({row['desired_return']:.1f}, {row['desired_horizon']:.1f}) | {rate:.2f} it/s | {eta}"
         )
         if self.in_place:
             line, self.width = "\r" + line.ljust(self.width), len(line)
-        end = "" if self.in_place and i != total else "\n"
-        print(line, end=end, file=self.stream, flush=True)
+        return line
 
 
 def csv_text(header: list[str], rows) -> str:
@@ -2154,33 +2174,19 @@ def report(result: dict) -> str:
 # 16. The comparison: the paper's grid of environments x learners x seeds
 # =========================================================================================
 
-# The paper's Table 4: mean +- std of 100 greedy episodes (its LunarLander is v2, removed from
-# Gymnasium 1.x; v3 is the same task with bug fixes).
+# The paper's Table 4, mean +- std of 100 greedy episodes, in PAPER_LEARNERS' order (its LunarLander is v2,
+# removed from Gymnasium 1.x; v3 is the same task with bug fixes).
 PAPER_TABLE4 = {
-    "CartPole-v0": {
-        "nn": (199.93, 0.255),
-        "rf": (188.25, 13.82),
-        "et": (181.56, 31.63),
-        "adaboost": (168.61, 31.02),
-        "gb": (199.27, 4.06),
-        "knn": (85.11, 50.30),
-    },
-    "Acrobot-v1": {
-        "nn": (-75.00, 15.36),
-        "rf": (-100.05, 62.80),
-        "et": (-100.00, 93.72),
-        "adaboost": (-109.00, 63.70),
-        "gb": (-100.00, 34.71),
-        "knn": (-160.50, 36.66),
-    },
-    "LunarLander-v3": {
-        "nn": (-157.04, 71.26),
-        "rf": (-54.74, 96.22),
-        "et": (-127.79, 49.19),
-        "adaboost": (-108.26, 80.71),
-        "gb": (-76.96, 89.69),
-        "knn": (-128.47, 47.49),
-    },
+    env: dict(zip(PAPER_LEARNERS, zip(means, stds, strict=True), strict=True))
+    for env, means, stds in [
+        ("CartPole-v0", (199.93, 188.25, 181.56, 168.61, 199.27, 85.11), (0.255, 13.82, 31.63, 31.02, 4.06, 50.3)),
+        ("Acrobot-v1", (-75.0, -100.05, -100.0, -109.0, -100.0, -160.5), (15.36, 62.8, 93.72, 63.7, 34.71, 36.66)),
+        (
+            "LunarLander-v3",
+            (-157.04, -54.74, -127.79, -108.26, -76.96, -128.47),
+            (71.26, 96.22, 49.19, 80.71, 89.69, 47.49),
+        ),
+    ]
 }
 
 
@@ -2241,12 +2247,8 @@ def grid_cell(settings: Settings, out: Path, rules=None) -> tuple[Settings, dict
     same run twice; the one that finds it taken leaves it to the other (result None).
     With `rules` (depths), the agent is also distilled (rules.txt, rules.csv): a finished run
     without them is distilled from its agent.zip, or trained again (the same agent) without one.
-
-    The run is also one thread for joblib: in a task of joblib's dask backend (--scheduler), that
-    backend is the default of scikit-learn's own joblib calls too (a forest's trees, k-NN's
-    neighbour queries), each of which would then go through the cluster's scheduler: on two
-    workers, rf's refits took 4.8 to 7.2 times and knn's acting 52 to 75 times as long, with
-    the same curves (results/probes/cluster_joblib.py, run twice)."""
+    scikit-learn's own joblib calls run sequentially: in a task of joblib's dask backend they
+    would go through the cluster's scheduler, several times slower (results/README.md)."""
     from joblib import parallel_config
 
     limit_threads()
@@ -2316,10 +2318,9 @@ def cross_evaluate_cell(out: Path, runs: list[Settings], client=None) -> None:
 def run_grid(
     base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None
 ) -> None:
-    """Every (env, learner, seed) in `jobs` worker processes (joblib), then the summaries.
-    With `scheduler` (a Dask scheduler's address) the runs go to that cluster's workers instead,
-    through joblib's dask backend; `out` must then be a folder that they all see. With `rules`
-    (depths), each agent is distilled too (see grid_cell).
+    """Every (env, learner, seed) in `jobs` worker processes (joblib), then the summaries; with
+    `scheduler`, on that Dask cluster's workers (`out` a folder they all see); with `rules`, each
+    agent distilled too (see grid_cell).
 
     Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has
     one (see cross_evaluated), its cross-evaluation runs and is written: from then on the cell
@@ -2533,11 +2534,12 @@ def summarize(out: Path, quiet: bool = False) -> None:
                     "paper_std": paper[1],
                 }
             )
-    with open(out / "summary.csv", "w", newline="", encoding="utf-8") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    (out / "summary.md").write_text(summary_table(rows), encoding="utf-8", newline="\n")
+    write_files(
+        {
+            out / "summary.csv": csv_text(list(rows[0]), (r.values() for r in rows)),
+            out / "summary.md": summary_table(rows),
+        }
+    )
 
     for env in envs:
         curves = {}
@@ -2547,14 +2549,12 @@ def summarize(out: Path, quiet: bool = False) -> None:
                 length = min(len(c) for _, c in found)  # runs still growing are cut to the shortest
                 curves[learner] = np.array([[float(row["return_mean"]) for row in c[:length]] for _, c in found])
         length = min(len(c[0]) for c in curves.values())
-        with open(out / f"{env}.csv", "w", newline="", encoding="utf-8") as f:
-            writer = csv.writer(f)
-            writer.writerow(["iteration"] + [f"{name}_{stat}" for name in curves for stat in ("mean", "std")])
-            for i in range(length):
-                values = []
-                for c in curves.values():
-                    values += [round(float(c[:, i].mean()), 3), round(float(c[:, i].std()), 3)]
-                writer.writerow([i + 1, *values])
+        header = ["iteration"] + [f"{name}_{stat}" for name in curves for stat in ("mean", "std")]
+        table = (
+            [i + 1] + [round(float(f(c[:, i])), 3) for c in curves.values() for f in (np.mean, np.std)]
+            for i in range(length)
+        )
+        write_atomically(out / f"{env}.csv", csv_text(header, table))
         plot_curves(env, curves, out / f"{env}.png")
 
 
@@ -2756,8 +2756,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--rules",
         type=depths,
         metavar="DEPTH[,DEPTH...]",
-        help="distil the agent into one decision tree per depth and print the rules of the smallest depth within "
-        "5%% of its evaluation, with one line per depth; with --out, DIR/rules.txt and DIR/rules.csv (e.g. 1,2,3,4)",
+        help="distil the agent into a decision tree per depth (e.g. 1,2,3,4); print the rules of the smallest that"
+        " keeps its return (within 5%%) and obedience (error <= agent's + 5%% of it); with --out, DIR/rules.txt, .csv",
     )
     grid = parser.add_argument_group(
         "the comparison grid",

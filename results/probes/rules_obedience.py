@@ -5,9 +5,8 @@ for the states that distilling that depth labelled, how many are asked for littl
 and in how many of those the agent's action changes when it is asked for the evaluation
 command instead: the states where the command decides.
 
-Usage, from the checkout (make the agent first, e.g. CartPole-v0 rf seed 42):
-  python udrl.py --env CartPole-v0 --learner rf --seed 42 --out runs/cp-rf42 --quiet
-  python results/probes/rules_obedience.py runs/cp-rf42/agent.pkl
+Usage, from the checkout, on a committed agent (or one made with --out DIR: DIR/agent.zip):
+  python results/probes/rules_obedience.py results/agents/CartPole-v0-rf-seed42/agent.zip
 """
 
 import sys
