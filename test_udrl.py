@@ -1085,8 +1085,8 @@ CLI_MISTAKES = {
     "all in any case": (["--learner", "ALL", "--env", "NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
     "corrupt summary": (["--summarize", "BROKEN"], "is corrupt (not JSON); resume the grid to run it again"),
     "scheduler for one run": (["--scheduler", "tcp://127.0.0.1:9"], "--scheduler sends a grid's runs: give --seeds N"),
-    "rules depth 0": (["--rules", "0"], "--rules: expected tree depths of 1 or more, separated by commas"),
-    "rules not a number": (["--rules", "x"], "--rules: expected tree depths of 1 or more, separated by commas"),
+    "rules depth 0": (["--rules", "0"], "--rules: expected depths of 1 or more, separated by commas"),
+    "rules not a number": (["--rules", "x"], "--rules: expected depths of 1 or more, separated by commas"),
     "rules half a depth": (["--rules", "1,2.5"], "got '1,2.5'"),
 }
 
@@ -1475,6 +1475,25 @@ def test_the_grid_runs_every_combination_and_skips_runs_already_on_disk(tmp_path
     assert [p for p in again if again[p] != kept.get(p)] == [tmp_path / "CartPole-v0/rf/seed2/result.json"]
 
 
+def test_a_learner_registered_at_run_time_as_a_tuple_runs_in_the_grids_worker_processes(tmp_path, monkeypatch):
+    monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))  # as the README registers one
+    udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["homework"], [1, 2], tmp_path, jobs=2, quiet=True)
+    assert sorted(p.parent.name for p in tmp_path.glob("CartPole-v0/homework/seed*/result.json")) == ["seed1", "seed2"]
+
+
+def test_a_homework_learners_cell_is_cross_evaluated_and_summarized_with_its_classes_trusted(tmp_path, monkeypatch):
+    monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))
+    base = tiny(env="Acrobot-v1", learner="homework", iterations=2, eval_episodes=2, max_steps=60)
+    trusted = ["test_udrl.HomeworkTree"]
+    udrl.run_grid(base, ["Acrobot-v1"], ["homework"], [1, 2], tmp_path, jobs=1, quiet=True, trusted=trusted)
+    assert len(json.loads(read(tmp_path / "Acrobot-v1" / "homework" / "cross.json"))["pairs"]) == 4
+    with open(tmp_path / "summary.csv", newline="", encoding="utf-8") as f:
+        assert [(row["env"], row["learner"]) for row in csv.DictReader(f)] == [("Acrobot-v1", "homework")]
+    monkeypatch.delitem(udrl.LEARNERS, "homework")  # summarize reads runs whatever the registry holds now
+    udrl.summarize(tmp_path, quiet=True)
+    assert "| homework |" in read(tmp_path / "summary.md")
+
+
 def test_a_grid_with_rules_distils_each_agent_and_a_resumed_one_distils_the_runs_without_rules(tmp_path, capsys):
     base = tiny(iterations=2)
     udrl.run_grid(base, ["CartPole-v0"], ["rf"], [1, 2], tmp_path, jobs=1, quiet=True)
@@ -1762,6 +1781,82 @@ def test_a_grid_needs_out_and_summarize_needs_runs(tmp_path):
     assert done.returncode == 2 and "needs --out DIR" in done.stderr
     done = run_main("--summarize", str(tmp_path))
     assert done.returncode == 2 and f"no runs under {tmp_path}" in done.stderr
+
+
+# --- What a homework meets: the tooling's edge cases -------------------------------------
+
+
+def test_load_with_rules_distils_with_the_evaluations_episodes_not_the_files(tmp_path):
+    udrl.save_agent(udrl.train(udrl.Agent(tiny(eval_episodes=5))), tmp_path / "agent.zip")
+    done = run_main(
+        "--load", str(tmp_path / "agent.zip"), "--eval-episodes", "3", "--rules", "1", "--out", str(tmp_path)
+    )
+    assert done.returncode == 0, done.stderr
+    result = json.loads(read(tmp_path / "result.json"))
+    with open(tmp_path / "rules.csv", newline="", encoding="utf-8") as f:
+        (row,) = list(csv.DictReader(f))
+    assert len(result["eval_returns"]) == 3 and float(row["agent_return_mean"]) == round(result["eval_mean"], 2)
+
+
+def test_the_training_curves_band_is_smoothed_as_its_line_is(tmp_path, monkeypatch):
+    from matplotlib.axes import Axes
+
+    drawn = {}
+    monkeypatch.setattr(Axes, "fill_between", lambda self, x, low, high, **kw: drawn.update(low=low, high=high))
+    curves = {"rf": np.array([[0.0, 10.0, 0.0, 10.0], [2.0, 12.0, 2.0, 12.0]])}  # mean 1, 11, ...; std 1
+    udrl.plot_curves("CartPole-v0", curves, tmp_path / "c.png", smooth=2)
+    mean = curves["rf"].mean(axis=0)
+    assert drawn["low"].tolist() == udrl.moving_average(mean - 1.0, 2).tolist() == [0.0, 5.0, 5.0, 5.0]
+    assert drawn["high"].tolist() == udrl.moving_average(mean + 1.0, 2).tolist()
+
+
+def test_the_network_leaves_torchs_random_numbers_as_they_were_and_takes_random_state_none():
+    import torch
+
+    X, y = np.random.default_rng(0).normal(size=(40, 4)), np.arange(40) % 2
+    before = torch.random.get_rng_state()
+    first = udrl.TorchBehaviour(max_iter=1, random_state=3).fit(X, y)
+    assert torch.equal(torch.random.get_rng_state(), before)
+    again = udrl.TorchBehaviour(max_iter=1, random_state=3).fit(X, y)  # the same seed: the same network
+    assert np.array_equal(first.predict_proba(X), again.predict_proba(X))
+    assert udrl.TorchBehaviour(max_iter=1, random_state=None).fit(X, y).predict(X).shape == (40,)
+
+
+def test_adaboost_on_an_estimator_that_is_not_a_tree_acts_as_scikit_learn_does(monkeypatch):
+    from sklearn.ensemble import AdaBoostClassifier
+    from sklearn.linear_model import LogisticRegression
+
+    monkeypatch.setitem(udrl.LEARNERS, "boosted", (lambda: AdaBoostClassifier(LogisticRegression()), "boosted"))
+    agent = udrl.train(udrl.Agent(tiny(learner="boosted")))
+    assert agent.policy is agent.model  # nothing flat to walk: its own predict_proba
+
+
+def test_the_local_cross_evaluation_loads_its_agents_quietly(tmp_path, monkeypatch):
+    loads = []
+    load = udrl.load_agent
+    monkeypatch.setattr(udrl, "load_agent", lambda *a, **kw: loads.append(kw.get("quiet", a[1:2])) or load(*a, **kw))
+    base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2, max_steps=60)
+    udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
+    assert loads == [True, True]  # a --quiet grid prints no version notes
+
+
+def test_run_one_asked_to_explain_without_a_folder_says_so_before_training(monkeypatch):
+    monkeypatch.setattr(udrl, "train", lambda *a: pytest.fail("trained"))
+    with pytest.raises(udrl.UdrlError, match=r"explaining writes importance\.csv and permutation\.csv"):
+        udrl.run_one(tiny(), None, quiet=True, explained=True)
+
+
+def test_all_beside_other_learners_and_run_flags_beside_load_are_refused_in_one_line(tmp_path):
+    done = run_main("--learner", "all", "rf")
+    assert done.returncode == 2 and "--learner all means the paper's six: give it alone" in done.stderr
+    udrl.save_agent(udrl.train(udrl.Agent(tiny())), tmp_path / "agent.zip")
+    done = run_main("--load", str(tmp_path / "agent.zip"), "--acting", "model", "--max-steps", "10")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert "--acting, --max-steps cannot change it" in done.stderr
+    assert (
+        run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2", "--eval-command", "9", "9").returncode
+        == 0
+    )
 
 
 # --- What the README and the tutorial say, against the code ---------------------------------

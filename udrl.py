@@ -897,8 +897,11 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
             if classes is None:
                 classes = np.arange(self.n_actions) if self.n_actions is not None else y
             self.classes_ = np.unique(classes)
-            torch.manual_seed(self.random_state)
-            self.make_network()
+            r = self.random_state  # a whole number, or one drawn from it (None: from numpy's global state)
+            seed = r if isinstance(r, int | np.integer) else sklearn.utils.check_random_state(r).randint(2**31)
+            with torch.random.fork_rng(devices=[]):  # torch's own random numbers are left as they were
+                torch.manual_seed(int(seed))
+                self.make_network()
         unknown = np.setdiff1d(y, self.classes_)
         if len(unknown):
             raise ValueError(f"y has labels {unknown.tolist()} that are not in classes_ {self.classes_.tolist()}")
@@ -920,7 +923,8 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
 
     def make_network(self) -> None:
         """A fresh network and its Adam for n_features_in_ inputs (the last two the command, if
-        there are more than two) and one output per class; drawn from torch's global seed."""
+        there are more than two) and one output per class, drawn from torch's random numbers
+        (partial_fit seeds them with random_state, then puts them back as they were)."""
         n_command = 2 if self.n_features_in_ > 2 else 0
         self.net_ = CommandNet(self.n_features_in_ - n_command, len(self.classes_), n_command=n_command)
         self.optimizer_ = torch.optim.Adam(self.net_.parameters(), lr=self.lr, foreach=True)  # faster, same numbers
@@ -1183,9 +1187,10 @@ class FlatSAMMER(FlatForest):
 
 
 def flat_adaboost(model: AdaBoostClassifier):
-    """FlatAdaBoost for SAMME with two classes or more; scikit-learn's own AdaBoost otherwise
-    (one class, or SAMME.R before scikit-learn 1.6)."""
-    if len(model.classes_) > 1 and model.get_params().get("algorithm") != "SAMME.R":
+    """FlatAdaBoost for SAMME on trees with two classes or more; scikit-learn's own AdaBoost
+    otherwise (one class, SAMME.R before scikit-learn 1.6, or an estimator that is not a tree)."""
+    trees = all(isinstance(e, DecisionTreeClassifier) for e in model.estimators_)
+    if trees and len(model.classes_) > 1 and model.get_params().get("algorithm") != "SAMME.R":
         return FlatAdaBoost(model)
     return model
 
@@ -1329,9 +1334,7 @@ def explain(agent: Agent, out: Path) -> str:
     global rankings, for a person to read."""
     s = agent.settings
     command = evaluation_command(agent)
-    rng = np.random.default_rng(s.seed + 2)
-    envs = make_envs(s.env, 1, rng, s.max_steps)
-    (episode,), _ = collect_episodes(envs, agent.policy, one_command(command, 1), 0.0, rng, s.scales)
+    (episode,) = greedy_episodes(agent, command, 1, s.seed + 2)
     X = episode_inputs(episode, command, s.scales)
     names = feature_names(s.env, X.shape[1] - 2)
     lines = []
@@ -1558,10 +1561,9 @@ def command_entries(rules: tuple, names: list[str]) -> list[str]:
 
 
 def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 5) -> list[str]:
-    """A GIF of the greedy episode that greedy_episodes(agent, its evaluation command, 1, seed)
-    plays: every `every`-th frame, under it the command as it stands (d_r counting down, d_h),
-    the rule of `tree` (see distill) that decides there, and the agent's action where it differs.
-    Returns the frames' captions. Needs matplotlib and Pillow (which matplotlib installs)."""
+    """A GIF of the episode greedy_episodes(agent, its evaluation command, 1, seed) plays: every
+    `every`-th frame, under it the command as it stands (d_r counting down, d_h), the rule of
+    `tree` (distill) that decides there, and the agent's action where it differs. Returns the captions."""
     import textwrap
 
     from matplotlib.animation import FuncAnimation, PillowWriter
@@ -1772,13 +1774,8 @@ TRUSTED_TYPES = [
 
 
 def library_versions() -> dict:
-    return {
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "scikit-learn": sklearn.__version__,
-        "torch": torch.__version__,
-        "gymnasium": gym.__version__,
-    }
+    modules = {"numpy": np, "scikit-learn": sklearn, "torch": torch, "gymnasium": gym}
+    return {"python": platform.python_version(), **{name: m.__version__ for name, m in modules.items()}}
 
 
 def machine() -> dict:
@@ -2026,10 +2023,8 @@ def write_atomically(path: Path, data: str | bytes) -> None:
 
 
 def write_files(files: dict) -> None:
-    """Write each file (path -> text or bytes) under a temporary name, then rename them all, in
-    order. A reader, or a resumed grid, never sees half a file, nor some files of a new run beside
-    others of an old one.
-
+    """Write each file (path -> text or bytes) under a temporary name, then rename them one by one,
+    in order: no reader sees half a file, and the last (a run's result.json) marks the set done.
     Edge case: a full disk. Every temporary file is removed, the files they were to replace are
     left as they were, and the user gets one line that names the file (a UdrlError)."""
     temporaries = {path: path.with_name(path.name + ".tmp") for path in files}
@@ -2086,6 +2081,8 @@ def run_one(
     Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files
     so far are written (a finished training's agent too) and named, then the interrupt goes on.
     """
+    if explained and out is None:
+        raise UdrlError("explaining writes importance.csv and permutation.csv: give `out`, a folder for them")
     agent = Agent(resolved_name(settings))
     make_env(settings.env, settings.max_steps).close()  # a bad id fails here, before anything is written
     if not quiet and settings.max_steps is None and gym.spec(settings.env).max_episode_steps is None:
@@ -2176,34 +2173,30 @@ def report(result: dict) -> str:
 
 # The paper's Table 4, mean +- std of 100 greedy episodes, in PAPER_LEARNERS' order (its LunarLander is v2,
 # removed from Gymnasium 1.x; v3 is the same task with bug fixes).
-PAPER_TABLE4 = {
-    env: dict(zip(PAPER_LEARNERS, zip(means, stds, strict=True), strict=True))
-    for env, means, stds in [
-        ("CartPole-v0", (199.93, 188.25, 181.56, 168.61, 199.27, 85.11), (0.255, 13.82, 31.63, 31.02, 4.06, 50.3)),
-        ("Acrobot-v1", (-75.0, -100.05, -100.0, -109.0, -100.0, -160.5), (15.36, 62.8, 93.72, 63.7, 34.71, 36.66)),
-        (
-            "LunarLander-v3",
-            (-157.04, -54.74, -127.79, -108.26, -76.96, -128.47),
-            (71.26, 96.22, 49.19, 80.71, 89.69, 47.49),
-        ),
-    ]
+PAPER_TABLE4 = {  # first as printed: the means, then the stds
+    "CartPole-v0": ((199.93, 188.25, 181.56, 168.61, 199.27, 85.11), (0.255, 13.82, 31.63, 31.02, 4.06, 50.3)),
+    "Acrobot-v1": ((-75.0, -100.05, -100.0, -109.0, -100.0, -160.5), (15.36, 62.8, 93.72, 63.7, 34.71, 36.66)),
+    "LunarLander-v3": (
+        (-157.04, -54.74, -127.79, -108.26, -76.96, -128.47),
+        (71.26, 96.22, 49.19, 80.71, 89.69, 47.49),
+    ),
 }
+PAPER_TABLE4 = {env: dict(zip(PAPER_LEARNERS, zip(*t, strict=True), strict=True)) for env, t in PAPER_TABLE4.items()}
 
 
 def cross_evaluate(agents: list[Agent]) -> list[dict]:
-    """The authors' inference for Acrobot and LunarLander: every seed's agent is evaluated
-    with every seed's evaluation command (5 x 5 pairs for 5 seeds), eval_episodes greedy
-    episodes each. A pair's episodes are seeded as its agent's own evaluation, so the pairs
-    (agent k, command k) repeat the runs' evaluations exactly."""
+    """The authors' inference for Acrobot and LunarLander: every seed's agent with every seed's
+    evaluation command (5 x 5 pairs), eval_episodes greedy episodes each, seeded as the agent's
+    own evaluation: the pairs (agent k, command k) repeat the runs' evaluations exactly."""
     commands = {a.settings.seed: evaluation_command(a) for a in agents}
     return [cross_pair(a, seed, command) for a in agents for seed, command in commands.items()]
 
 
-def cross_pair(agent: Agent | Path, command_seed: int, command) -> dict:
+def cross_pair(agent: Agent | Path, command_seed: int, command, trusted=()) -> dict:
     """One (agent, command) pair of the cross-evaluation; `agent` may be its agent.zip, so that
     on a cluster the pair runs as a task on a worker, which reads the agent from the shared folder."""
     if isinstance(agent, Path):
-        agent = load_agent(agent, quiet=True)
+        agent = load_agent(agent, quiet=True, trusted=trusted)
     returns = evaluate(agent, command, agent.settings.eval_episodes, agent.settings.seed + 1)
     return {
         "agent_seed": agent.settings.seed,
@@ -2225,8 +2218,8 @@ def authors_score(returns) -> float:
 
 
 def authors_selection(pairs: list[dict]) -> dict:
-    """The pair the authors' script reports (its median +- std is the paper's Table 4 entry,
-    its command Table 3's): a best-of-25 selection, which favours the reporter."""
+    """The pair the authors' script reports (its median +- std is Table 4's entry, its command
+    Table 3's): a best-of-25 selection, which favours the reporter."""
     return max(pairs, key=lambda pair: authors_score(pair["returns"]))
 
 
@@ -2241,17 +2234,20 @@ def run_dir(out: Path, settings: Settings) -> Path:
     return out / settings.env / settings.learner / f"seed{settings.seed}"
 
 
-def grid_cell(settings: Settings, out: Path, rules=None) -> tuple[Settings, dict | None]:
+def grid_cell(settings: Settings, out: Path, rules=None, learner=None, trusted=()) -> tuple[Settings, dict | None]:
     """One (env, learner, seed) of the grid, in a worker process: one thread, quiet, its agent
     kept. An exclusive lock on the run's folder keeps two grids on one --out from running the
     same run twice; the one that finds it taken leaves it to the other (result None).
     With `rules` (depths), the agent is also distilled (rules.txt, rules.csv): a finished run
     without them is distilled from its agent.zip, or trained again (the same agent) without one.
-    scikit-learn's own joblib calls run sequentially: in a task of joblib's dask backend they
-    would go through the cluster's scheduler, several times slower (results/README.md)."""
+    `learner` is its registry entry: a worker knows a learner registered at run time (homework)
+    only so; `trusted` goes to load_agent. scikit-learn's own joblib calls run sequentially: in a
+    task of joblib's dask backend they would go through the scheduler, several times slower."""
     from joblib import parallel_config
 
     limit_threads()
+    if learner is not None:
+        LEARNERS.setdefault(settings.learner, learner)
     run = run_dir(out, settings)
     run.mkdir(parents=True, exist_ok=True)
     try:  # the system's lock (flock; on Windows, msvcrt): released when the process ends, however
@@ -2264,7 +2260,7 @@ def grid_cell(settings: Settings, out: Path, rules=None) -> tuple[Settings, dict
         kept = stored_result(run / "result.json")
         if kept is not None and (run / AGENT_FILE).exists():  # finished before, or by another grid meanwhile
             if rules and not (run / "rules.csv").exists():
-                distill_and_report(load_agent(run / AGENT_FILE, quiet=True), rules, run, quiet=True)
+                distill_and_report(load_agent(run / AGENT_FILE, quiet=True, trusted=trusted), rules, run, quiet=True)
             return settings, kept
         return settings, run_one(settings, run, quiet=True, rules=rules)
 
@@ -2302,25 +2298,26 @@ def cross_evaluated(runs: list[Settings]) -> bool:
     return len(runs) > 1 and runs[0].eval_command is None and not fixed_command(runs[0].env)
 
 
-def cross_evaluate_cell(out: Path, runs: list[Settings], client=None) -> None:
-    """The cell's agents (agent.zip) cross-evaluated, into out/<env>/<learner>/cross.json. With a
-    Dask `client`, each pair is a task on the cluster's workers; the pairs are the same either way."""
+def cross_evaluate_cell(out: Path, runs: list[Settings], client=None, trusted=()) -> None:
+    """The cell's agents (agent.zip, read with the `trusted` classes too) cross-evaluated, into
+    out/<env>/<learner>/cross.json. With a Dask `client`, each pair is a task on the cluster's
+    workers; the pairs are the same either way."""
     files = [run_dir(out, s) / AGENT_FILE for s in runs]
     if client is None:
-        pairs = cross_evaluate([load_agent(f) for f in files])
+        pairs = cross_evaluate([load_agent(f, quiet=True, trusted=trusted) for f in files])
     else:
-        commands = {s.seed: evaluation_command(load_agent(f, quiet=True)) for s, f in zip(runs, files, strict=True)}
-        tasks = [client.submit(cross_pair, f, seed, c, pure=False) for f in files for seed, c in commands.items()]
+        commands = {s.seed: evaluation_command(load_agent(f, True, trusted)) for s, f in zip(runs, files, strict=True)}
+        tasks = [client.submit(cross_pair, f, k, c, trusted, pure=False) for f in files for k, c in commands.items()]
         pairs = client.gather(tasks)
     write_atomically(run_dir(out, runs[0]).parent / "cross.json", json.dumps({"pairs": pairs}) + "\n")
 
 
 def run_grid(
-    base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None
+    base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None, trusted=()
 ) -> None:
     """Every (env, learner, seed) in `jobs` worker processes (joblib), then the summaries; with
     `scheduler`, on that Dask cluster's workers (`out` a folder they all see); with `rules`, each
-    agent distilled too (see grid_cell).
+    agent distilled too (see grid_cell); `trusted`: a homework learner's classes (load_agent).
 
     Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has
     one (see cross_evaluated), its cross-evaluation runs and is written: from then on the cell
@@ -2358,7 +2355,7 @@ def run_grid(
         client = dask_client(scheduler)
         # as many at a time as the cluster has workers; a lost worker's run is rescheduled by Dask
         backend, jobs = parallel_config(backend="dask", wait_for_workers_timeout=CLUSTER_TIMEOUT), -1
-        where = f"on the cluster at {scheduler} ({len(client.scheduler_info()['workers'])} workers)"
+        where = f"on the cluster at {scheduler} ({len(client.nthreads())} workers)"
     if not quiet:
         kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
         print(
@@ -2369,7 +2366,7 @@ def run_grid(
     def finish(cell):
         runs = cells[cell]
         if left[cell] == 0 and cross_evaluated(runs) and not (run_dir(out, runs[0]).parent / "cross.json").exists():
-            cross_evaluate_cell(out, runs, client)
+            cross_evaluate_cell(out, runs, client, trusted)
             if not quiet:
                 print(
                     f"cross-evaluated {cell[0]} {cell[1]}: {len(runs)} agents x {len(runs)} commands", file=sys.stderr
@@ -2378,7 +2375,7 @@ def run_grid(
     def run_all():
         """The runs, `jobs` at a time, each cell finished as soon as its last run is in."""
         start = time.perf_counter()
-        tasks = (delayed(grid_cell)(settings, out, rules) for settings in todo)
+        tasks = (delayed(grid_cell)(s, out, rules, LEARNERS[s.learner], trusted) for s in todo)
         with backend:
             found = Parallel(n_jobs=jobs, return_as="generator_unordered")(tasks)
         for done, (settings, result) in enumerate(found, 1):
@@ -2449,7 +2446,7 @@ def dask_client(address: str):
         client.upload_file(str(Path(__file__).resolve()), load=False)
         try:
             found = {"the scheduler": client.run_on_scheduler(library_versions)}
-            workers = list(client.scheduler_info()["workers"])
+            workers = list(client.nthreads())  # every worker (scheduler_info lists at most 5 in some releases)
             probes = [
                 client.submit(library_versions, workers=[w], allow_other_workers=False, pure=False) for w in workers
             ]
@@ -2506,7 +2503,8 @@ def summarize(out: Path, quiet: bool = False) -> None:
         )
     paper_order = {env: i for i, env in enumerate(PAPER_TABLE4)}
     envs = sorted({env for env, _ in runs}, key=lambda env: (paper_order.get(env, len(paper_order)), env))
-    learners = [name for name in learner_names() if any(name == learner for _, learner in runs)]
+    found = {learner for _, learner in runs}  # the registry's order first, then any it does not know (homework)
+    learners = [name for name in learner_names() if name in found] + sorted(found - set(learner_names()))
 
     rows = []
     for env in envs:
@@ -2656,7 +2654,8 @@ def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
         x = np.arange(1, len(mean) + 1)
         seeds = f"{len(c)} seed" + ("s" if len(c) > 1 else "")
         (line,) = ax.plot(x, moving_average(mean, smooth), label=f"{name} ({seeds})")
-        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.12, linewidth=0)
+        band = [moving_average(mean + sign * std, smooth) for sign in (-1, 1)]  # smoothed as the line is
+        ax.fill_between(x, *band, color=line.get_color(), alpha=0.12, linewidth=0)
     ax.set_title(f"{env}: training return, mean over seeds")
     ax.set_xlabel("iteration")
     ax.set_ylabel(f"return ({smooth}-iteration moving average)")
@@ -2679,26 +2678,19 @@ class Parser(argparse.ArgumentParser):
 
 
 def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {value}")
-    return value
+    if not text.strip().lstrip("+").isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
+    return int(text)
 
 
 def depths(text: str) -> list[int]:
     """--rules: depths of 1 or more, separated by commas."""
     try:
-        found = [int(part) for part in text.split(",")]
-    except ValueError:
-        found = []
-    if not found or min(found) < 1:
+        return list(dict.fromkeys(positive_int(part) for part in text.split(",")))
+    except argparse.ArgumentTypeError:
         raise argparse.ArgumentTypeError(
-            f"expected tree depths of 1 or more, separated by commas (e.g. 1,2,3), got {text!r}"
-        )
-    return list(dict.fromkeys(found))
+            f"expected depths of 1 or more, separated by commas (1,2,3), got {text!r}"
+        ) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -2742,8 +2734,8 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         default=(),
         metavar="TYPE",
-        help="with --load: also trust these classes in the file (your own learner's, e.g. homework.MyTree); "
-        "scikit-learn's and udrl's are trusted, and a file that needs any other is refused",
+        help="with --load, or a grid's cross-evaluation: also trust these classes in agent files (your own "
+        "learner's, e.g. homework.MyTree); scikit-learn's and udrl's are trusted, a file needing any other refused",
     )
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
     parser.add_argument(
@@ -2802,6 +2794,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.out is not None:
             check_out(args.out)
         if args.load is not None:
+            kept = ("eval_command", "eval_episodes", "load", "out", "explain", "quiet", "rules", "trust")  # --load's
+            defaults = vars(build_parser().parse_args([]))
+            given = ["--" + k.replace("_", "-") for k, v in vars(args).items() if k not in kept and v != defaults[k]]
+            if given:
+                raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
             evaluate_saved(
                 args.load,
                 args.eval_command,
@@ -2814,6 +2811,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             return 0
         every = any(name.lower() == "all" for name in args.learner)
+        if every and len(args.learner) > 1:
+            raise UdrlError("--learner all means the paper's six: give it alone, or name the learners to run")
         learners = PAPER_LEARNERS if every else list(dict.fromkeys(map(learner_name, args.learner)))
         values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)}
         values.update(env=args.env[0], learner=learners[0])
@@ -2831,7 +2830,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.explain:
             raise UdrlError("--explain explains one run: give one --env and one --learner, without --seeds")
         seeds = range(settings.seed, settings.seed + (args.seeds or 1))
-        run_grid(settings, args.env, learners, seeds, args.out, args.jobs, args.quiet, args.scheduler, args.rules)
+        run_grid(
+            settings, args.env, learners, seeds, args.out, args.jobs, args.quiet, args.scheduler, args.rules, args.trust
+        )
     except UdrlError as e:
         print(f"udrl.py: error: {e}", file=sys.stderr)
         return 2
@@ -2851,9 +2852,8 @@ def evaluate_saved(
     """--load: evaluate a saved agent and report it; with `out`, write the evaluation's
     result.json there (and, if `explained`, the importances; with `rules`, the rules)."""
     agent = load_agent(path, quiet, trusted)
-    if eval_command is not None:
-        agent.settings.eval_command = tuple(eval_command)
-    agent.settings.check()
+    command = {} if eval_command is None else {"eval_command": tuple(eval_command)}
+    agent.settings = dataclasses.replace(agent.settings, eval_episodes=episodes, **command).check()  # --rules too
     command = evaluation_command(agent)
     returns = evaluate(agent, command, episodes, agent.settings.seed + 1)
     result = dict(**evaluation_summary(agent.settings, command, returns), loaded_from=str(path))
