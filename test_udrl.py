@@ -1933,9 +1933,7 @@ def test_the_tutorials_text_gives_only_the_durations_that_its_committed_run_prin
             rf"\n{n}\. \*\*.*?its solution ran in {time_taken}\)", markdown_of_the_tutorial(), flags=re.DOTALL
         )
     assert len(re.findall(r"its solution ran in", markdown_of_the_tutorial())) == 10
-    assert f"ran in\n{total} on 2 cores" in read(HERE / "README.md") or f"ran in {total} on 2 cores" in read(
-        HERE / "README.md"
-    )
+    assert f"ran in {total} on 2 cores" in " ".join(read(HERE / "README.md").split())  # the README says the same
 
 
 # --- The committed agents ----------------------------------------------------------------
