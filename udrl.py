@@ -1575,7 +1575,7 @@ def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 
     env.action_space.seed(int(rng.integers(2**31)))  # as make_envs seeds it
     (episode,), _ = collect_episodes([env], agent.policy, one_command(command, 1), 0.0, rng, s.scales)
     frames, X, rules = np.array(env.render()), episode_inputs(episode, command, UNSCALED), merged_rules(tree)
-    drawn = np.flatnonzero((frames != frames[0, 0, 0]).any(axis=(0, 2, 3))) if len(frames) else []  # not background
+    drawn = np.flatnonzero((frames != frames[0, 0, 0]).any(axis=(0, 2, 3)))  # the rows not all background
     frames = frames[:, max(drawn[0] - 40, 0) : drawn[-1] + 40] if len(drawn) else frames
     names, actions = feature_names(s.env, X.shape[1] - 2), action_names(s.env, env.action_space.n)
     env.close()
@@ -1987,7 +1987,7 @@ class ProgressLine:
         """The line for the curve rows so far (see CURVE_COLUMNS) of a run of `total` iterations."""
         row, i = history[-1], history[-1]["iteration"]
         window = min(max(5, i // 5), len(history) - 1)  # the last fifth of the run so far
-        start = history[-1 - window] if window else {"seconds": 0.0, "env_steps": 0}
+        start = history[-1 - window] if window else {"seconds": 0.0}  # the first iteration: from the start
         rate = (window or i) / (row["seconds"] - start["seconds"])
         eta = f"ETA {format_seconds((total - i) / rate)}"
         if window >= 2 and i < total:
