@@ -1834,7 +1834,7 @@ def test_adaboost_on_an_estimator_that_is_not_a_tree_acts_as_scikit_learn_does(m
 def test_the_local_cross_evaluation_loads_its_agents_quietly(tmp_path, monkeypatch):
     loads = []
     load = udrl.load_agent
-    monkeypatch.setattr(udrl, "load_agent", lambda *a, **kw: loads.append(kw.get("quiet", a[1:2])) or load(*a, **kw))
+    monkeypatch.setattr(udrl, "load_agent", lambda *a, **kw: loads.append(kw.get("quiet")) or load(*a, **kw))
     base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2, max_steps=60)
     udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
     assert loads == [True, True]  # a --quiet grid prints no version notes
