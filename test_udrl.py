@@ -216,7 +216,7 @@ def test_acting_subtracts_each_reward_from_d_r_and_floors_d_h_at_one():
     recorder = CommandRecorder()
     rng = np.random.default_rng(0)
     envs = udrl.make_envs("CartPole-v0", 1, rng)
-    (e,), steps = udrl.collect_episodes(envs, recorder, udrl.one_command((5.0, 3.0), 1), 0.0, rng)
+    (e,), steps = udrl.collect_episodes(envs, recorder, udrl.one_command((5.0, 3.0), 1), 0.0, rng, scales=(0.02, 0.02))
     seen = np.array([c[0] for c in recorder.commands])
     T = len(e)
     assert steps == T > 4
@@ -792,7 +792,7 @@ def test_episode_inputs_rebuild_the_commands_that_f_was_given_while_acting():
     recorder = CommandRecorder()
     rng = np.random.default_rng(0)
     envs = udrl.make_envs("CartPole-v0", 1, rng)
-    (e,), _ = udrl.collect_episodes(envs, recorder, udrl.one_command((12.0, 4.0), 1), 0.0, rng)
+    (e,), _ = udrl.collect_episodes(envs, recorder, udrl.one_command((12.0, 4.0), 1), 0.0, rng, scales=(0.02, 0.02))
     X = udrl.episode_inputs(e, (12.0, 4.0), (0.02, 0.02))
     np.testing.assert_allclose(X[:, -2:] / 0.02, np.vstack(recorder.commands))
     np.testing.assert_array_equal(X[:, :4], e.states)
@@ -870,7 +870,7 @@ def test_merged_rules_decide_as_the_tree_on_10000_random_inputs_and_print_fewer_
     y = np.where(rng.random(len(y)) < 0.2, rng.integers(3, size=len(y)), y)  # noise: same-action siblings
     tree = DecisionTreeClassifier(max_depth=4, random_state=0).fit(X, y)
     rules = udrl.merged_rules(tree)
-    assert udrl.rule_count(rules) < tree.get_n_leaves()
+    assert len(udrl.rule_paths(rules)) < tree.get_n_leaves()
     inputs = rng.normal(scale=2.0, size=(10_000, 4))
     assert [udrl.rule_in_force(rules, x)[1] for x in inputs] == tree.predict(inputs).tolist()
     text = udrl.rules_text(rules, ["a", "b", "c", "d"], ["left", "stay", "right"])
@@ -965,18 +965,18 @@ def rules_row(depth, return_mean, agent_return_mean, obedience_error=0.0, agent_
 
 def test_the_smallest_depth_within_5_percent_of_the_agent_is_chosen_else_the_largest():
     rows = [rules_row(d, m, -100.0) for d, m in ((1, -130.0), (2, -104.0), (3, -90.0))]
-    assert udrl.chosen_depth(rows) == 1  # depth 2: -104 is within 5% of -100
-    assert udrl.chosen_depth(rows[:1]) == 0
+    assert udrl.chosen_index(rows) == 1  # depth 2: -104 is within 5% of -100
+    assert udrl.chosen_index(rows[:1]) == 0
     rows = [rules_row(d, m, 200.0) for d, m in ((3, 150.0), (1, 20.0))]
-    assert udrl.chosen_depth(rows) == 0  # none within 5%: the largest depth
+    assert udrl.chosen_index(rows) == 0  # none within 5%: the largest depth
 
 
 def test_the_chosen_depth_also_obeys_within_5_percent_of_the_agents_return_else_the_best_obeying():
     agent = dict(agent_return_mean=200.0, agent_obedience_error=11.0)  # 5% of 200: an error up to 21 keeps it
     rows = [rules_row(d, 199.0, obedience_error=e, **agent) for d, e in ((2, 62.6), (3, 89.5), (4, 9.5), (6, 20.0))]
-    assert udrl.chosen_depth(rows) == 2  # depth 3 balances the pole as well, but whatever it is asked
+    assert udrl.chosen_index(rows) == 2  # depth 3 balances the pole as well, but whatever it is asked
     rows = [rules_row(d, 199.0, obedience_error=e, **agent) for d, e in ((2, 62.6), (3, 40.0))]
-    assert udrl.chosen_depth(rows) == 1  # none obeys: of those that keep the return, the one nearest
+    assert udrl.chosen_index(rows) == 1  # none obeys: of those that keep the return, the one nearest
 
 
 def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path):
@@ -1831,13 +1831,22 @@ def test_adaboost_on_an_estimator_that_is_not_a_tree_acts_as_scikit_learn_does(m
     assert agent.policy is agent.model  # nothing flat to walk: its own predict_proba
 
 
-def test_the_local_cross_evaluation_loads_its_agents_quietly(tmp_path, monkeypatch):
-    loads = []
-    load = udrl.load_agent
-    monkeypatch.setattr(udrl, "load_agent", lambda *a, **kw: loads.append(kw.get("quiet")) or load(*a, **kw))
+def test_a_quiet_grid_cross_evaluates_agents_of_another_scikit_learn_without_a_word(tmp_path, capfd):
     base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2, max_steps=60)
     udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
-    assert loads == [True, True]  # a --quiet grid prints no version notes
+    for path in tmp_path.glob("Acrobot-v1/knn/seed*/agent.zip"):  # as if saved with another scikit-learn
+        with zipfile.ZipFile(path) as z:
+            members = {name: z.read(name) for name in z.namelist()}
+        meta = json.loads(members["agent.json"])
+        meta["versions"]["scikit-learn"] = "0.0"
+        with zipfile.ZipFile(path, "w") as z:
+            for name, data in {**members, "agent.json": json.dumps(meta)}.items():
+                z.writestr(name, data)
+    (tmp_path / "Acrobot-v1/knn/cross.json").unlink()
+    capfd.readouterr()
+    udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)  # cross-evaluates again
+    assert (tmp_path / "Acrobot-v1/knn/cross.json").exists()
+    assert capfd.readouterr().err == ""  # the workers' loads are quiet: no version note
 
 
 def test_run_one_asked_to_explain_without_a_folder_says_so_before_training(monkeypatch):
@@ -1894,7 +1903,7 @@ def test_every_package_udrl_imports_is_declared_and_the_versions_the_readme_name
     import tomllib
 
     project = tomllib.loads(read(HERE / "pyproject.toml"))["project"]
-    declared = project["dependencies"] + project["optional-dependencies"]["cluster"]
+    declared = [*project["dependencies"], *(r for extra in project["optional-dependencies"].values() for r in extra)]
     lowest = dict(re.match(r"([\w-]+)>=([\w.]+)", requirement).groups() for requirement in declared)
     lock = dict(line.split("==") for line in read(HERE / "requirements.txt").split())
     modules = set()
@@ -1906,7 +1915,7 @@ def test_every_package_udrl_imports_is_declared_and_the_versions_the_readme_name
     distributions = importlib.metadata.packages_distributions()
     imported = {d.lower() for m in modules - set(sys.stdlib_module_names) - {"udrl"} for d in distributions[m]}
     core = {"numpy", "scipy", "scikit-learn", "torch", "gymnasium", "filelock", "threadpoolctl", "skops"}
-    assert imported == core | {"joblib", "distributed", "matplotlib"}  # the grid, the cluster, the plots
+    assert imported == core | {"distributed", "matplotlib"}  # the cluster, the plots
     assert imported <= set(lowest) and imported <= set(lock)  # declared as a range, and locked
     assert set(lowest) <= set(lock)
     readme = read(HERE / "README.md")
@@ -2165,7 +2174,7 @@ def test_benchmark_rules_distilled_from_rf_on_cartpole_and_acrobot():
                 f" {r['agreement_on_rules_states']:16.3f} {r['agreement_on_agent_states']:10.3f}"
                 f" {r['obedience_error']:22.1f}  {'yes' if reads else 'no'}"
             )
-        k = udrl.chosen_depth(rows)
+        k = udrl.chosen_index(rows)
         chosen = rows[k]
         say(
             f"chosen: depth {chosen['depth']}, return {chosen['return_mean']:.2f} "

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import concurrent.futures
 import contextlib
 import csv
 import dataclasses
@@ -51,14 +52,15 @@ import warnings
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
 import scipy.sparse
+import scipy.special
 import sklearn
 import sklearn.utils
-import torch
 from filelock import FileLock, Timeout
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.dummy import DummyClassifier
@@ -176,9 +178,7 @@ class Settings:
             refuse("seed", "a whole number, 0 or more", self.seed)
         if self.last_few > self.buffer_size:
             refuse(
-                "last_few",
-                f"at most --buffer-size ({self.buffer_size}): commands come from buffered episodes",
-                self.last_few,
+                "last_few", f"at most --buffer-size ({self.buffer_size}): commands come from the buffer", self.last_few
             )
         if not 0.0 <= self.epsilon <= 1.0:
             refuse("epsilon", "a probability between 0 and 1", self.epsilon)
@@ -304,13 +304,10 @@ def all_segments(episode: Episode) -> list[Segment]:
     T (T + 1) / 2 rows per episode, so it suits small problems; Algorithm 1 uses trailing
     segments only (t2 = T), which are the rows that end where the episode ended.
     """
-    rows = []
-    for t1 in range(len(episode)):
-        for t2 in range(t1 + 1, len(episode) + 1):
-            rows.append(
-                Segment(episode.states[t1], float(episode.rewards[t1:t2].sum()), t2 - t1, int(episode.actions[t1]))
-            )
-    return rows
+    T, s, r, a = len(episode), episode.states, episode.rewards, episode.actions
+    return [
+        Segment(s[t1], float(r[t1:t2].sum()), t2 - t1, int(a[t1])) for t1 in range(T) for t2 in range(t1 + 1, T + 1)
+    ]
 
 
 def behaviour_inputs(states, d_r, d_h, scales: tuple[float, float]) -> np.ndarray:
@@ -468,14 +465,7 @@ def one_command(command: tuple[float, float], n: int) -> tuple[np.ndarray, np.nd
 
 
 def collect_episodes(
-    envs: list[gym.Env],
-    policy,
-    commands: tuple[np.ndarray, np.ndarray] | None,
-    epsilon: float,
-    rng: np.random.Generator,
-    scales: tuple[float, float] = (0.02, 0.02),
-    sample: bool = False,
-    watch: Stopwatch | None = None,
+    envs, policy, commands, epsilon: float, rng: np.random.Generator, *, scales=None, sample=False, watch=None
 ) -> tuple[list[Episode], int]:
     """CollectEpisode(d_r, d_h) of Algorithm 1 for len(envs) episodes at once, in lockstep.
 
@@ -487,8 +477,10 @@ def collect_episodes(
     with probability epsilon, else f's most probable action (so only the episodes that act
     greedily this step are sent to f). With `sample=True` every episode instead draws its
     action from f's probabilities and epsilon is not used. `policy=None` acts at random (the
-    warm-up; `commands` may then be None). `scales` are the command's (Settings.scales), and
-    `watch` adds up the time spent acting and in the environment.
+    warm-up; `commands` may then be None). `scales` are the command's (Settings.scales, needed
+    with a policy), and `watch` adds up the time spent acting and in the environment. Draws from
+    rng: a reset seed per environment (integers), then at each step one rng.random per running
+    episode (with policy None too), or with `sample` one per episode (sampled_actions).
 
     `policy` is anything with predict_proba and classes_ (or predict). With Settings.acting
     'model', train passes the fitted f itself: step into an action in a debugger and you are in
@@ -502,8 +494,9 @@ def collect_episodes(
 
     Returns the episodes, in the order of envs, and the number of environment steps taken.
     """
-    n = len(envs)
-    watch = watch or Stopwatch()
+    if policy is not None and scales is None:
+        raise TypeError("collect_episodes: give scales=(return_scale, horizon_scale), as f was trained with")
+    n, watch = len(envs), watch or Stopwatch()
     d_r, d_h = (np.zeros(n), np.ones(n)) if commands is None else (np.array(c, dtype=np.float64) for c in commands)
     if d_r.shape != (n,) or d_h.shape != (n,):
         raise ValueError(f"commands must be two arrays of {n} values (one per environment), got {d_r.shape}")
@@ -676,6 +669,12 @@ def train(agent: Agent, progress=None) -> Agent:
 
     scikit-learn's check of a learner's parameters at every fit is skipped for the paper's six
     (valid, and ~10% of a gb, adaboost or knn refit); any other keeps it, and its messages.
+
+    Draws from default_rng(seed), in this order (a loop of your own that draws the same gets the
+    same curve): make_envs of the iteration's environments, then of the warm-up's; the warm-up's
+    collect_episodes; first_seed (one integer, for every learner: results/ was made with it); then
+    each iteration, for a refit learner its random_state (one integer), then training_table (or
+    minibatch_steps), sample_commands, collect_episodes. Each piece's docstring says what it draws.
     """
     s = resolved(agent.settings)
     agent.settings = dataclasses.replace(agent.settings, learner=s.learner)  # kept: None stays "the learner's"
@@ -689,18 +688,17 @@ def train(agent: Agent, progress=None) -> Agent:
     agent.buffer = buffer = ReplayBuffer(s.buffer_size)
 
     warm_envs = make_envs(s.env, s.warm_up, rng, s.max_steps)
-    episodes, steps = collect_episodes(warm_envs, None, None, 1.0, rng, s.scales, watch=watch)
+    episodes, steps = collect_episodes(warm_envs, None, None, 1.0, rng, watch=watch)
     agent.env_steps += steps
     for episode in episodes:
         buffer.add(episode)
 
-    # Algorithm 1 starts from f with random parameters. Only an incremental f keeps them; the
-    # others start anew each iteration, yet the seed is drawn for every learner: results/ was
-    # made with this draw, and without it every later random number would shift.
+    # Algorithm 1 starts f with random parameters; only an incremental f keeps them (see Draws)
     first_seed = int(rng.integers(2**31))
     model = new_learner(s.learner, n_actions, first_seed) if learner.incremental else None
     sample = s.exploration == "sample"
-    with sklearn.config_context(skip_parameter_validation=s.learner in PAPER_LEARNERS):
+    # one BLAS/OpenMP thread (torch's too: imported by now) while training, several times faster on busy cores
+    with threadpool_limits(1), sklearn.config_context(skip_parameter_validation=s.learner in PAPER_LEARNERS):
         for iteration in range(1, s.iterations + 1):
             if not learner.incremental:
                 model = new_learner(s.learner, n_actions, int(rng.integers(2**31)))
@@ -711,7 +709,9 @@ def train(agent: Agent, progress=None) -> Agent:
                     model = fit_table(model, *training_table(buffer.episodes, s.scales, rng, s.segments))
                 agent.model, agent.policy = model, acting_policy(model, s.acting)
             d_r, d_h = sample_commands(buffer, s.last_few, len(envs), rng, shared=s.commands == "iteration")
-            episodes, steps = collect_episodes(envs, agent.policy, (d_r, d_h), s.epsilon, rng, s.scales, sample, watch)
+            episodes, steps = collect_episodes(
+                envs, agent.policy, (d_r, d_h), s.epsilon, rng, scales=s.scales, sample=sample, watch=watch
+            )
             agent.env_steps += steps
             for episode in episodes:
                 buffer.add(episode)
@@ -719,17 +719,9 @@ def train(agent: Agent, progress=None) -> Agent:
             # an iteration's commands and its curve row are kept together, once its episodes are
             # done: interrupted halfway, commands.csv and curve.csv describe the same iterations
             agent.episode_commands += list(zip(d_r.tolist(), d_h.tolist(), strict=True))
-            agent.history.append(
-                dict(
-                    iteration=iteration,
-                    return_mean=float(np.mean(returns)),
-                    return_std=float(np.std(returns)),
-                    desired_return=float(d_r[0] if s.commands == "iteration" else np.mean(d_r)),  # [0]: exact
-                    desired_horizon=float(d_h[0]),  # the same for every episode
-                    env_steps=agent.env_steps,
-                    seconds=time.perf_counter() - start,
-                )
-            )
+            desired = float(d_r[0] if s.commands == "iteration" else np.mean(d_r))  # [0]: exact; d_h: one for all
+            row = (iteration, float(np.mean(returns)), float(np.std(returns)), desired, float(d_h[0]), agent.env_steps)
+            agent.history.append(dict(zip(CURVE_COLUMNS, (*row, time.perf_counter() - start), strict=True)))
             if progress is not None:
                 progress(agent)
     return agent
@@ -792,11 +784,14 @@ def evaluation_command(agent: Agent) -> tuple[float, float]:
     return float(latest[0]), float(latest[1])
 
 
-def greedy_episodes(agent: Agent, command: tuple[float, float], episodes: int, seed: int) -> list[Episode]:
-    """Greedy episodes (epsilon = 0) with one fixed command, all in lockstep."""
+def greedy_episodes(agent: Agent, command, episodes: int, seed: int, epsilon: float = 0.0) -> list[Episode]:
+    """Greedy episodes with one fixed command (d_r, d_h), in lockstep, drawn from default_rng(seed):
+    the one way udrl plays an agent's episodes (epsilon > 0: epsilon-greedy ones, held_out_table)."""
     rng = np.random.default_rng(seed)
     envs = make_envs(agent.settings.env, episodes, rng, agent.settings.max_steps)
-    found, _ = collect_episodes(envs, agent.policy, one_command(command, episodes), 0.0, rng, agent.settings.scales)
+    found, _ = collect_episodes(
+        envs, agent.policy, one_command(command, episodes), epsilon, rng, scales=agent.settings.scales
+    )
     for env in envs:
         env.close()
     return found
@@ -805,6 +800,11 @@ def greedy_episodes(agent: Agent, command: tuple[float, float], episodes: int, s
 def evaluate(agent: Agent, command: tuple[float, float], episodes: int, seed: int) -> np.ndarray:
     """The returns of `episodes` greedy episodes with one fixed command (see greedy_episodes)."""
     return np.array([e.total_return for e in greedy_episodes(agent, command, episodes, seed)])
+
+
+def evaluation_seed(settings: Settings) -> int:
+    """The seed of a run's evaluation episodes: its own seed + 1, apart from training's."""
+    return settings.seed + 1
 
 
 # =========================================================================================
@@ -816,28 +816,14 @@ def evaluate(agent: Agent, command: tuple[float, float], episodes: int, seed: in
 # tooling around it: importance, rules, saving, whole runs, the comparison grid and the command line.
 
 
-class CommandNet(torch.nn.Module):
-    """The authors' network: a sigmoid embedding of the state times a sigmoid embedding of the
-    command (the multiplicative command interaction of Srivastava et al. 2019), then three
-    64-unit ReLU layers and one logit per action. With n_command = 0 (a table of fewer than
-    three inputs, which is no UDRL table) the state's embedding goes on alone."""
-
-    def __init__(self, n_state: int, n_actions: int, hidden: int = 64, n_command: int = 2):
-        super().__init__()
-        self.n_command = n_command
-        self.state_embedding = torch.nn.Sequential(torch.nn.Linear(n_state, hidden), torch.nn.Sigmoid())
-        if n_command:
-            self.command_embedding = torch.nn.Sequential(torch.nn.Linear(n_command, hidden), torch.nn.Sigmoid())
-        layers = []
-        for _ in range(3):
-            layers += [torch.nn.Linear(hidden, hidden), torch.nn.ReLU()]
-        self.head = torch.nn.Sequential(*layers, torch.nn.Linear(hidden, n_actions))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.n_command:
-            return self.head(self.state_embedding(x))
-        state, command = x[:, : -self.n_command], x[:, -self.n_command :]
-        return self.head(self.state_embedding(state) * self.command_embedding(command))
+def imported_torch():
+    """PyTorch, imported when the network is first made or loaded: every other learner runs
+    without it (a machine without a PyTorch wheel, an Intel Mac with Python 3.13)."""
+    try:
+        import torch
+    except ImportError:
+        raise UdrlError("the nn learner needs PyTorch, which is not installed: pip install torch") from None
+    return torch
 
 
 def checked_table(model, X, y, reset: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -899,6 +885,7 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
             self.classes_ = np.unique(classes)
             r = self.random_state  # a whole number, or one drawn from it (None: from numpy's global state)
             seed = r if isinstance(r, int | np.integer) else sklearn.utils.check_random_state(r).randint(2**31)
+            torch = imported_torch()
             with torch.random.fork_rng(devices=[]):  # torch's own random numbers are left as they were
                 torch.manual_seed(int(seed))
                 self.make_network()
@@ -922,18 +909,34 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         )
 
     def make_network(self) -> None:
-        """A fresh network and its Adam for n_features_in_ inputs (the last two the command, if
-        there are more than two) and one output per class, drawn from torch's random numbers
-        (partial_fit seeds them with random_state, then puts them back as they were)."""
+        """The authors' network and its Adam, for n_features_in_ inputs and one output per class:
+        a sigmoid embedding of the state times a sigmoid embedding of the command (the last two
+        inputs; the multiplicative interaction of Srivastava et al. 2019), then three 64-unit
+        ReLU layers and one logit per action. With two inputs or fewer (no UDRL table) the
+        state's embedding goes on alone. Its weights are drawn from torch's random numbers as
+        they stand: partial_fit seeds them with random_state first, then puts them back."""
+        torch, nn = imported_torch(), imported_torch().nn
         n_command = 2 if self.n_features_in_ > 2 else 0
-        self.net_ = CommandNet(self.n_features_in_ - n_command, len(self.classes_), n_command=n_command)
+        embedding = lambda n: nn.Sequential(nn.Linear(n, 64), nn.Sigmoid())  # noqa: E731
+        parts = {"state_embedding": embedding(self.n_features_in_ - n_command)}
+        parts.update({"command_embedding": embedding(n_command)} if n_command else {})
+        layers = [layer for _ in range(3) for layer in (nn.Linear(64, 64), nn.ReLU())]
+        self.net_ = nn.ModuleDict({**parts, "head": nn.Sequential(*layers, nn.Linear(64, len(self.classes_)))})
         self.optimizer_ = torch.optim.Adam(self.net_.parameters(), lr=self.lr, foreach=True)  # faster, same numbers
+
+    def logits(self, X: np.ndarray):
+        """The network's forward pass: one logit per class for each row of X (a torch tensor)."""
+        torch, net = imported_torch(), self.net_
+        x = torch.as_tensor(X, dtype=torch.float32)
+        if "command_embedding" not in net:
+            return net.head(net.state_embedding(x))
+        return net.head(net.state_embedding(x[:, :-2]) * net.command_embedding(x[:, -2:]))
 
     def adam_step(self, X: np.ndarray, y: np.ndarray) -> TorchBehaviour:
         """partial_fit's step, on a checked table, once partial_fit has made the network."""
+        torch = imported_torch()
         self.net_.train()
-        logits = self.net_(torch.as_tensor(X, dtype=torch.float32))
-        loss = torch.nn.functional.cross_entropy(logits, torch.as_tensor(np.searchsorted(self.classes_, y)))
+        loss = torch.nn.functional.cross_entropy(self.logits(X), torch.as_tensor(np.searchsorted(self.classes_, y)))
         self.optimizer_.zero_grad()
         loss.backward()
         self.optimizer_.step()
@@ -960,31 +963,29 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         return self.probabilities(checked_inputs(self, X))
 
     def probabilities(self, X: np.ndarray) -> np.ndarray:
-        """predict_proba without its checks of X (for acting: NetPolicy)."""
+        """predict_proba without its checks of X: what acts (FASTER_POLICIES; a third faster a step)."""
+        torch = imported_torch()
         self.net_.eval()
         with torch.no_grad():
-            return torch.softmax(self.net_(torch.as_tensor(X, dtype=torch.float32)), dim=1).numpy()
+            return torch.softmax(self.logits(X), dim=1).numpy()
 
 
-class NetPolicy:
-    """The fitted network acting: its probabilities without predict_proba's checks of the
-    input (pytest -m bench -s -k acting, CartPole-v0: 0.44 ms a lockstep step with them,
-    0.27 ms without)."""
-
-    def __init__(self, model: TorchBehaviour):
-        self.model, self.classes_ = model, model.classes_
-
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        return self.model.probabilities(X)
+def network() -> TorchBehaviour:
+    """The nn learner's factory: a TorchBehaviour, PyTorch imported (or a line saying how to install it)."""
+    imported_torch()
+    return TorchBehaviour()
 
 
 LEARNERS["nn"] = Learner(
-    TorchBehaviour,
+    network,
     "neural network (PyTorch), weights carried over between iterations",
     incremental=True,
     defaults={"warm_up": 260, "exploration": "sample"},  # the authors' code: see Settings, resolved
 )
-FASTER_POLICIES[TorchBehaviour] = NetPolicy
+# the network acting: an object with its classes and its probabilities, without predict_proba's checks
+FASTER_POLICIES[TorchBehaviour] = lambda model: SimpleNamespace(
+    classes_=model.classes_, predict_proba=model.probabilities
+)
 
 
 # =========================================================================================
@@ -1043,12 +1044,7 @@ class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
     def class_scores(self, X) -> np.ndarray:
         """f's score per class (rows, K): the mean over the stumps of their h_m(x)."""
         X = checked_inputs(self, X)
-        K = len(self.classes_)
-        score = 0
-        for stump in self.estimators_:
-            log_p = np.log(np.clip(stump.predict_proba(X), np.finfo(np.float64).eps, None))
-            score = score + (K - 1) * (log_p - (1 / K) * log_p.sum(axis=1, keepdims=True))
-        return score / len(self.estimators_)
+        return sum(samme_r_contribution(stump.predict_proba(X)) for stump in self.estimators_) / len(self.estimators_)
 
     def decision_function(self, X) -> np.ndarray:
         """As scikit-learn's: the class scores, or for two classes one column, class 1's score
@@ -1063,19 +1059,20 @@ class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
         return greedy_actions(self, X)
 
 
+def samme_r_contribution(p: np.ndarray) -> np.ndarray:
+    """One stump's h(x)_k = (K - 1) (log p_k - mean_j log p_j), from its class probabilities p
+    (rows, K), clipped at the smallest float above 0 as scikit-learn 1.5.2 clips them."""
+    log_p, K = np.log(np.clip(p, np.finfo(np.float64).eps, None)), p.shape[1]
+    return (K - 1) * (log_p - (1 / K) * log_p.sum(axis=1, keepdims=True))
+
+
 def samme_r_probabilities(score: np.ndarray) -> np.ndarray:
     """SAMME.R's score -> class probabilities, as scikit-learn 1.5.2: a softmax of score / (K - 1),
-    and for two classes of +- half the difference of the two scores."""
-    K = score.shape[1]
-    if K == 1:
-        return np.ones_like(score)
-    if K == 2:
+    and for two classes of +- half the difference of the two scores (one class: probability 1)."""
+    if score.shape[1] == 2:
         margin = score[:, 1] - score[:, 0]
-        score = np.column_stack([-margin, margin]) / 2
-    else:
-        score = score / (K - 1)
-    score = np.exp(score - score.max(axis=1, keepdims=True))
-    return score / score.sum(axis=1, keepdims=True)
+        return scipy.special.softmax(np.column_stack([-margin, margin]) / 2, axis=1)
+    return scipy.special.softmax(score / max(score.shape[1] - 1, 1), axis=1)
 
 
 def samme_adaboost() -> AdaBoostClassifier:
@@ -1153,7 +1150,7 @@ class FlatForest:
 
 
 class FlatAdaBoost(FlatForest):
-    """A fitted AdaBoost (SAMME) classifier on the same flat arrays (its trees, of any depth).
+    """A fitted AdaBoost (SAMME) classifier on the same flat arrays (its trees, stumps or deeper).
     Each tree votes with its weight w for the class its leaf predicts and with -w / (K - 1) for
     the others; the votes over the total weight go through SAMME.R's softmax (Zhu et al. 2009,
     eq. 15): scikit-learn's arithmetic, in its order, so the probabilities equal its own.
@@ -1178,9 +1175,7 @@ class FlatSAMMER(FlatForest):
 
     def __init__(self, model: SAMMERAdaBoost):
         super().__init__(model)
-        K = len(self.classes_)
-        log_p = np.log(np.clip(self.value_, np.finfo(np.float64).eps, None))
-        self.value_ = (K - 1) * (log_p - (1 / K) * log_p.sum(axis=1, keepdims=True))
+        self.value_ = samme_r_contribution(self.value_)
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         return samme_r_probabilities(self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_))
@@ -1210,19 +1205,73 @@ FASTER_POLICIES.update(
 # 12. Why did it act, and does it obey?
 # =========================================================================================
 
-FEATURE_NAMES = {  # the observation order of each Gymnasium environment; the paper's symbols
-    "CartPole": ["x", "x_dot", "theta", "theta_dot"],
-    "Acrobot": ["cos_theta1", "sin_theta1", "cos_theta2", "sin_theta2", "theta1_dot", "theta2_dot"],
-    "LunarLander": ["x", "y", "vx", "vy", "angle", "angular_velocity", "left_contact", "right_contact"],
+# Every file udrl writes goes through write_files (or write_atomically, for one).
+
+
+def csv_text(header: list[str], rows) -> str:
+    """A CSV file's text: the header, then the rows."""
+    text = io.StringIO()
+    writer = csv.writer(text)
+    writer.writerow(header)
+    writer.writerows(rows)
+    return text.getvalue()
+
+
+def read_json(path: Path):
+    """A JSON file that udrl wrote (UTF-8, whatever the locale: cp1252 on a Windows laptop)."""
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def write_atomically(path: Path, data: str | bytes) -> None:
+    """Write a temporary file, then rename it: a reader (or a resumed grid) never sees half a file."""
+    write_files({path: data})
+
+
+def write_files(files: dict) -> None:
+    """Write each file (path -> text or bytes) under a temporary name, then rename them one by one,
+    in order. No reader sees half a file; a crash between two renames can leave some files new and
+    the rest old, so the last (a run's result.json) is what marks the set done.
+    Edge case: a full disk. Every temporary file is removed, the files they were to replace are
+    left as they were, and the user gets one line that names the file (a UdrlError)."""
+    temporaries = {path: path.with_name(path.name + ".tmp") for path in files}
+    try:
+        for path, data in files.items():
+            temporaries[path].write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
+    except OSError as e:
+        for temporary in temporaries.values():
+            temporary.unlink(missing_ok=True)
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise UdrlError(f"the disk is full: {path} could not be written ({e.strerror}); free some space") from None
+        raise
+    for path, temporary in temporaries.items():
+        temporary.replace(path)
+
+
+NAMES = {  # each environment's observation (the paper's symbols) and actions, as Gymnasium documents them
+    "CartPole": (["x", "x_dot", "theta", "theta_dot"], ["push left", "push right"]),
+    "Acrobot": (
+        ["cos_theta1", "sin_theta1", "cos_theta2", "sin_theta2", "theta1_dot", "theta2_dot"],
+        ["torque -1", "torque 0", "torque +1"],
+    ),
+    "LunarLander": (
+        ["x", "y", "vx", "vy", "angle", "angular_velocity", "left_contact", "right_contact"],
+        ["do nothing", "fire left engine", "fire main engine", "fire right engine"],
+    ),
 }
 
 
-def feature_names(env_id: str, n_state: int) -> list[str]:
-    """The names of f's inputs: the state's (s0, s1, ... for an unknown env), then d_r, d_h."""
-    names = FEATURE_NAMES.get(env_id.split("-")[0])
-    if names is None or len(names) != n_state:
-        names = [f"s{i}" for i in range(n_state)]
-    return [*names, "d_r", "d_h"]
+def feature_names(env_id: str, n_state: int, actions: bool = False) -> list[str]:
+    """The names of f's inputs: the state's (s0, s1, ... for an unknown env), then d_r, d_h; with
+    `actions`, the names of the n_state actions instead ('action 0', 'action 1', ... if unknown)."""
+    names = NAMES.get(env_id.split("-")[0], ([], []))[actions]
+    if len(names) != n_state:
+        names = [f"action {k}" if actions else f"s{k}" for k in range(n_state)]
+    return names if actions else [*names, "d_r", "d_h"]
+
+
+def action_names(env_id: str, n_actions: int) -> list[str]:
+    """The names of an environment's actions (see feature_names)."""
+    return feature_names(env_id, n_actions, actions=True)
 
 
 def episode_inputs(episode: Episode, command: tuple[float, float], scales: tuple[float, float]) -> np.ndarray:
@@ -1283,19 +1332,18 @@ def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return drops.mean(axis=0), drops.std(axis=0)
 
 
+def returns_to_go(episode: Episode) -> np.ndarray:
+    """At each step t of an episode, the return still to collect: r_t + ... + r_(T-1)."""
+    return np.cumsum(episode.rewards[::-1])[::-1]
+
+
 def held_out_table(agent: Agent, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """A UDRL table that f was not trained on: fresh epsilon-greedy episodes with the
     evaluation command, every trailing segment of each (state, return-to-go, steps-to-go)
     labelled with the action taken. Epsilon-greedy for every learner, nn included, so that
     every learner's importances are measured on the same kind of table."""
-    rng = np.random.default_rng(seed)
-    envs = make_envs(agent.settings.env, episodes, rng, agent.settings.max_steps)
-    commands = one_command(evaluation_command(agent), episodes)
-    found, _ = collect_episodes(envs, agent.policy, commands, agent.settings.epsilon, rng, agent.settings.scales)
-    rows = []
-    for e in found:
-        returns_to_go = np.cumsum(e.rewards[::-1])[::-1]
-        rows += [Segment(e.states[t], returns_to_go[t], len(e) - t, e.actions[t]) for t in range(len(e))]
+    found = greedy_episodes(agent, evaluation_command(agent), episodes, seed, epsilon=agent.settings.epsilon)
+    rows = [Segment(e.states[t], g, len(e) - t, e.actions[t]) for e in found for t, g in enumerate(returns_to_go(e))]
     return behaviour_table(rows, agent.settings.scales)
 
 
@@ -1316,14 +1364,8 @@ def command_sweep(agent: Agent, returns, horizon, episodes: int = 20, seed: int 
     rows = []
     for d_r, d_h in zip(returns, horizons, strict=True):
         achieved = evaluate(agent, (float(d_r), float(d_h)), episodes, seed)
-        rows.append(
-            {
-                "desired_return": float(d_r),
-                "desired_horizon": float(d_h),
-                "achieved_mean": float(achieved.mean()),
-                "achieved_std": float(achieved.std()),
-            }
-        )
+        rows.append(dict(desired_return=float(d_r), desired_horizon=float(d_h), achieved_mean=float(achieved.mean())))
+        rows[-1]["achieved_std"] = float(achieved.std())
     return rows
 
 
@@ -1332,9 +1374,8 @@ def explain(agent: Agent, out: Path) -> str:
     action and each input's per-state importance to out/importance.csv (tree ensembles), and
     each input's permutation importance to out/permutation.csv (every learner). Returns the
     global rankings, for a person to read."""
-    s = agent.settings
-    command = evaluation_command(agent)
-    (episode,) = greedy_episodes(agent, command, 1, s.seed + 2)
+    s, command = agent.settings, evaluation_command(agent)
+    (episode,) = greedy_episodes(agent, command, 1, evaluation_seed(s) + 1)  # episodes apart from the evaluation's
     X = episode_inputs(episode, command, s.scales)
     names = feature_names(s.env, X.shape[1] - 2)
     lines = []
@@ -1359,7 +1400,7 @@ def explain(agent: Agent, out: Path) -> str:
             f"  {rank:2d}. {names[i]:18s} {mean[:, i].mean():+.4f}"
             for rank, i in enumerate(np.argsort(-mean.mean(axis=0)), 1)
         ]
-    p_mean, p_std = permutation_importances(agent, seed=s.seed + 3)
+    p_mean, p_std = permutation_importances(agent, seed=evaluation_seed(s) + 2)
     rows = ([n, round(float(m), 6), round(float(d), 6)] for n, m, d in zip(names, p_mean, p_std, strict=True))
     write_atomically(out / "permutation.csv", csv_text(["input", "accuracy_drop_mean", "accuracy_drop_std"], rows))
     lines.append(f"inputs by permutation importance (accuracy drop on a held-out UDRL table; {out}/permutation.csv):")
@@ -1373,21 +1414,6 @@ def explain(agent: Agent, out: Path) -> str:
 # =========================================================================================
 # 13. The policy in a few rules: one small decision tree
 # =========================================================================================
-
-ACTION_NAMES = {  # each environment's actions, as Gymnasium documents them
-    "CartPole": ["push left", "push right"],
-    "Acrobot": ["torque -1", "torque 0", "torque +1"],
-    "LunarLander": ["do nothing", "fire left engine", "fire main engine", "fire right engine"],
-}
-
-
-def action_names(env_id: str, n_actions: int) -> list[str]:
-    """The names of an environment's actions ('action 0', 'action 1', ... for an unknown env)."""
-    names = ACTION_NAMES.get(env_id.split("-")[0])
-    if names is None or len(names) != n_actions:
-        names = [f"action {k}" for k in range(n_actions)]
-    return names
-
 
 UNSCALED = (1.0, 1.0)  # the command scales of the rules' inputs: d_r in reward, d_h in steps
 
@@ -1449,7 +1475,7 @@ def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: i
 
     def play(policy, scales):
         commands = student_commands(agent, n, rng)
-        found, _ = collect_episodes(envs, policy, (commands[:, 0], commands[:, 1]), 0.0, rng, scales)
+        found, _ = collect_episodes(envs, policy, (commands[:, 0], commands[:, 1]), 0.0, rng, scales=scales)
         X = np.concatenate([episode_inputs(e, c, UNSCALED) for e, c in zip(found, commands, strict=True)])
         return X, float(np.mean([e.total_return for e in found[:n_eval]]))
 
@@ -1488,9 +1514,15 @@ def merged_rules(tree) -> tuple:
     return node(0)
 
 
-def rule_count(rules: tuple) -> int:
-    """How many leaves (rules) are left after merging."""
-    return 1 if rules[0] == "leaf" else rule_count(rules[3]) + rule_count(rules[4])
+def rule_paths(rules: tuple) -> list[tuple[list[tuple], int]]:
+    """Each rule of `rules` (see merged_rules), in reading order (below before above): the
+    conditions on its path, each (feature, below, threshold) as `condition` takes them, and its
+    action. How many there are is how many rules are left after merging."""
+    if rules[0] == "leaf":
+        return [([], rules[1])]
+    _, feature, threshold, below, above = rules
+    sides = ((True, below), (False, above))
+    return [([(feature, side, threshold), *path], a) for side, rule in sides for path, a in rule_paths(rule)]
 
 
 def condition(names: list[str], feature: int, below: bool, threshold: float) -> str:
@@ -1502,12 +1534,8 @@ def rule_in_force(rules: tuple, x: np.ndarray) -> tuple[list[tuple], int]:
     """The rule of `rules` (see merged_rules) that decides for one unscaled input x: the
     conditions on its path, each (feature, below, threshold) as `condition` takes them, and its
     action. x is compared in float32, as scikit-learn's trees compare it: it decides as the tree."""
-    x, path = np.asarray(x, dtype=np.float32).astype(np.float64), []
-    while rules[0] == "split":
-        _, feature, threshold, below, above = rules
-        path.append((feature, bool(x[feature] <= threshold), threshold))
-        rules = below if path[-1][1] else above
-    return path, rules[1]
+    x = np.asarray(x, dtype=np.float32).astype(np.float64)
+    return next((path, a) for path, a in rule_paths(rules) if all((x[f] <= t) == below for f, below, t in path))
 
 
 def rules_text(rules: tuple, names: list[str], actions: list[str]) -> str:
@@ -1518,21 +1546,12 @@ def rules_text(rules: tuple, names: list[str], actions: list[str]) -> str:
         theta <= 0.02: push left
         theta > 0.02: push right
     """
-    lines = []
-
-    def write(rule, indent, said):
-        if rule[0] == "leaf":
-            lines.append(f"{indent}{said}{': ' if said else ''}{actions[rule[1]]}")
-            return
-        inner = indent
-        if said:
-            lines.append(f"{indent}{said}:")
-            inner = indent + "    "
-        _, feature, threshold, below, above = rule
-        write(below, inner, condition(names, feature, True, threshold))
-        write(above, inner, condition(names, feature, False, threshold))
-
-    write(rules, "", "")
+    lines, said = [], []  # said: the conditions of the rule before, whose lines are written
+    for path, action in rule_paths(rules):
+        new = next((k for k, (c, d) in enumerate(zip(path, said, strict=False)) if c != d), len(said))
+        lines += [f"{'    ' * k}{condition(names, *path[k])}:" for k in range(new, len(path))]
+        lines[-1:] = [f"{lines[-1]} {actions[action]}"] if path else [actions[action]]
+        said = path
     return "\n".join(lines)
 
 
@@ -1544,20 +1563,13 @@ def agreement(agent: Agent, tree, X: np.ndarray) -> float:
 def command_entries(rules: tuple, names: list[str]) -> list[str]:
     """Where the command enters the rules: each split on d_r or d_h (the last two inputs), with
     the conditions above it, e.g. "d_r <= 4.5 (where theta_dot > -0.048)"."""
-    found, n = [], len(names)
-
-    def walk(rule, path):
-        if rule[0] == "leaf":
-            return
-        _, feature, threshold, below, above = rule
-        if feature >= n - 2:
-            where = f" (where {', '.join(path)})" if path else ""
-            found.append(condition(names, feature, True, threshold) + where)
-        walk(below, [*path, condition(names, feature, True, threshold)])
-        walk(above, [*path, condition(names, feature, False, threshold)])
-
-    walk(rules, [])
-    return found
+    found = {}  # each split once, in reading order
+    for path, _ in rule_paths(rules):
+        for k, (feature, _, threshold) in enumerate(path):
+            if feature >= len(names) - 2:
+                where = ", ".join(condition(names, *c) for c in path[:k])
+                found[condition(names, feature, True, threshold) + (f" (where {where})" if where else "")] = None
+    return list(found)
 
 
 def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 5) -> list[str]:
@@ -1573,7 +1585,7 @@ def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 
     env = gym.wrappers.RenderCollection(make_env(s.env, s.max_steps, render_mode="rgb_array"))
     rng = np.random.default_rng(seed)
     env.action_space.seed(int(rng.integers(2**31)))  # as make_envs seeds it
-    (episode,), _ = collect_episodes([env], agent.policy, one_command(command, 1), 0.0, rng, s.scales)
+    (episode,), _ = collect_episodes([env], agent.policy, one_command(command, 1), 0.0, rng, scales=s.scales)
     frames, X, rules = np.array(env.render()), episode_inputs(episode, command, UNSCALED), merged_rules(tree)
     drawn = np.flatnonzero((frames != frames[0, 0, 0]).any(axis=(0, 2, 3)))  # the rows not all background
     frames = frames[:, max(drawn[0] - 40, 0) : drawn[-1] + 40] if len(drawn) else frames
@@ -1620,17 +1632,11 @@ def obedience_error(agent: Agent, commands, episodes: int = 20, seed: int = 0) -
     return float(np.mean([abs(row["achieved_mean"] - row["desired_return"]) for row in swept]))
 
 
-RULES_COLUMNS = [
-    "depth",
-    "leaves",
-    "return_mean",
-    "return_std",
-    "agent_return_mean",
-    "agreement_on_rules_states",
-    "agreement_on_agent_states",
-    "obedience_error",
-    "agent_obedience_error",
-]
+RULES_COLUMNS = (
+    "depth leaves return_mean return_std agent_return_mean agreement_on_rules_states agreement_on_agent_states "
+    "obedience_error agent_obedience_error"
+).split()
+RULES_TOLERANCE = 0.05  # rules "keep" the agent's return and obedience within 5% of its return
 
 
 def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0, **distilling) -> tuple[list, list]:
@@ -1645,7 +1651,7 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
     episodes_per_round)."""
     s = agent.settings
     command, n = evaluation_command(agent), episodes or s.eval_episodes
-    agents_own = greedy_episodes(agent, command, n, s.seed + 1)
+    agents_own = greedy_episodes(agent, command, n, evaluation_seed(s))
     on_agents = np.concatenate([episode_inputs(e, command, UNSCALED) for e in agents_own])
     agent_mean = float(np.mean([e.total_return for e in agents_own]))
     commands = obedience_commands(agent) if agent.buffer is not None and len(agent.buffer) else None
@@ -1654,50 +1660,49 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
     rows, trees = [], []
     for depth in depths:
         tree = distill(agent, depth, seed=seed, **distilling)
-        own = greedy_episodes(rules_agent(tree, agent), command, n, s.seed + 1)
+        rules = rules_agent(tree, agent)
+        own = greedy_episodes(rules, command, n, evaluation_seed(s))
         returns = np.array([e.total_return for e in own])
         on_rules = np.concatenate([episode_inputs(e, command, UNSCALED) for e in own])
+        error = round(obedience_error(rules, commands, sweep, seed), 2) if commands else math.nan
+        measured = (returns.mean(), returns.std(), agent_mean, agreement(agent, tree, on_rules))
+        measured += (agreement(agent, tree, on_agents), error, agent_error)
+        digits = (2, 2, 2, 4, 4, 2, 2)
         rows.append(
-            {
-                "depth": depth,
-                "leaves": int(tree.get_n_leaves()),
-                "return_mean": round(float(returns.mean()), 2),
-                "return_std": round(float(returns.std()), 2),
-                "agent_return_mean": round(agent_mean, 2),
-                "agreement_on_rules_states": round(agreement(agent, tree, on_rules), 4),
-                "agreement_on_agent_states": round(agreement(agent, tree, on_agents), 4),
-                "obedience_error": round(obedience_error(rules_agent(tree, agent), commands, sweep, seed), 2)
-                if commands
-                else math.nan,
-                "agent_obedience_error": round(agent_error, 2),
-            }
+            dict(
+                zip(
+                    RULES_COLUMNS,
+                    [depth, int(tree.get_n_leaves()), *map(round, map(float, measured), digits)],
+                    strict=True,
+                )
+            )
         )
         trees.append(tree)
     return rows, trees
 
 
-def keeps_return(row: dict, within: float = 0.05) -> bool:
-    """Do the rules come within `within` (5%) of the agent's evaluation, or above it?"""
-    return row["return_mean"] >= row["agent_return_mean"] - within * abs(row["agent_return_mean"])
+def keeps_return(row: dict) -> bool:
+    """Do the rules come within RULES_TOLERANCE (5%) of the agent's evaluation, or above it?"""
+    return row["return_mean"] >= row["agent_return_mean"] - RULES_TOLERANCE * abs(row["agent_return_mean"])
 
 
-def keeps_command(row: dict, within: float = 0.05) -> bool:
-    """Do the rules obey as the agent does: an obedience error at most the agent's plus `within`
-    (5%) of the agent's evaluation return? (No measure, NaN: nothing to keep.)"""
+def keeps_command(row: dict) -> bool:
+    """Do the rules obey as the agent does: an obedience error at most the agent's plus
+    RULES_TOLERANCE (5%) of the agent's evaluation return? (No measure, NaN: nothing to keep.)"""
     if math.isnan(row["agent_obedience_error"]):
         return True
-    return row["obedience_error"] <= row["agent_obedience_error"] + within * abs(row["agent_return_mean"])
+    return row["obedience_error"] <= row["agent_obedience_error"] + RULES_TOLERANCE * abs(row["agent_return_mean"])
 
 
-def chosen_depth(rows: list[dict], within: float = 0.05) -> int:
-    """The index of the smallest depth whose rules keep both the agent's return and its
-    obedience (keeps_return and keeps_command). If none does, the best there is: of the depths
-    that keep the return the one that obeys best, else the largest depth."""
+def chosen_index(rows: list[dict]) -> int:
+    """The index in `rows` (rules_table's) of the smallest depth whose rules keep both the
+    agent's return and its obedience (keeps_return and keeps_command). If none does, the best
+    there is: of the depths that keep the return the one that obeys best, else the largest."""
     by_depth = [int(k) for k in np.argsort([r["depth"] for r in rows])]
     for k in by_depth:
-        if keeps_return(rows[k], within) and keeps_command(rows[k], within):
+        if keeps_return(rows[k]) and keeps_command(rows[k]):
             return k
-    returning = [k for k in by_depth if keeps_return(rows[k], within)]
+    returning = [k for k in by_depth if keeps_return(rows[k])]
     if returning:
         return min(returning, key=lambda k: rows[k]["obedience_error"])
     return by_depth[-1]
@@ -1709,7 +1714,7 @@ def rules_summary(agent: Agent, tree, row: dict) -> str:
     rules = merged_rules(tree)
     head = (
         f"{s.env} / {s.learner} / seed {s.seed} as a tree of depth {row['depth']} ({row['leaves']} leaves, "
-        f"{rule_count(rules)} after merging): return {row['return_mean']:.2f} +- {row['return_std']:.2f} "
+        f"{len(rule_paths(rules))} after merging): return {row['return_mean']:.2f} +- {row['return_std']:.2f} "
         f"(the agent: {row['agent_return_mean']:.2f}); "
         f"takes the agent's action in {100 * row['agreement_on_rules_states']:.1f}% of its own states "
         f"and {100 * row['agreement_on_agent_states']:.1f}% of the agent's"
@@ -1720,25 +1725,21 @@ def rules_summary(agent: Agent, tree, row: dict) -> str:
             f"(the agent: {row['agent_obedience_error']:.1f})"
         )
     if not (keeps_return(row) and keeps_command(row)):
-        head += "\nno depth keeps both the agent's return and its obedience (within 5%): these rules come nearest"
+        head += f"\nno depth keeps both the agent's return and its obedience (within {RULES_TOLERANCE:.0%}): "
+        head += "these rules come nearest"
     names = feature_names(s.env, tree.n_features_in_ - 2)
-    n_actions = make_env(s.env, s.max_steps).action_space.n
-    entries = command_entries(rules, names)
-    enters = "; ".join(entries) if entries else "nowhere (these rules do not read d_r or d_h)"
-    return (
-        head
-        + "\n"
-        + rules_text(rules, names, action_names(s.env, n_actions))
-        + f"\nthe command enters through: {enters}"
-    )
+    with contextlib.closing(make_env(s.env, s.max_steps)) as env:
+        actions = action_names(s.env, env.action_space.n)
+    enters = "; ".join(command_entries(rules, names)) or "nowhere (these rules do not read d_r or d_h)"
+    return f"{head}\n{rules_text(rules, names, actions)}\nthe command enters through: {enters}"
 
 
 def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> list[dict]:
     """--rules: distil at each depth; print the rules of the smallest depth that keeps the agent's
-    return and its obedience (chosen_depth), then one line per depth; with `out`, write them to
+    return and its obedience (chosen_index), then one line per depth; with `out`, write them to
     out/rules.txt and the table to out/rules.csv."""
     rows, trees = rules_table(agent, depths)
-    k = chosen_depth(rows)
+    k = chosen_index(rows)
     text = rules_summary(agent, trees[k], rows[k])
     table = [
         f"depth {r['depth']}: {r['leaves']:3d} leaves | return {r['return_mean']:8.2f} +- {r['return_std']:7.2f} "
@@ -1774,8 +1775,13 @@ TRUSTED_TYPES = [
 
 
 def library_versions() -> dict:
-    modules = {"numpy": np, "scikit-learn": sklearn, "torch": torch, "gymnasium": gym}
-    return {"python": platform.python_version(), **{name: m.__version__ for name, m in modules.items()}}
+    """Python's version and the libraries' (torch: None where it is not installed), without importing torch."""
+    import importlib.metadata
+
+    found = {"numpy": np.__version__, "scikit-learn": sklearn.__version__, "torch": None, "gymnasium": gym.__version__}
+    with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+        found["torch"] = importlib.metadata.version("torch")
+    return {"python": platform.python_version(), **found}
 
 
 def machine() -> dict:
@@ -1783,9 +1789,12 @@ def machine() -> dict:
     the SIMD extensions numpy found at run time beyond its baseline (show_config), torch's CPU
     capability, and each BLAS library with its kernels' core type (threadpoolctl). Runs of
     nn, gb and adaboost can differ between machines where these differ (see the README)."""
+    import importlib.util
+
     from threadpoolctl import threadpool_info
 
     simd = np.show_config(mode="dicts")["SIMD Extensions"]
+    torch = importlib.util.find_spec("torch") and imported_torch()  # None without torch
     blas = [
         f"{i['internal_api']} {i.get('architecture') or ''}".strip()
         for i in threadpool_info()
@@ -1793,7 +1802,7 @@ def machine() -> dict:
     ]
     return {
         "numpy_simd": [*simd.get("baseline", []), *simd.get("found", [])],
-        "torch_cpu": torch.backends.cpu.get_cpu_capability(),
+        "torch_cpu": torch and torch.backends.cpu.get_cpu_capability(),
         "blas": blas,
     }
 
@@ -1832,7 +1841,9 @@ def agent_bytes(agent: Agent) -> bytes:
             "n_features_in": agent.model.n_features_in_,
         }
         weights = io.BytesIO()
-        torch.save({"net": agent.model.net_.state_dict(), "optimizer": agent.model.optimizer_.state_dict()}, weights)
+        imported_torch().save(
+            {"net": agent.model.net_.state_dict(), "optimizer": agent.model.optimizer_.state_dict()}, weights
+        )
         files["model.pt"] = weights.getvalue()
     elif agent.model is not None:
         import skops.io
@@ -1911,7 +1922,7 @@ def load_agent(path: Path, quiet: bool = False, trusted=()) -> Agent:
                 ) from None
         elif "model.pt" in names:
             try:  # weights_only: tensors and plain containers, or an error; no object is built, no code run
-                state = torch.load(io.BytesIO(z.read("model.pt")), weights_only=True)
+                state = imported_torch().load(io.BytesIO(z.read("model.pt")), weights_only=True)
             except Exception as e:
                 raise UdrlError(
                     f"--load: {path}'s model.pt holds more than tensors ({type(e).__name__}); nothing in it was run"
@@ -1953,6 +1964,15 @@ def buffer_from(arrays, settings: Settings) -> ReplayBuffer:
 # =========================================================================================
 # 15. One run, start to finish
 # =========================================================================================
+
+
+def limit_threads() -> None:
+    """One thread for BLAS and OpenMP, torch's too, for the rest of this process (the command line,
+    a grid's worker): threadpoolctl limits those loaded, OMP_NUM_THREADS a torch imported later."""
+    import os
+
+    os.environ["OMP_NUM_THREADS"] = "1"
+    threadpool_limits(1)
 
 
 def format_seconds(seconds: float) -> str:
@@ -2004,43 +2024,6 @@ class ProgressLine:
         return line
 
 
-def csv_text(header: list[str], rows) -> str:
-    text = io.StringIO()
-    writer = csv.writer(text)
-    writer.writerow(header)
-    writer.writerows(rows)
-    return text.getvalue()
-
-
-def read_json(path: Path):
-    """A JSON file that udrl wrote (UTF-8, whatever the locale: cp1252 on a Windows laptop)."""
-    return json.loads(path.read_text(encoding="utf-8"))
-
-
-def write_atomically(path: Path, data: str | bytes) -> None:
-    """Write a temporary file, then rename it: a reader (or a resumed grid) never sees half a file."""
-    write_files({path: data})
-
-
-def write_files(files: dict) -> None:
-    """Write each file (path -> text or bytes) under a temporary name, then rename them one by one,
-    in order: no reader sees half a file, and the last (a run's result.json) marks the set done.
-    Edge case: a full disk. Every temporary file is removed, the files they were to replace are
-    left as they were, and the user gets one line that names the file (a UdrlError)."""
-    temporaries = {path: path.with_name(path.name + ".tmp") for path in files}
-    try:
-        for path, data in files.items():
-            temporaries[path].write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
-    except OSError as e:
-        for temporary in temporaries.values():
-            temporary.unlink(missing_ok=True)
-        if e.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise UdrlError(f"the disk is full: {path} could not be written ({e.strerror}); free some space") from None
-        raise
-    for path, temporary in temporaries.items():
-        temporary.replace(path)
-
-
 def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: bool = True) -> list[Path]:
     """A run's files, as far as it got: curve.csv (one row per iteration), commands.csv (the
     starting command of every exploratory episode, from which any evaluation rule can be
@@ -2065,9 +2048,9 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
     return [out / name for name in files]
 
 
-def resolved_name(settings: Settings) -> Settings:
-    """The settings as given, with the learner's name as registered (xgboost: gb), checked as a
-    run checks them (resolved); the settings left at None stay None, as result.json keeps them."""
+def named_as_registered(settings: Settings) -> Settings:
+    """The settings as given (those left at None stay None, as result.json keeps them), checked
+    as a run checks them (resolved), with the learner's name as registered (xgboost: gb)."""
     return dataclasses.replace(settings, learner=resolved(settings).learner)
 
 
@@ -2083,7 +2066,7 @@ def run_one(
     """
     if explained and out is None:
         raise UdrlError("explaining writes importance.csv and permutation.csv: give `out`, a folder for them")
-    agent = Agent(resolved_name(settings))
+    agent = Agent(named_as_registered(settings))
     make_env(settings.env, settings.max_steps).close()  # a bad id fails here, before anything is written
     if not quiet and settings.max_steps is None and gym.spec(settings.env).max_episode_steps is None:
         print(f"note: {settings.env} has no time limit: episodes end at {DEFAULT_MAX_STEPS} steps (--max-steps)")
@@ -2092,7 +2075,7 @@ def run_one(
         train(agent, None if quiet else ProgressLine())
         train_seconds = time.perf_counter() - start
         command = evaluation_command(agent)
-        returns = evaluate(agent, command, settings.eval_episodes, settings.seed + 1)
+        returns = evaluate(agent, command, settings.eval_episodes, evaluation_seed(settings))
     except KeyboardInterrupt:
         where = f"{len(agent.history)} of {settings.iterations} iterations"
         if out is None:
@@ -2116,12 +2099,28 @@ def run_one(
     )
     if out is not None:
         write_run(agent, out, result, save_model)
-    return show(result, agent, out, explained, quiet, rules)
+    return report_and_inspect(result, agent, out, explained, quiet, rules)
 
 
-def show(result: dict, agent: Agent, out: Path | None, explained: bool, quiet: bool, rules=None) -> dict:
-    """Print the evaluation's report; if `explained`, explain the agent into out; with `rules`
-    (depths), distil it (see distill_and_report)."""
+def evaluate_saved(
+    path: Path, eval_command, episodes: int, out=None, explained=False, quiet=False, rules=None, trusted=()
+) -> dict:
+    """--load, run_one's twin for a saved agent: evaluate it and report it; with `out`, write the
+    evaluation's result.json there (and, if `explained`, the importances; with `rules`, the rules)."""
+    agent = load_agent(path, quiet, trusted)
+    command = {} if eval_command is None else {"eval_command": tuple(eval_command)}
+    agent.settings = dataclasses.replace(agent.settings, eval_episodes=episodes, **command).check()  # --rules too
+    command = evaluation_command(agent)
+    returns = evaluate(agent, command, episodes, evaluation_seed(agent.settings))
+    result = dict(**evaluation_summary(agent.settings, command, returns), loaded_from=str(path))
+    if out is not None:
+        write_atomically(out / "result.json", json.dumps(result, indent=1) + "\n")
+    return report_and_inspect(result, agent, out, explained, quiet, rules)
+
+
+def report_and_inspect(result: dict, agent: Agent, out: Path | None, explained: bool, quiet: bool, rules=None) -> dict:
+    """What follows an evaluation: print its report; if `explained`, explain the agent into out;
+    with `rules` (depths), distil it (see distill_and_report). Returns the result."""
     if not quiet:
         print(report(result))
     if explained:
@@ -2137,15 +2136,9 @@ def show(result: dict, agent: Agent, out: Path | None, explained: bool, quiet: b
 
 def evaluation_summary(settings: Settings, command, returns: np.ndarray) -> dict:
     """What an evaluation found: the run's identity, the command and every return."""
-    return {
-        "env": settings.env,
-        "learner": settings.learner,
-        "seed": settings.seed,
-        "eval_command": list(command),
-        "eval_returns": returns.tolist(),
-        "eval_mean": float(returns.mean()),
-        "eval_std": float(returns.std()),
-    }
+    s, r = settings, returns
+    found = dict(env=s.env, learner=s.learner, seed=s.seed, eval_command=list(command), eval_returns=r.tolist())
+    return found | dict(eval_mean=float(r.mean()), eval_std=float(r.std()))
 
 
 def report(result: dict) -> str:
@@ -2189,21 +2182,19 @@ def cross_evaluate(agents: list[Agent]) -> list[dict]:
     evaluation command (5 x 5 pairs), eval_episodes greedy episodes each, seeded as the agent's
     own evaluation: the pairs (agent k, command k) repeat the runs' evaluations exactly."""
     commands = {a.settings.seed: evaluation_command(a) for a in agents}
-    return [cross_pair(a, seed, command) for a in agents for seed, command in commands.items()]
+    return [pair for agent in agents for pair in cross_pairs(agent, commands)]
 
 
-def cross_pair(agent: Agent | Path, command_seed: int, command, trusted=()) -> dict:
-    """One (agent, command) pair of the cross-evaluation; `agent` may be its agent.zip, so that
-    on a cluster the pair runs as a task on a worker, which reads the agent from the shared folder."""
+def cross_pairs(agent: Agent | Path, commands: dict, trusted=()) -> list[dict]:
+    """One agent's pairs of the cross-evaluation, one per command (seed -> command). `agent` may
+    be its agent.zip (read with the `trusted` classes too): a grid runs it so, as a task."""
     if isinstance(agent, Path):
         agent = load_agent(agent, quiet=True, trusted=trusted)
-    returns = evaluate(agent, command, agent.settings.eval_episodes, agent.settings.seed + 1)
-    return {
-        "agent_seed": agent.settings.seed,
-        "command_seed": command_seed,
-        "command": list(command),
-        "returns": returns.tolist(),
-    }
+    s = agent.settings
+    play = lambda c: evaluate(agent, c, s.eval_episodes, evaluation_seed(s)).tolist()  # noqa: E731
+    return [
+        {"agent_seed": s.seed, "command_seed": k, "command": list(c), "returns": play(c)} for k, c in commands.items()
+    ]
 
 
 def authors_score(returns) -> float:
@@ -2223,28 +2214,23 @@ def authors_selection(pairs: list[dict]) -> dict:
     return max(pairs, key=lambda pair: authors_score(pair["returns"]))
 
 
-def limit_threads() -> None:
-    """One BLAS and one torch thread for this process. The small network trains far slower
-    when threads fight over busy cores, and parallel runs should each have one core."""
-    torch.set_num_threads(1)
-    threadpool_limits(1)
-
-
 def run_dir(out: Path, settings: Settings) -> Path:
     return out / settings.env / settings.learner / f"seed{settings.seed}"
 
 
-def grid_cell(settings: Settings, out: Path, rules=None, learner=None, trusted=()) -> tuple[Settings, dict | None]:
-    """One (env, learner, seed) of the grid, in a worker process: one thread, quiet, its agent
-    kept. An exclusive lock on the run's folder keeps two grids on one --out from running the
-    same run twice; the one that finds it taken leaves it to the other (result None).
+def cross_file(out: Path, settings: Settings) -> Path:
+    """Where the cross-evaluation of settings' cell (its env and learner) is written."""
+    return out / settings.env / settings.learner / "cross.json"
+
+
+def grid_run(settings: Settings, out: Path, rules=None, learner=None, trusted=()) -> tuple[Settings, dict | None]:
+    """One (env, learner, seed) of the grid, as a task in a worker process: one thread, quiet,
+    its agent kept. An exclusive lock on the run's folder keeps two grids on one --out from
+    running the same run twice; the one that finds it taken leaves it to the other (result None).
     With `rules` (depths), the agent is also distilled (rules.txt, rules.csv): a finished run
     without them is distilled from its agent.zip, or trained again (the same agent) without one.
     `learner` is its registry entry: a worker knows a learner registered at run time (homework)
-    only so; `trusted` goes to load_agent. scikit-learn's own joblib calls run sequentially: in a
-    task of joblib's dask backend they would go through the scheduler, several times slower."""
-    from joblib import parallel_config
-
+    only so; `trusted` goes to load_agent."""
     limit_threads()
     if learner is not None:
         LEARNERS.setdefault(settings.learner, learner)
@@ -2254,7 +2240,7 @@ def grid_cell(settings: Settings, out: Path, rules=None, learner=None, trusted=(
         held = FileLock(run / ".lock").acquire(timeout=0)
     except Timeout:
         return settings, None
-    with held, parallel_config(backend="sequential"):
+    with held:
         for stale in run.glob("*.tmp"):  # an attempt that died half-way (a killed worker, a power cut)
             stale.unlink()
         kept = stored_result(run / "result.json")
@@ -2298,46 +2284,37 @@ def cross_evaluated(runs: list[Settings]) -> bool:
     return len(runs) > 1 and runs[0].eval_command is None and not fixed_command(runs[0].env)
 
 
-def cross_evaluate_cell(out: Path, runs: list[Settings], client=None, trusted=()) -> None:
-    """The cell's agents (agent.zip, read with the `trusted` classes too) cross-evaluated, into
-    out/<env>/<learner>/cross.json. With a Dask `client`, each pair is a task on the cluster's
-    workers; the pairs are the same either way."""
-    files = [run_dir(out, s) / AGENT_FILE for s in runs]
-    if client is None:
-        pairs = cross_evaluate([load_agent(f, quiet=True, trusted=trusted) for f in files])
-    else:
-        commands = {s.seed: evaluation_command(load_agent(f, True, trusted)) for s, f in zip(runs, files, strict=True)}
-        tasks = [client.submit(cross_pair, f, k, c, trusted, pure=False) for f in files for k, c in commands.items()]
-        pairs = client.gather(tasks)
-    write_atomically(run_dir(out, runs[0]).parent / "cross.json", json.dumps({"pairs": pairs}) + "\n")
-
-
 def run_grid(
     base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None, trusted=()
 ) -> None:
-    """Every (env, learner, seed) in `jobs` worker processes (joblib), then the summaries; with
+    """Every (env, learner, seed) in `jobs` worker processes, then the summaries; with
     `scheduler`, on that Dask cluster's workers (`out` a folder they all see); with `rules`, each
-    agent distilled too (see grid_cell); `trusted`: a homework learner's classes (load_agent).
+    agent distilled too (see grid_run); `trusted`: a homework learner's classes (load_agent).
 
     Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has
-    one (see cross_evaluated), its cross-evaluation runs and is written: from then on the cell
-    needs its agents no more, and its files hold all that the summaries read.
+    one (see cross_evaluated), its cross-evaluation runs (one task per agent, cross_pairs, its
+    commands read from the runs' result.json) and is written: from then on the cell needs its
+    agents no more, and its files hold all that the summaries read. Runs and cross-evaluations
+    go to one executor: the cluster's (Client.get_executor; Dask gives a lost worker's task to
+    another) or a pool of `jobs` processes here, started afresh as on Windows and macOS (spawn).
 
     Resumable: a run whose result.json exists is kept and skipped, so an interrupted grid
     continues where it stopped; a run cut off half-way starts again from its beginning. A kept
     run whose agent.zip is gone (a fresh clone: agents are not committed) is trained again if
     its cell still awaits its cross-evaluation: training is deterministic, so it is the same agent.
     """
-    from joblib import Parallel, delayed, parallel_config
+    import multiprocessing
 
     cells = {
-        (env, learner): [resolved_name(dataclasses.replace(base, env=env, learner=learner, seed=k)) for k in seeds]
+        (env, learner): [
+            named_as_registered(dataclasses.replace(base, env=env, learner=learner, seed=k)) for k in seeds
+        ]
         for env in envs
         for learner in learners
     }
     todo, to_distil = [], 0  # to_distil: trained runs that only lack their rules
     for runs in cells.values():
-        awaits_cross = cross_evaluated(runs) and not (run_dir(out, runs[0]).parent / "cross.json").exists()
+        awaits_cross = cross_evaluated(runs) and not cross_file(out, runs[0]).exists()
         for s in runs:
             result = stored_result(run_dir(out, s) / "result.json", quiet)
             if result is not None:
@@ -2349,57 +2326,67 @@ def run_grid(
                 todo.append(s)
                 to_distil += 1
     left = collections.Counter((s.env, s.learner) for s in todo)
-    total = sum(map(len, cells.values()))
-    backend, where, client = parallel_config(), f"{jobs} at a time", None
-    if scheduler is not None:
+    total, client, where = sum(map(len, cells.values())), None, f"{jobs} at a time"
+    if scheduler is None:
+        spawn = multiprocessing.get_context("spawn")
+        executor = InProcess() if jobs == 1 else concurrent.futures.ProcessPoolExecutor(jobs, mp_context=spawn)
+    else:
         client = dask_client(scheduler)
-        # as many at a time as the cluster has workers; a lost worker's run is rescheduled by Dask
-        backend, jobs = parallel_config(backend="dask", wait_for_workers_timeout=CLUSTER_TIMEOUT), -1
-        where = f"on the cluster at {scheduler} ({len(client.nthreads())} workers)"
+        executor, where = (
+            client.get_executor(pure=False),
+            f"on the cluster at {scheduler} ({len(client.nthreads())} workers)",
+        )
     if not quiet:
         kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
         print(
             f"grid: {total} runs, {kept} already on disk, {len(todo) - to_distil} to go{distil}, {where}",
             file=sys.stderr,
         )
+    say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
+    tasks, crossing, start, queue = {}, {}, time.perf_counter(), list(todo)  # tasks: task -> its run, or None
 
-    def finish(cell):
+    def submit_runs():  # `jobs` runs at a time here (each a process's), all at once to a cluster
+        while queue and (client or sum(s is not None for s in tasks.values()) < jobs):
+            s = queue.pop(0)
+            tasks[executor.submit(grid_run, s, out, rules, LEARNERS[s.learner], trusted)] = s
+
+    def cross_evaluate_when_ready(cell):
         runs = cells[cell]
-        if left[cell] == 0 and cross_evaluated(runs) and not (run_dir(out, runs[0]).parent / "cross.json").exists():
-            cross_evaluate_cell(out, runs, client, trusted)
-            if not quiet:
-                print(
-                    f"cross-evaluated {cell[0]} {cell[1]}: {len(runs)} agents x {len(runs)} commands", file=sys.stderr
-                )
-
-    def run_all():
-        """The runs, `jobs` at a time, each cell finished as soon as its last run is in."""
-        start = time.perf_counter()
-        tasks = (delayed(grid_cell)(s, out, rules, LEARNERS[s.learner], trusted) for s in todo)
-        with backend:
-            found = Parallel(n_jobs=jobs, return_as="generator_unordered")(tasks)
-        for done, (settings, result) in enumerate(found, 1):
-            if result is None:
-                if not quiet:
-                    print(f"skipped {run_dir(out, settings)}: another grid is running it", file=sys.stderr)
-                continue
-            left[result["env"], result["learner"]] -= 1
-            if not quiet:
-                elapsed = time.perf_counter() - start
-                eta = elapsed / done * (len(todo) - done)
-                print(
-                    f"runs {total - len(todo) + done}/{total} | last: {result['env']} {result['learner']} "
-                    f"seed {result['seed']} -> {result['eval_mean']:.2f} in {format_seconds(result['total_seconds'])} "
-                    f"| ETA {format_seconds(eta)}",
-                    file=sys.stderr,
-                    flush=True,
-                )
-            finish((result["env"], result["learner"]))
+        if left[cell] == 0 and cross_evaluated(runs) and not cross_file(out, runs[0]).exists():
+            commands = {s.seed: read_json(run_dir(out, s) / "result.json")["eval_command"] for s in runs}
+            crossing[cell] = [
+                executor.submit(cross_pairs, run_dir(out, s) / AGENT_FILE, commands, trusted) for s in runs
+            ]
+            tasks.update(dict.fromkeys(crossing[cell]))
 
     try:
         for cell in cells:
-            finish(cell)
-        run_all()
+            cross_evaluate_when_ready(cell)
+        submit_runs()
+        while tasks:
+            finished, _ = concurrent.futures.wait(tasks, return_when=concurrent.futures.FIRST_COMPLETED)
+            for task in finished:
+                if tasks.pop(task) is None:
+                    continue
+                settings, result = task.result()
+                if result is None:
+                    say(f"skipped {run_dir(out, settings)}: another grid is running it")
+                    continue
+                left[settings.env, settings.learner] -= 1
+                done = len(todo) - len(queue) - sum(s is not None for s in tasks.values())
+                eta = format_seconds((time.perf_counter() - start) / done * (len(todo) - done))
+                say(
+                    f"runs {total - len(todo) + done}/{total} | last: {result['env']} {result['learner']} seed "
+                    f"{result['seed']} -> {result['eval_mean']:.2f} in {format_seconds(result['total_seconds'])} "
+                    f"| ETA {eta}"
+                )
+                cross_evaluate_when_ready((settings.env, settings.learner))
+            for (env, learner), pairs in list(crossing.items()):
+                if all(task.done() for task in pairs):
+                    found = [pair for task in crossing.pop((env, learner)) for pair in task.result()]
+                    write_atomically(cross_file(out, cells[env, learner][0]), json.dumps({"pairs": found}) + "\n")
+                    say(f"cross-evaluated {env} {learner}: {len(pairs)} agents x {len(pairs)} commands")
+            submit_runs()
     except (UdrlError, KeyboardInterrupt):
         raise
     except Exception as e:
@@ -2407,11 +2394,25 @@ def run_grid(
             raise
         raise UdrlError(f"--scheduler: the cluster failed the grid ({type(e).__name__}: {e})") from None
     finally:
+        for task in tasks:
+            task.cancel()
+        executor.shutdown(wait=not tasks)
         if client is not None:
             client.close()
     summarize(out, quiet)
-    if not quiet:
-        print(f"wrote {out}/summary.csv, summary.md, and per environment <env>.csv and <env>.png", file=sys.stderr)
+    say(f"wrote {out}/summary.csv, summary.md, and per environment <env>.csv and <env>.png")
+
+
+class InProcess(concurrent.futures.Executor):
+    """A grid's executor for --jobs 1: each task runs here, when it is submitted (Ctrl-C reaches it)."""
+
+    def submit(self, fn, /, *args):
+        task = concurrent.futures.Future()
+        try:
+            task.set_result(fn(*args))
+        except Exception as e:
+            task.set_exception(e)
+        return task
 
 
 CLUSTER_TIMEOUT = 60  # seconds: how long a grid waits for a cluster to show that it can run udrl
@@ -2426,7 +2427,7 @@ def dask_client(address: str):
     scheduler and each worker importing udrl with this machine's library versions. Any other
     outcome is one UdrlError that names the problem, never a silent wait."""
     try:
-        from distributed import Client, wait
+        from distributed import Client
     except ImportError:
         raise UdrlError("--scheduler needs Dask's distributed: pip install distributed") from None
     try:
@@ -2444,28 +2445,19 @@ def dask_client(address: str):
             ) from None
         # load=False: each imports it when it first needs it (a reload could replace live classes)
         client.upload_file(str(Path(__file__).resolve()), load=False)
-        try:
+        try:  # udrl's own versions, from udrl imported on the scheduler and on every worker
             found = {"the scheduler": client.run_on_scheduler(library_versions)}
-            workers = list(client.nthreads())  # every worker (scheduler_info lists at most 5 in some releases)
-            probes = [
-                client.submit(library_versions, workers=[w], allow_other_workers=False, pure=False) for w in workers
-            ]
-            wait(probes, timeout=CLUSTER_TIMEOUT)
-            found.update({f"worker {w}": probe.result() for w, probe in zip(workers, probes, strict=True)})
-        except TimeoutError:
-            raise UdrlError(f"--scheduler: the cluster at {address} ran no task within {CLUSTER_TIMEOUT} s") from None
+            found.update({f"worker {w}": v for w, v in client.run(library_versions).items()})
         except Exception as e:
             raise UdrlError(
                 f"--scheduler: the cluster at {address} cannot run udrl ({type(e).__name__}: {e}); {same}"
             ) from None
-        here = library_versions()
-        here["python"] = here["python"].rsplit(".", 1)[0]  # 3.11.7 and 3.11.9 pickle alike
-        for where, versions in found.items():
-            versions["python"] = versions["python"].rsplit(".", 1)[0]
-            for name, version in here.items():
-                if versions.get(name) != version:
+        minor = lambda versions: {**versions, "python": versions["python"].rsplit(".", 1)[0]}  # noqa: E731
+        for where, versions in found.items():  # 3.11.7 and 3.11.9 pickle alike
+            for name, version in minor(library_versions()).items():
+                if minor(versions).get(name) != version:
                     raise UdrlError(
-                        f"--scheduler: {where} has {name} {versions.get(name)}, this machine {version}: {same}"
+                        f"--scheduler: {where} has {name} {minor(versions).get(name)}, this machine {version}: {same}"
                     )
     except UdrlError:
         client.close()
@@ -2817,7 +2809,7 @@ def main(argv: list[str] | None = None) -> int:
         values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)}
         values.update(env=args.env[0], learner=learners[0])
         values.update(eval_command=tuple(args.eval_command) if args.eval_command else None)
-        settings = resolved_name(Settings(**values))
+        settings = named_as_registered(Settings(**values))
         for env_id in args.env:
             make_env(env_id, settings.max_steps).close()  # fail early, before any training, on a bad env
         if len(args.env) == 1 and len(learners) == 1 and args.seeds is None:
@@ -2844,22 +2836,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"udrl.py: error: the disk is full: {e.filename or 'a file'} could not be written", file=sys.stderr)
         return 2
     return 0
-
-
-def evaluate_saved(
-    path: Path, eval_command, episodes: int, out=None, explained=False, quiet=False, rules=None, trusted=()
-) -> dict:
-    """--load: evaluate a saved agent and report it; with `out`, write the evaluation's
-    result.json there (and, if `explained`, the importances; with `rules`, the rules)."""
-    agent = load_agent(path, quiet, trusted)
-    command = {} if eval_command is None else {"eval_command": tuple(eval_command)}
-    agent.settings = dataclasses.replace(agent.settings, eval_episodes=episodes, **command).check()  # --rules too
-    command = evaluation_command(agent)
-    returns = evaluate(agent, command, episodes, agent.settings.seed + 1)
-    result = dict(**evaluation_summary(agent.settings, command, returns), loaded_from=str(path))
-    if out is not None:
-        write_atomically(out / "result.json", json.dumps(result, indent=1) + "\n")
-    return show(result, agent, out, explained, quiet, rules)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ def main(path: Path) -> None:
             f"{r['depth']:5d}  {r['return_mean']:8.2f} ({r['agent_return_mean']:.2f})"
             f"  {r['obedience_error']:8.1f} ({r['agent_obedience_error']:.1f})       {enters}"
         )
-    k = udrl.chosen_depth(rows)
+    k = udrl.chosen_index(rows)
     print(f"--rules prints depth {rows[k]['depth']}")
 
     labelled, teacher = [], udrl.teacher_actions
