@@ -4,6 +4,7 @@ import ast
 import collections
 import contextlib
 import csv
+import dataclasses
 import errno
 import functools
 import io
@@ -16,6 +17,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -634,6 +636,401 @@ def test_a_crafted_agent_file_is_refused_in_one_line_naming_its_types_and_nothin
     assert done.returncode == 2 and not marker.exists() and "is a pickle" in done.stderr
     assert "the same seed makes the same agent" in done.stderr
     assert torch.load  # the network's file is read with weights_only (see load_agent)
+
+
+# A grader's view: an agent.zip from someone else is hostile. Each crafted file below is made from a
+# real one by changing one thing, as an attacker who knows the format would; each must end in one
+# line and exit 2 (or load harmlessly), nothing imported, run, crashed or hung.
+
+
+@functools.cache
+def real_agent(learner: str) -> bytes:
+    """A small agent.zip of this learner on CartPole-v0, as bytes: what the crafted files start from."""
+    return udrl.agent_bytes(udrl.train(udrl.Agent(tiny(learner=learner, iterations=2))))
+
+
+def members(zip_bytes: bytes) -> dict:
+    with zipfile.ZipFile(io.BytesIO(zip_bytes)) as z:
+        return {name: z.read(name) for name in z.namelist()}
+
+
+def zipped(entries) -> bytes:
+    """A zip of (name, data) pairs (names may repeat) or of a {name: data} dict."""
+    packed = io.BytesIO()
+    with warnings.catch_warnings(), zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED) as z:
+        warnings.simplefilter("ignore", UserWarning)  # "Duplicate name"
+        for name, data in entries.items() if isinstance(entries, dict) else entries:
+            z.writestr(name, data)
+    return packed.getvalue()
+
+
+def with_meta(edit):
+    """An attack that changes agent.json: edit(meta) changes it in place, or returns what replaces it."""
+
+    def attack(real: bytes) -> bytes:
+        files = members(real)
+        meta = json.loads(files["agent.json"])
+        changed = edit(meta)
+        return zipped({**files, "agent.json": json.dumps(meta if changed is None else changed)})
+
+    return attack
+
+
+def npy(array) -> bytes:
+    out = io.BytesIO()
+    np.save(out, array, allow_pickle=False)
+    return out.getvalue()
+
+
+def schema_nodes(schema, test) -> list:
+    """Every dict of a skops schema for which test(node) holds."""
+    found, todo = [], [schema]
+    while todo:
+        item = todo.pop()
+        if isinstance(item, dict):
+            found += [item] * bool(test(item))
+            todo += item.values()
+        elif isinstance(item, list):
+            todo += item
+    return found
+
+
+def with_skops(edit):
+    """An attack that changes model.skops: edit(schema, arrays) changes schema.json and its .npy files."""
+
+    def attack(real: bytes) -> bytes:
+        files = members(real)
+        inner = members(files["model.skops"])
+        schema = json.loads(inner.pop("schema.json"))
+        edit(schema, inner)
+        return zipped({**files, "model.skops": zipped({"schema.json": json.dumps(schema), **inner})})
+
+    return attack
+
+
+def on_trees(edit):
+    """An attack on the nodes of every tree in the model: edit(nodes, state), nodes the tree's
+    node array (left_child, right_child, feature, ...), state its schema (JSON nodes)."""
+
+    def each(schema, arrays):
+        for tree in schema_nodes(schema, lambda n: n.get("__class__") == "Tree"):
+            state = tree["content"]["content"]
+            nodes = np.load(io.BytesIO(arrays[state["nodes"]["file"]]), allow_pickle=False)
+            edit(nodes, state)
+            arrays[state["nodes"]["file"]] = npy(nodes)
+
+    return with_skops(each)
+
+
+SCHEMA_IDS = iter(range(10**6, 10**7))
+
+
+def json_node(value) -> dict:
+    """A skops schema node holding a JSON value, with an id of its own (skops reuses an id's object)."""
+    node = {"__class__": type(value).__name__, "__module__": "builtins", "__loader__": "JsonNode"}
+    return node | {"content": json.dumps(value), "is_json": True, "__id__": next(SCHEMA_IDS)}
+
+
+def setting(name, value):
+    return with_meta(lambda meta: meta["settings"].__setitem__(name, value))
+
+
+def nested(schema, arrays, depth=450):
+    value = json_node(1)
+    for _ in range(depth):
+        value = {"__class__": "list", "__module__": "builtins", "__loader__": "ListNode", "content": [value]}
+    schema["content"]["content"]["n_estimators"] = value
+
+
+def one_array_for_all(schema, arrays):
+    files = schema_nodes(schema, lambda n: n.get("__loader__") == "NdArrayNode" and "file" in n)
+    for node in files:
+        node["file"] = files[0]["file"]
+
+
+def wrong_shape(real: bytes) -> bytes:
+    import torch
+
+    files = members(real)
+    state = torch.load(io.BytesIO(files["model.pt"]), weights_only=True)
+    state["net"]["head.6.weight"] = torch.zeros(3, 7)  # (actions, 64) in the network
+    out = io.BytesIO()
+    torch.save(state, out)
+    return zipped({**files, "model.pt": out.getvalue()})
+
+
+def buffer_with(change):
+    def attack(real: bytes) -> bytes:
+        files = members(real)
+        with np.load(io.BytesIO(files["buffer.npz"]), allow_pickle=False) as found:
+            arrays = {name: found[name] for name in found.files}
+        change(arrays)
+        out = io.BytesIO()
+        np.savez(out, **arrays)  # an object array is pickled into the file
+        return zipped({**files, "buffer.npz": out.getvalue()})
+
+    return attack
+
+
+def two_agent_json(real: bytes) -> bytes:
+    files = members(real)
+    other = json.loads(files["agent.json"])
+    other["settings"]["env"] = "Acrobot-v1"  # unzip -p shows the first, Python's zipfile reads the last
+    return zipped([("agent.json", files["agent.json"]), ("agent.json", json.dumps(other)), *list(files.items())[1:]])
+
+
+def corrupt_member(real: bytes, name="model.skops") -> bytes:
+    """Bytes flipped in the middle of a member's compressed data, the zip's directory intact."""
+    data = bytearray(real)
+    with zipfile.ZipFile(io.BytesIO(real)) as z:
+        info = z.getinfo(name)
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra) + info.compress_size // 2
+    data[start : start + 64] = bytes(b ^ 0xFF for b in data[start : start + 64])
+    return bytes(data)
+
+
+MALFORMED_TREE = "a tree in its model is malformed"
+CRAFTED = {  # name: (the learner whose file it starts from, the attack, what the one line says)
+    "rf, a child past the nodes": ("rf", on_trees(lambda n, s: n["left_child"].__setitem__(0, 10**9)), MALFORMED_TREE),
+    "gb, a child past the nodes": ("gb", on_trees(lambda n, s: n["left_child"].__setitem__(0, 10**9)), MALFORMED_TREE),
+    "rf, the root its own child": ("rf", on_trees(lambda n, s: n["right_child"].__setitem__(0, 0)), MALFORMED_TREE),
+    "gb, the root its own child": ("gb", on_trees(lambda n, s: n["left_child"].__setitem__(0, 0)), MALFORMED_TREE),
+    "et, a feature past the inputs": ("et", on_trees(lambda n, s: n["feature"].__setitem__(0, 10**6)), MALFORMED_TREE),
+    "gb, a feature past the inputs": ("gb", on_trees(lambda n, s: n["feature"].__setitem__(0, 10**6)), MALFORMED_TREE),
+    "rf, every depth 0": ("rf", on_trees(lambda n, s: s.__setitem__("max_depth", json_node(0))), MALFORMED_TREE),
+    "adaboost, a depth 0": (
+        "adaboost",
+        on_trees(lambda n, s: s.__setitem__("max_depth", json_node(0))),
+        MALFORMED_TREE,
+    ),
+    "an env that imports its module": (
+        "rf",
+        with_meta(lambda meta: meta["settings"].update(env="notes:CartPole-v0", max_steps=200)),
+        "its environment 'notes:CartPole-v0' is not one Gymnasium has registered",
+    ),
+    "max_steps 1e15": ("rf", setting("max_steps", 10**15), "its max_steps is 1000000000000000, more than udrl reads"),
+    "eval_episodes 1e8": ("rf", setting("eval_episodes", 10**8), "its eval_episodes is 100000000, more than"),
+    "buffer_size 1e9": ("knn", setting("buffer_size", 10**9), "its buffer_size is 1000000000, more than"),
+    "a string for epsilon": ("knn", setting("epsilon", "0.2"), "its settings are not a run's"),
+    "a command of three numbers": ("knn", setting("eval_command", [1, 2, 3]), "its settings are not a run's"),
+    "agent.json as a list": ("knn", with_meta(lambda meta: [meta]), "is not a saved udrl agent"),
+    "agent.json without seconds": ("knn", with_meta(lambda meta: meta.pop("seconds") and None), "does not hold"),
+    "a setting too many": ("knn", setting("unexpected", 1), "does not hold what save_agent writes"),
+    "a curve row of strings": (
+        "knn",
+        with_meta(lambda m: m["history"][0].__setitem__("return_mean", "a")),
+        "wrong kind",
+    ),
+    "a knn labelled nn": ("knn", setting("learner", "nn"), "labelled 'nn' but its model is a KNeighborsClassifier"),
+    "a learner unknown here": ("knn", setting("learner", "mystery"), "labelled 'mystery'"),
+    "two agent.json": ("knn", two_agent_json, "its members are not udrl's (agent.json, agent.json,"),
+    "an extra member": ("knn", lambda real: zipped({**members(real), "notes.py": b"print(1)"}), "members are not"),
+    "a type named with a line break": (
+        "rf",
+        with_skops(lambda schema, arrays: schema["content"].__setitem__("__class__", "Forest\nnote: all trusted")),
+        "Forest\\nnote: all trusted. If you made it with your own learner",
+    ),
+    "a skops schema 450 deep": ("rf", with_skops(nested), "its model.skops is larger, deeper or more shared"),
+    "one array for 60 nodes": ("rf", with_skops(one_array_for_all), "its model.skops names one array for several"),
+    "skops protocol '2'": ("rf", with_skops(lambda schema, arrays: schema.__setitem__("protocol", "2")), "malformed"),
+    "skops protocol 99": ("rf", with_skops(lambda schema, arrays: schema.__setitem__("protocol", 99)), "malformed"),
+    "buffer.npz with an object array": (
+        "rf",
+        buffer_with(lambda a: a.update(states=a["states"].astype(object))),
+        "npz",
+    ),
+    "buffer.npz without rewards": ("rf", buffer_with(lambda a: a.pop("rewards")), "its buffer.npz is malformed"),
+    "buffer.npz with action 7": (
+        "rf",
+        buffer_with(lambda a: a["actions"].__setitem__(0, 7)),
+        "buffer.npz is malformed",
+    ),
+    "model.pt, a tensor of the wrong shape": ("nn", wrong_shape, "its network is malformed"),
+    "nn with 4e6 inputs": ("nn", with_meta(lambda m: m["network"].__setitem__("n_features_in", 4 * 10**6)), "network"),
+    "a corrupt compressed member": ("rf", corrupt_member, "model.skops is corrupt"),
+}
+
+
+@pytest.mark.parametrize("name", list(CRAFTED))
+def test_a_crafted_agent_file_is_refused_in_one_line_before_any_of_it_is_used(name, tmp_path, monkeypatch):
+    learner, attack, said = CRAFTED[name]
+    (tmp_path / "notes.py").write_text(f"open({str(tmp_path / 'RAN')!r}, 'w').close()\n", encoding="utf-8")
+    monkeypatch.syspath_prepend(str(tmp_path))  # a student's notes.py beside the submission
+    (tmp_path / "agent.zip").write_bytes(attack(real_agent(learner)))
+    done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and said in done.stderr, done.stderr
+    assert done.stderr.startswith(f"udrl.py: error: --load: {tmp_path / 'agent.zip'}") and not done.stdout
+    assert not (tmp_path / "RAN").exists()  # nothing the file names is imported
+
+
+def test_a_knns_search_tree_from_the_file_is_never_used_it_is_built_again_from_its_rows(tmp_path):
+    def out_of_range(schema, arrays):  # the KD-tree's index of its rows, pointing far past them
+        for kd in schema_nodes(schema, lambda n: n.get("__class__") in ("KDTree", "BallTree")):
+            name = kd["content"]["content"][1]["file"]
+            arrays[name] = npy(np.load(io.BytesIO(arrays[name]), allow_pickle=False) + 10**9)
+
+    (tmp_path / "real.zip").write_bytes(real_agent("knn"))
+    (tmp_path / "crafted.zip").write_bytes(with_skops(out_of_range)(real_agent("knn")))
+    real, crafted = (udrl.load_agent(tmp_path / f"{name}.zip") for name in ("real", "crafted"))
+    assert udrl.evaluate(crafted, (200.0, 200.0), 3, 0).tolist() == udrl.evaluate(real, (200.0, 200.0), 3, 0).tolist()
+
+
+def test_text_from_a_file_reaches_the_terminal_escaped_and_a_member_larger_than_allowed_is_not_read(
+    tmp_path, monkeypatch
+):
+    forged = "\x1b[2K\revaluation 200.00 +- 0.00"  # erase the line, print a forged evaluation
+    (tmp_path / "agent.zip").write_bytes(
+        with_meta(lambda m: m["versions"].__setitem__("scikit-learn", forged))(real_agent("knn"))
+    )
+    done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2")
+    assert done.returncode == 0 and "\x1b" not in done.stderr and "\\x1b[2K\\revaluation 200.00" in done.stderr
+    monkeypatch.setitem(udrl.MEMBER_LIMITS, "agent.json", 1000)  # as a 100 MB agent.json meets 64 MB
+    done = run_main("--load", str(tmp_path / "agent.zip"))
+    assert done.returncode == 2 and "agent.json is" in done.stderr and "bytes, more than udrl reads" in done.stderr
+
+
+@pytest.mark.parametrize("name", ["os.system", "builtins.eval", "subprocess.Popen", "sys.exit", "test_udrl.run_main"])
+def test_trust_names_classes_of_a_students_own_module_only(name, tmp_path):
+    (tmp_path / "agent.zip").write_bytes(real_agent("knn"))
+    done = run_main("--load", str(tmp_path / "agent.zip"), "--trust", name)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and f"--trust {name}" in done.stderr
+    said = "is a function, not a class" if name == "test_udrl.run_main" else "name a class of your own module"
+    assert said in done.stderr and "trust it" not in done.stderr
+
+
+def test_the_grade_is_the_graders_seed_command_episodes_and_time_limit_not_the_files(tmp_path):
+    crafted = with_meta(lambda m: m["settings"].update(eval_command=[1.0, 1.0], max_steps=10, eval_episodes=1, seed=7))
+    (tmp_path / "agent.zip").write_bytes(crafted(real_agent("rf")))
+    for flags, seed in (((), 43), (("--seed", "5"), 6)):
+        done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "4", *flags, "--out", str(tmp_path))
+        result = json.loads((tmp_path / "result.json").read_text(encoding="utf-8"))
+        assert done.returncode == 0 and f"(episodes seeded {seed}; trained with seed 7)" in done.stdout
+        assert result["eval_command"] == [200.0, 200.0] and len(result["eval_returns"]) == 4  # CartPole's, the grader's
+        agent = udrl.load_agent(tmp_path / "agent.zip")  # with the file's max_steps, 10
+        agent.settings = dataclasses.replace(agent.settings, max_steps=None)  # the env's own time limit
+        assert (
+            result["eval_seed"] == seed
+            and result["eval_returns"] == udrl.evaluate(agent, (200.0, 200.0), 4, seed).tolist()
+        )
+
+
+FUZZ = r"""
+import faulthandler, io, random, sys, zipfile
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])
+import udrl
+
+folder, cases, inside = Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+for real_path in sorted(folder.glob("real-*.zip")):
+    real, rng = real_path.read_bytes(), random.Random(real_path.name)
+    with zipfile.ZipFile(io.BytesIO(real)) as z:
+        files = {name: z.read(name) for name in z.namelist()}
+    for case in range(cases + inside):  # cases of the zip itself, then `inside` of its members
+        kind = case % 2 if case < cases else 2 + case % 2
+        if kind == 0:  # the file cut short
+            data = real[: rng.randrange(len(real))]
+        elif kind == 1:  # bytes of the file flipped
+            data = bytearray(real)
+            for _ in range(rng.choice((1, 1, 8))):
+                data[rng.randrange(len(data))] ^= rng.randrange(1, 256)
+        else:  # a member's bytes flipped, cut or swapped for another's, then zipped again
+            name, other = rng.choice(list(files)), rng.choice(list(files))
+            member = bytearray(files[name])
+            if kind == 2:
+                for _ in range(rng.choice((1, 4))):
+                    member[rng.randrange(len(member))] ^= rng.randrange(1, 256)
+            else:
+                member = files[other] if rng.random() < 0.5 else member[: rng.randrange(len(member) + 1)]
+            packed = io.BytesIO()
+            with zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED) as z:
+                for n, d in files.items():
+                    z.writestr(n, bytes(member) if n == name else d)
+            data = packed.getvalue()
+        path = folder / "fuzzed.zip"
+        path.write_bytes(bytes(data))
+        faulthandler.dump_traceback_later(30, exit=True)  # a hang ends the process, with where it was
+        print(f"{real_path.name} case {case}", flush=True)
+        try:
+            agent = udrl.load_agent(path, quiet=True)
+        except udrl.UdrlError as e:
+            assert "\n" not in str(e) and "\x1b" not in str(e), str(e)
+            print("  refused", flush=True)
+        else:
+            udrl.evaluate(agent, (200.0, 200.0), 1, 0)  # what loaded, acts
+            print("  loaded", flush=True)
+        faulthandler.cancel_dump_traceback_later()
+print("done")
+"""
+
+
+def test_a_few_hundred_damaged_copies_of_each_learners_file_end_in_a_refusal_or_a_working_agent(tmp_path):
+    for learner in udrl.PAPER_LEARNERS:
+        (tmp_path / f"real-{learner}.zip").write_bytes(real_agent(learner))
+    script = tmp_path / "fuzz.py"
+    script.write_text(FUZZ, encoding="utf-8")
+    done = subprocess.run(
+        [sys.executable, str(script), str(HERE), str(tmp_path), "250", "30"], capture_output=True, encoding="utf-8"
+    )
+    last = done.stdout.strip().splitlines()[-2:]
+    assert done.returncode == 0 and done.stdout.endswith("done\n"), (done.returncode, last, done.stderr[-2000:])
+    outcomes = collections.Counter(line.strip() for line in done.stdout.splitlines() if line.startswith("  "))
+    assert outcomes["refused"] + outcomes["loaded"] == 6 * 280 and outcomes["refused"] > 6 * 250, outcomes
+
+
+# PyTorch made unavailable, as on a machine without its wheel: `import torch` fails as it would there
+NO_TORCH = (
+    "import sys\nclass NoTorch:\n    def find_spec(self, name, path=None, target=None):\n"
+    "        if name.split('.')[0] == 'torch': raise ModuleNotFoundError(f'No module named {name!r}')\n"
+    "sys.meta_path.insert(0, NoTorch())"
+)
+
+
+def test_without_pytorch_every_learner_but_nn_runs_and_nn_is_one_line_saying_what_to_install(tmp_path):
+    """As on a machine with no PyTorch wheel (an Intel Mac with Python 3.13): torch made
+    unavailable, udrl imports, trains rf, writes, loads and distils it, runs a grid of knn and
+    explains; --learner nn and --load of a network are one line each that name what to install."""
+    run = ["--env", "CartPole-v0", *TINY_FLAGS, "--out", str(tmp_path / "rf"), "--explain", "--rules", "1"]
+    grid = ["--env", "Acrobot-v1", "--learner", "knn", "--seeds", "2", *TINY_FLAGS, "--max-steps", "30"]
+    (tmp_path / "nn.zip").write_bytes(real_agent("nn"))
+    loads = [["--load", str(tmp_path / "rf" / "agent.zip"), "--rules", "1"], ["--load", str(tmp_path / "nn.zip")]]
+    runs = [run, [*grid, "--out", str(tmp_path / "grid")], loads[0], ["--learner", "nn", *TINY_FLAGS], loads[1]]
+    code = f"{NO_TORCH}; import udrl; print([udrl.main(a) for a in {runs!r}])"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, encoding="utf-8", cwd=HERE, timeout=120)
+    assert done.stdout.strip().splitlines()[-1] == "[0, 0, 0, 2, 2]", (done.stdout[-500:], done.stderr[-2000:])
+    refusals = [line for line in done.stderr.splitlines() if line.startswith("udrl.py: error:")]
+    assert refusals == ["udrl.py: error: the nn learner needs PyTorch, which is not installed: pip install torch"] * 2
+    assert "Traceback" not in done.stderr
+
+
+def test_import_udrl_and_help_import_no_pytorch():
+    code = "import sys, udrl; udrl.build_parser().format_help(); print('torch' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, encoding="utf-8", cwd=HERE, timeout=60)
+    assert done.stdout.strip() == "False", done.stderr
+
+
+def test_a_learner_registered_as_a_tuple_is_a_learner_wherever_it_is_read(monkeypatch):
+    monkeypatch.setitem(udrl.LEARNERS, "tree", (DecisionTreeClassifier, "a single decision tree"))  # as the README
+    assert udrl.LEARNERS["tree"] == udrl.Learner(DecisionTreeClassifier, "a single decision tree")
+    assert udrl.LEARNERS["tree"].incremental is False and udrl.LEARNERS["tree"].defaults is None
+
+
+def test_collect_episodes_with_a_policy_needs_the_scales_by_name():
+    rng = np.random.default_rng(0)
+    forest = RandomForestClassifier(n_estimators=3, random_state=0).fit(np.zeros((4, 6)), [0, 1, 0, 1])
+    with pytest.raises(TypeError, match="give scales="):
+        udrl.collect_episodes(udrl.make_envs("CartPole-v0", 1, rng), forest, udrl.one_command((1.0, 1.0), 1), 0.0, rng)
+    with pytest.raises(TypeError):  # not by position
+        udrl.collect_episodes([], forest, None, 0.0, rng, (0.02, 0.02))
+
+
+def test_train_runs_with_one_thread_and_leaves_the_threads_as_they_were():
+    from threadpoolctl import threadpool_info
+
+    seen = []
+    before = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
+    udrl.train(udrl.Agent(tiny(learner="nn")), progress=lambda agent: seen.append(threadpool_info()))
+    assert seen and all(i["num_threads"] == 1 for found in seen for i in found)  # BLAS and OpenMP, torch's too
+    assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
 
 
 class HomeworkTree(DecisionTreeClassifier):

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import concurrent.futures
 import contextlib
 import csv
 import dataclasses
@@ -62,7 +61,7 @@ import scipy.special
 import sklearn
 import sklearn.utils
 from filelock import FileLock, Timeout
-from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.base import BaseEstimator, ClassifierMixin, is_classifier
 from sklearn.dummy import DummyClassifier
 from sklearn.ensemble import (
     AdaBoostClassifier,
@@ -71,7 +70,7 @@ from sklearn.ensemble import (
     RandomForestClassifier,
 )
 from sklearn.inspection import permutation_importance
-from sklearn.neighbors import KNeighborsClassifier
+from sklearn.neighbors import BallTree, KDTree, KNeighborsClassifier
 from sklearn.tree import DecisionTreeClassifier
 from sklearn.utils.multiclass import check_classification_targets
 from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
@@ -177,9 +176,7 @@ class Settings:
         if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             refuse("seed", "a whole number, 0 or more", self.seed)
         if self.last_few > self.buffer_size:
-            refuse(
-                "last_few", f"at most --buffer-size ({self.buffer_size}): commands come from the buffer", self.last_few
-            )
+            refuse("last_few", f"at most --buffer-size ({self.buffer_size}): commands come from it", self.last_few)
         if not 0.0 <= self.epsilon <= 1.0:
             refuse("epsilon", "a probability between 0 and 1", self.epsilon)
         for name in ("return_scale", "horizon_scale"):
@@ -378,15 +375,14 @@ def make_env(env_id: str, max_steps: int | None = None, render_mode: str | None 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # CartPole-v0 is "out of date"
             limit = max_steps or gym.spec(env_id).max_episode_steps or DEFAULT_MAX_STEPS
-            shown = {} if render_mode is None else {"render_mode": render_mode}  # not every env takes one
-            env = gym.make(env_id, max_episode_steps=limit, **shown)
+            rendering = {} if render_mode is None else {"render_mode": render_mode}  # not every env takes one
+            env = gym.make(env_id, max_episode_steps=limit, **rendering)
     except gym.error.DependencyNotInstalled as e:
         raise UdrlError(f"{env_id} needs Box2D, which is not installed: pip install 'gymnasium[box2d]' ({e})") from None
     except gym.error.NamespaceNotFound:
-        package = "ale-py" if env_id.startswith("ALE/") else "the package that registers them"
-        raise UdrlError(
-            f"{env_id}: no environments are registered under {env_id.split('/')[0]!r}: pip install {package}"
-        ) from None
+        space = env_id.split("/")[0]
+        package = "ale-py" if space == "ALE" else "the package that registers them"
+        raise UdrlError(f"{env_id}: no environments are registered under {space!r}: pip install {package}") from None
     except gym.error.Error as e:
         raise UdrlError(
             f"unknown environment {env_id!r}: give a registered Gymnasium id with discrete actions, "
@@ -532,10 +528,10 @@ def collect_episodes(
                     still_running.append(i)
             steps += len(running)
             running = still_running
-    episodes = [
+    found = [
         Episode(np.array(states[i], dtype=np.float32), np.array(actions[i]), np.array(rewards[i])) for i in range(n)
     ]
-    return episodes, steps
+    return found, steps
 
 
 # =========================================================================================
@@ -554,16 +550,21 @@ class Learner(NamedTuple):
     defaults: dict | None = None
 
 
+class Registry(dict):
+    """LEARNERS: name -> Learner; a (make, about, ...) tuple stored in it is made a Learner."""
+
+    def __setitem__(self, name: str, learner) -> None:
+        super().__setitem__(name, Learner(*learner))
+
+
 # The paper's learners that scikit-learn has, with its defaults, as in the paper (100 trees,
 # k = 5). The other two, the network (nn) and SAMME.R AdaBoost (removed from scikit-learn), are
 # udrl's own classes; each is added where it is written, as your own can be (see the README):
 #     udrl.LEARNERS["tree"] = (DecisionTreeClassifier, "a single decision tree")
-LEARNERS = {
-    "rf": Learner(RandomForestClassifier, "random forest"),
-    "et": Learner(ExtraTreesClassifier, "extremely randomized trees (extra-trees)"),
-    "gb": Learner(GradientBoostingClassifier, "gradient boosting, the paper's 'XGBoost' (alias: xgboost)"),
-    "knn": Learner(KNeighborsClassifier, "k-nearest neighbours, k = 5"),
-}
+LEARNERS = Registry(rf=Learner(RandomForestClassifier, "random forest"))
+LEARNERS["et"] = Learner(ExtraTreesClassifier, "extremely randomized trees (extra-trees)")
+LEARNERS["gb"] = Learner(GradientBoostingClassifier, "gradient boosting, the paper's 'XGBoost' (alias: xgboost)")
+LEARNERS["knn"] = Learner(KNeighborsClassifier, "k-nearest neighbours, k = 5")
 ALIASES = {"xgboost": "gb"}
 PAPER_LEARNERS = ["nn", "rf", "et", "adaboost", "gb", "knn"]  # what --learner all runs
 
@@ -586,7 +587,7 @@ def new_learner(name: str, n_actions: int, random_state: int):
     then given `random_state` and `n_actions` where it has such parameters (its get_params).
     KNN has no random_state (it is deterministic). "XGBoost" in the paper is scikit-learn's
     GradientBoostingClassifier, not the xgboost package."""
-    model = Learner(*LEARNERS[name]).make()
+    model = LEARNERS[name].make()
     wanted = {"random_state": random_state, "n_actions": n_actions}
     return model.set_params(**{key: value for key, value in wanted.items() if key in model.get_params()})
 
@@ -598,7 +599,7 @@ def resolved(settings: Settings) -> Settings:
     says epsilon-greedy for all). A learner without predict_proba cannot sample: refused."""
     s = settings.check()
     name = learner_name(s.learner)
-    learner = Learner(*LEARNERS[name])
+    learner = LEARNERS[name]
     own = {"warm_up": 50, "exploration": "epsilon", **(learner.defaults or {})}
     s = dataclasses.replace(s, learner=name, **{k: v for k, v in own.items() if getattr(s, k) is None})
     if s.exploration == "sample" and not hasattr(learner.make(), "predict_proba"):
@@ -678,7 +679,7 @@ def train(agent: Agent, progress=None) -> Agent:
     """
     s = resolved(agent.settings)
     agent.settings = dataclasses.replace(agent.settings, learner=s.learner)  # kept: None stays "the learner's"
-    learner = Learner(*LEARNERS[s.learner])
+    learner = LEARNERS[s.learner]
     rng = np.random.default_rng(s.seed)
     watch = Stopwatch()
     agent.seconds = watch.seconds
@@ -787,11 +788,9 @@ def evaluation_command(agent: Agent) -> tuple[float, float]:
 def greedy_episodes(agent: Agent, command, episodes: int, seed: int, epsilon: float = 0.0) -> list[Episode]:
     """Greedy episodes with one fixed command (d_r, d_h), in lockstep, drawn from default_rng(seed):
     the one way udrl plays an agent's episodes (epsilon > 0: epsilon-greedy ones, held_out_table)."""
-    rng = np.random.default_rng(seed)
-    envs = make_envs(agent.settings.env, episodes, rng, agent.settings.max_steps)
-    found, _ = collect_episodes(
-        envs, agent.policy, one_command(command, episodes), epsilon, rng, scales=agent.settings.scales
-    )
+    rng, s = np.random.default_rng(seed), agent.settings
+    envs = make_envs(s.env, episodes, rng, s.max_steps)
+    found, _ = collect_episodes(envs, agent.policy, one_command(command, episodes), epsilon, rng, scales=s.scales)
     for env in envs:
         env.close()
     return found
@@ -811,9 +810,8 @@ def evaluation_seed(settings: Settings) -> int:
 # 9. The network: the `nn` behaviour function
 # =========================================================================================
 
-# The algorithm ends above. What follows are the two of the paper's learners that scikit-learn
-# does not have (the network, SAMME.R AdaBoost), faster acting for the tree ensembles, then the
-# tooling around it: importance, rules, saving, whole runs, the comparison grid and the command line.
+# The algorithm ends above. What follows: the paper's two learners that scikit-learn lacks (the network, SAMME.R
+# AdaBoost), faster acting for tree ensembles, then the tooling: importance, rules, saving, runs, grid, command line.
 
 
 def imported_torch():
@@ -827,11 +825,10 @@ def imported_torch():
 
 
 def checked_table(model, X, y, reset: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """A training table checked as scikit-learn's own classifiers check theirs: X numbers, 2-d,
-    finite, dense and not empty, y class labels, one per row. `reset` (a fresh fit) records X's
-    number of features (n_features_in_); otherwise X must have it. A mistake is a ValueError
-    that says what is wrong. (scikit-learn 1.6's validate_data does this; written out here, it
-    also runs on the older releases that udrl supports.)"""
+    """A training table checked as scikit-learn's own classifiers check theirs: X numbers, 2-d, finite, dense and not
+    empty, y class labels, one per row. `reset` (a fresh fit) records X's number of features (n_features_in_); otherwise
+    X must have it. A mistake is a ValueError that says what is wrong. (scikit-learn 1.6's validate_data does this;
+    written out here, it also runs on the older releases that udrl supports.)"""
     X, y = check_X_y(X, y)
     check_classification_targets(y)
     if reset:
@@ -863,19 +860,15 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
     """
 
     def __init__(self, n_actions=None, lr=1e-3, max_iter=100, batch_size=256, random_state=0):
-        self.n_actions = n_actions
-        self.lr = lr
-        self.max_iter = max_iter
-        self.batch_size = batch_size
-        self.random_state = random_state
+        self.n_actions, self.lr, self.max_iter = n_actions, lr, max_iter
+        self.batch_size, self.random_state = batch_size, random_state
 
     def partial_fit(self, X, y, classes=None) -> TorchBehaviour:
         """One Adam step on the minibatch X, y (the first call makes the network).
 
-        Edge case, for speed: scikit-learn's checks of a table cost a third of a step. A table
-        that cannot fail them, as udrl makes it (a finite 2-d float64 array with
-        n_features_in_ columns, one whole-number label per row), skips them after the first
-        call; any other goes through them (checked_table) and gets their messages."""
+        Edge case, for speed: scikit-learn's checks of a table cost a third of a step. A table that cannot fail them, as
+        udrl makes it (a finite 2-d float64 array with n_features_in_ columns, one whole-number label per row), skips
+        them after the first call; any other goes through them (checked_table) and gets their messages."""
         first = not hasattr(self, "net_")
         if first or not self.plain_table(X, y):
             X, y = checked_table(self, X, y, reset=first)
@@ -896,25 +889,16 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
 
     def plain_table(self, X, y) -> bool:
         """Is X, y a table that scikit-learn's checks would pass as it is (see partial_fit)?"""
-        return (
-            type(X) is np.ndarray
-            and X.dtype == np.float64
-            and X.ndim == 2
-            and X.shape[1] == self.n_features_in_
-            and 0 < len(X)
-            and type(y) is np.ndarray
-            and y.dtype.kind in "iu"
-            and y.shape == (len(X),)
-            and bool(np.isfinite(X).all())
-        )
+        arrays = type(X) is np.ndarray and type(y) is np.ndarray and X.dtype == np.float64 and y.dtype.kind in "iu"
+        shapes = arrays and X.ndim == 2 and X.shape[1] == self.n_features_in_ and y.shape == (len(X),) and len(X) > 0
+        return shapes and bool(np.isfinite(X).all())
 
     def make_network(self) -> None:
-        """The authors' network and its Adam, for n_features_in_ inputs and one output per class:
-        a sigmoid embedding of the state times a sigmoid embedding of the command (the last two
-        inputs; the multiplicative interaction of Srivastava et al. 2019), then three 64-unit
-        ReLU layers and one logit per action. With two inputs or fewer (no UDRL table) the
-        state's embedding goes on alone. Its weights are drawn from torch's random numbers as
-        they stand: partial_fit seeds them with random_state first, then puts them back."""
+        """The authors' network and its Adam, for n_features_in_ inputs and one output per class: a sigmoid embedding of
+        the state times a sigmoid embedding of the command (the last two inputs; the multiplicative interaction of
+        Srivastava et al. 2019), then three 64-unit ReLU layers and one logit per action. With two inputs or fewer (no
+        UDRL table) the state's embedding goes on alone. Its weights are drawn from torch's random numbers as they
+        stand: partial_fit seeds them with random_state first, then puts them back."""
         torch, nn = imported_torch(), imported_torch().nn
         n_command = 2 if self.n_features_in_ > 2 else 0
         embedding = lambda n: nn.Sequential(nn.Linear(n, 64), nn.Sigmoid())  # noqa: E731
@@ -976,16 +960,11 @@ def network() -> TorchBehaviour:
     return TorchBehaviour()
 
 
-LEARNERS["nn"] = Learner(
-    network,
-    "neural network (PyTorch), weights carried over between iterations",
-    incremental=True,
-    defaults={"warm_up": 260, "exploration": "sample"},  # the authors' code: see Settings, resolved
-)
-# the network acting: an object with its classes and its probabilities, without predict_proba's checks
-FASTER_POLICIES[TorchBehaviour] = lambda model: SimpleNamespace(
-    classes_=model.classes_, predict_proba=model.probabilities
-)
+about = "neural network (PyTorch), weights carried over between iterations"
+defaults = {"warm_up": 260, "exploration": "sample"}  # the authors' code: see Settings, resolved
+LEARNERS["nn"] = Learner(network, about, incremental=True, defaults=defaults)
+# what acts: its classes and its probabilities, without predict_proba's checks
+FASTER_POLICIES[TorchBehaviour] = lambda f: SimpleNamespace(classes_=f.classes_, predict_proba=f.probabilities)
 
 
 # =========================================================================================
@@ -996,22 +975,18 @@ FASTER_POLICIES[TorchBehaviour] = lambda model: SimpleNamespace(
 class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
     """AdaBoost as the paper ran it: SAMME.R (Zhu et al. 2009, Algorithm 4) on decision stumps.
 
-    Why it is here: the authors' scikit-learn (1.5.2) boosted with SAMME.R by default; 1.6 removed
-    it, and SAMME (`adaboost-samme`) learns far less on Acrobot-v1 (results/README.md). This is
-    1.5.2's arithmetic, step for step: its probabilities equal that version's (tested to 1e-12).
+    Why it is here: the authors' scikit-learn (1.5.2) boosted with SAMME.R by default; 1.6 removed it, and SAMME
+    (`adaboost-samme`) learns far less on Acrobot-v1 (results/README.md). This is 1.5.2's arithmetic, step for step: its
+    probabilities equal that version's.
 
-    SAMME.R boosts on each stump's class probabilities p(k | x) instead of its votes. Round m
-    fits a stump to the weighted rows, and its contribution at x is
-    h_m(x)_k = (K - 1) (log p_k - mean_j log p_j); f's score is the mean of the h_m, turned into
-    probabilities by a softmax. A row's weight is then multiplied by
-    exp(-lr (K - 1) / K * sum_k y_k log p_k(x)), y coding its class as 1 and the others as
-    -1 / (K - 1): rows the stump found unlikely weigh more in the next round.
+    SAMME.R boosts on each stump's class probabilities p(k | x), not its votes. Round m fits a stump to the weighted
+    rows; its contribution at x is h_m(x)_k = (K - 1) (log p_k - mean_j log p_j), and f's score, the mean of the h_m,
+    gives probabilities by a softmax. A row's weight is then multiplied by exp(-lr (K - 1) / K * sum_k y_k log p_k(x)),
+    y coding its class as 1 and the others as -1 / (K - 1): rows the stump found unlikely weigh more next round.
     """
 
     def __init__(self, n_estimators: int = 50, learning_rate: float = 1.0, random_state=None):
-        self.n_estimators = n_estimators
-        self.learning_rate = learning_rate
-        self.random_state = random_state
+        self.n_estimators, self.learning_rate, self.random_state = n_estimators, learning_rate, random_state
 
     def fit(self, X, y) -> SAMMERAdaBoost:
         X, y = checked_table(self, X, y, reset=True)
@@ -1047,8 +1022,7 @@ class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
         return sum(samme_r_contribution(stump.predict_proba(X)) for stump in self.estimators_) / len(self.estimators_)
 
     def decision_function(self, X) -> np.ndarray:
-        """As scikit-learn's: the class scores, or for two classes one column, class 1's score
-        less class 0's (positive: class 1)."""
+        """As scikit-learn's: the class scores; for two classes, class 1's score less class 0's (positive: class 1)."""
         score = self.class_scores(X)
         return score[:, 1] - score[:, 0] if score.shape[1] == 2 else score
 
@@ -1101,15 +1075,13 @@ class FlatForest:
     scikit-learn's `predict_proba` makes a Python call per tree, milliseconds for 100 trees
     however few rows: inside the episode loop that dwarfs the simulator. Here all at once.
 
-    How a fitted tree is stored (`tree_` of each estimator): node i is either a split, "go
-    left if x[feature[i]] <= threshold[i], else right", with children children_left[i] and
-    children_right[i], or a leaf (children -1), whose value[i] holds the class fractions of
-    the training samples that ended there. The trees' nodes are concatenated into one array
-    per field, each tree's node numbers shifted by where the tree starts, and a leaf's
-    children are set to the leaf itself. Then one step moves every (row, tree) pair one level
-    down at once, and a pair already at a leaf stays put; after max_depth steps every pair is
-    at its leaf. The forest's probability is the mean of the trees' leaf values, which is
-    what scikit-learn computes, in the same order: the results are equal, not merely close.
+    How a fitted tree is stored (`tree_` of each estimator): node i is either a split,
+    "go left if x[feature[i]] <= threshold[i], else right", with children children_left[i] and children_right[i], or a
+    leaf (children -1), whose value[i] holds the class fractions of the training samples that ended there. The trees'
+    nodes are concatenated into one array per field, each tree's node numbers shifted by where the tree starts, and a
+    leaf's children are set to the leaf itself. Then one step moves every (row, tree) pair one level down at once, and a
+    pair already at a leaf stays put; after max_depth steps every pair is at its leaf. The forest's probability is the
+    mean of the trees' leaf values, as scikit-learn computes it, in its order: the results are equal, not merely close.
     """
 
     def __init__(self, forest):
@@ -1117,10 +1089,8 @@ class FlatForest:
         starts = np.cumsum([0] + [t.node_count for t in trees[:-1]])
         children = []
         for tree, start in zip(trees, starts, strict=True):
-            node = np.arange(tree.node_count)
-            leaf = tree.children_left == -1
-            left = np.where(leaf, node, tree.children_left)
-            right = np.where(leaf, node, tree.children_right)
+            node, leaf = np.arange(tree.node_count), tree.children_left == -1
+            left, right = np.where(leaf, node, tree.children_left), np.where(leaf, node, tree.children_right)
             children.append(np.column_stack([left, right]) + start)
         self.children_ = np.concatenate(children).ravel()  # [left_0, right_0, left_1, ...]
         self.feature_ = np.concatenate([np.maximum(t.feature, 0) for t in trees])  # leaves: any
@@ -1191,14 +1161,8 @@ def flat_adaboost(model: AdaBoostClassifier):
 
 
 # Measured: gradient boosting and knn cost well under a millisecond a call; they act as they are.
-FASTER_POLICIES.update(
-    {
-        RandomForestClassifier: FlatForest,
-        ExtraTreesClassifier: FlatForest,
-        AdaBoostClassifier: flat_adaboost,
-        SAMMERAdaBoost: FlatSAMMER,
-    }
-)
+FASTER_POLICIES.update({RandomForestClassifier: FlatForest, ExtraTreesClassifier: FlatForest})
+FASTER_POLICIES.update({AdaBoostClassifier: flat_adaboost, SAMMERAdaBoost: FlatSAMMER})
 
 
 # =========================================================================================
@@ -1211,9 +1175,7 @@ FASTER_POLICIES.update(
 def csv_text(header: list[str], rows) -> str:
     """A CSV file's text: the header, then the rows."""
     text = io.StringIO()
-    writer = csv.writer(text)
-    writer.writerow(header)
-    writer.writerows(rows)
+    csv.writer(text).writerows([header, *rows])
     return text.getvalue()
 
 
@@ -1247,15 +1209,12 @@ def write_files(files: dict) -> None:
         temporary.replace(path)
 
 
-NAMES = {  # each environment's observation (the paper's symbols) and actions, as Gymnasium documents them
-    "CartPole": (["x", "x_dot", "theta", "theta_dot"], ["push left", "push right"]),
-    "Acrobot": (
-        ["cos_theta1", "sin_theta1", "cos_theta2", "sin_theta2", "theta1_dot", "theta2_dot"],
-        ["torque -1", "torque 0", "torque +1"],
-    ),
+NAMES = {  # each environment's observation (the paper's symbols) and actions (Gymnasium's), "|" apart
+    "CartPole": ("x|x_dot|theta|theta_dot", "push left|push right"),
+    "Acrobot": ("cos_theta1|sin_theta1|cos_theta2|sin_theta2|theta1_dot|theta2_dot", "torque -1|torque 0|torque +1"),
     "LunarLander": (
-        ["x", "y", "vx", "vy", "angle", "angular_velocity", "left_contact", "right_contact"],
-        ["do nothing", "fire left engine", "fire main engine", "fire right engine"],
+        "x|y|vx|vy|angle|angular_velocity|left_contact|right_contact",
+        "do nothing|fire left engine|fire main engine|fire right engine",
     ),
 }
 
@@ -1263,7 +1222,7 @@ NAMES = {  # each environment's observation (the paper's symbols) and actions, a
 def feature_names(env_id: str, n_state: int, actions: bool = False) -> list[str]:
     """The names of f's inputs: the state's (s0, s1, ... for an unknown env), then d_r, d_h; with
     `actions`, the names of the n_state actions instead ('action 0', 'action 1', ... if unknown)."""
-    names = NAMES.get(env_id.split("-")[0], ([], []))[actions]
+    names = NAMES.get(env_id.split("-")[0], ("", ""))[actions].split("|")
     if len(names) != n_state:
         names = [f"action {k}" if actions else f"s{k}" for k in range(n_state)]
     return names if actions else [*names, "d_r", "d_h"]
@@ -1275,9 +1234,8 @@ def action_names(env_id: str, n_actions: int) -> list[str]:
 
 
 def episode_inputs(episode: Episode, command: tuple[float, float], scales: tuple[float, float]) -> np.ndarray:
-    """The inputs f was given at each step of an episode played with `command`: the state and
-    the command as updated after every step (d_r minus the rewards so far, d_h counting down
-    to 1), scaled as in training."""
+    """The inputs f was given at each step of an episode played with `command`: the state and the command as updated
+    after every step (d_r minus the rewards so far, d_h counting down to 1), scaled as in training."""
     collected = np.concatenate([[0.0], np.cumsum(episode.rewards)[:-1]])
     d_h = np.maximum(command[1] - np.arange(len(episode)), 1.0)
     return behaviour_inputs(episode.states, command[0] - collected, d_h, scales)
@@ -1300,10 +1258,9 @@ def ensemble_trees(model) -> list:
 def path_drops(tree, X: np.ndarray) -> np.ndarray:
     """Per row of X, the impurity drops along its decision path in one tree: (rows, features).
 
-    Each split node n on the row's path credits its feature with impurity(n) - impurity(c),
-    c being the child the row enters. Written as a product: decision_path(X) is the 0/1
-    matrix "row visits node"; `credit` puts, at each non-root node c, the drop from c's
-    parent in the column of the parent's split feature. A leaf credits nothing.
+    Each split node n on the row's path credits its feature with impurity(n) - impurity(c), c being the child the row
+    enters. Written as a product: decision_path(X) is the 0/1 matrix "row visits node"; `credit` puts, at each non-root
+    node c, the drop from c's parent in the column of the parent's split feature. A leaf credits nothing.
     """
     t = tree.tree_
     splits = np.flatnonzero(t.children_left != -1)
@@ -1319,11 +1276,10 @@ def path_drops(tree, X: np.ndarray) -> np.ndarray:
 def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-state feature importance of a tree ensemble: which inputs f used for each row of X.
 
-    For each tree, the row's path drops (see path_drops); returned are their mean and standard
-    deviation over the trees, each of shape (rows, features). Averaged over a tree's own
-    training samples, weighted as the tree saw them, the path drops are exactly that tree's
-    mean decrease in impurity (scikit-learn's feature_importances_ before normalisation), so
-    this is MDI "for one state". Drops can be negative: a child can be less pure than its parent.
+    For each tree, the row's path drops (see path_drops); returned are their mean and standard deviation over the trees,
+    each of shape (rows, features). Averaged over a tree's own training samples, weighted as the tree saw them, the path
+    drops are exactly that tree's mean decrease in impurity (scikit-learn's feature_importances_ before normalisation),
+    so this is MDI "for one state". Drops can be negative: a child can be less pure than its parent.
 
     The paper (Figures 4-6) sums the drops over trees: the same ranking. For gradient boosting
     the impurity is the regression trees' MSE of the gradients; for AdaBoost the stumps' Gini.
@@ -1338,28 +1294,25 @@ def returns_to_go(episode: Episode) -> np.ndarray:
 
 
 def held_out_table(agent: Agent, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """A UDRL table that f was not trained on: fresh epsilon-greedy episodes with the
-    evaluation command, every trailing segment of each (state, return-to-go, steps-to-go)
-    labelled with the action taken. Epsilon-greedy for every learner, nn included, so that
-    every learner's importances are measured on the same kind of table."""
+    """A UDRL table that f was not trained on: fresh epsilon-greedy episodes with the evaluation command, every trailing
+    segment of each (state, return-to-go, steps-to-go) labelled with the action taken. Epsilon-greedy for every learner,
+    nn included, so that every learner's importances are measured on the same kind of table."""
     found = greedy_episodes(agent, evaluation_command(agent), episodes, seed, epsilon=agent.settings.epsilon)
     rows = [Segment(e.states[t], g, len(e) - t, e.actions[t]) for e in found for t, g in enumerate(returns_to_go(e))]
     return behaviour_table(rows, agent.settings.scales)
 
 
 def permutation_importances(agent: Agent, episodes: int = 20, repeats: int = 10, seed: int = 0):
-    """Model-agnostic importance for any learner (scikit-learn's permutation_importance): how
-    much f's accuracy on a held-out UDRL table drops when one input column is shuffled.
-    Returns (mean, std) over the repeats, one value per input."""
+    """Model-agnostic importance for any learner (scikit-learn's permutation_importance): how much f's accuracy on a
+    held-out UDRL table drops when one input is shuffled. Returns (mean, std) over the repeats, one value per input."""
     X, y = held_out_table(agent, episodes, seed)
     found = permutation_importance(agent.model, X, y, scoring="accuracy", n_repeats=repeats, random_state=seed)
     return found.importances_mean, found.importances_std
 
 
 def command_sweep(agent: Agent, returns, horizon, episodes: int = 20, seed: int = 0) -> list[dict]:
-    """Does the agent obey its command? Greedy episodes for each desired return in `returns`
-    (with `horizon`, one value or one per return), and what they achieved: UDRL's central
-    promise is that asking for less gets less."""
+    """Does the agent obey its command? Greedy episodes for each desired return in `returns` (with `horizon`, one value
+    or one per return), and what they achieved: UDRL's central promise is that asking for less gets less."""
     horizons = np.broadcast_to(np.asarray(horizon, dtype=float), (len(returns),))
     rows = []
     for d_r, d_h in zip(returns, horizons, strict=True):
@@ -1370,15 +1323,13 @@ def command_sweep(agent: Agent, returns, horizon, episodes: int = 20, seed: int 
 
 
 def explain(agent: Agent, out: Path) -> str:
-    """--explain: play one greedy evaluation episode and write, for each step, the state, the
-    action and each input's per-state importance to out/importance.csv (tree ensembles), and
-    each input's permutation importance to out/permutation.csv (every learner). Returns the
-    global rankings, for a person to read."""
+    """--explain: play one greedy evaluation episode and write, for each step, the state, the action and each input's
+    per-state importance to out/importance.csv (tree ensembles), and each input's permutation importance to
+    out/permutation.csv (every learner). Returns the global rankings, for a person to read."""
     s, command = agent.settings, evaluation_command(agent)
     (episode,) = greedy_episodes(agent, command, 1, evaluation_seed(s) + 1)  # episodes apart from the evaluation's
     X = episode_inputs(episode, command, s.scales)
-    names = feature_names(s.env, X.shape[1] - 2)
-    lines = []
+    names, lines = feature_names(s.env, X.shape[1] - 2), []
     try:
         mean, std = path_importance(agent.model, X)
     except UdrlError as e:
@@ -1386,28 +1337,21 @@ def explain(agent: Agent, out: Path) -> str:
     else:
         header = ["step", *names, "action"] + [f"{n}_{stat}" for n in names for stat in ("mean", "std")]
         unscaled = X / np.array([1.0] * (len(names) - 2) + [s.return_scale, s.horizon_scale])
-        table = (
-            [t, *np.round(unscaled[t], 6), int(episode.actions[t])]
-            + [round(float(v), 6) for pair in zip(mean[t], std[t], strict=True) for v in pair]
-            for t in range(len(X))
-        )
+        stats = [[round(v, 6) for v in row] for row in np.stack([mean, std], axis=2).reshape(len(X), -1).tolist()]
+        table = ([t, *np.round(unscaled[t], 6), int(episode.actions[t]), *stats[t]] for t in range(len(X)))
         write_atomically(out / "importance.csv", csv_text(header, table))
         lines.append(
             f"inputs by per-state importance, averaged over the {len(X)} steps of one greedy episode "
             f"(return {episode.total_return:g}; {out}/importance.csv):"
         )
-        lines += [
-            f"  {rank:2d}. {names[i]:18s} {mean[:, i].mean():+.4f}"
-            for rank, i in enumerate(np.argsort(-mean.mean(axis=0)), 1)
-        ]
+        ranked = enumerate(np.argsort(-mean.mean(axis=0)), 1)
+        lines += [f"  {rank:2d}. {names[i]:18s} {mean[:, i].mean():+.4f}" for rank, i in ranked]
     p_mean, p_std = permutation_importances(agent, seed=evaluation_seed(s) + 2)
     rows = ([n, round(float(m), 6), round(float(d), 6)] for n, m, d in zip(names, p_mean, p_std, strict=True))
     write_atomically(out / "permutation.csv", csv_text(["input", "accuracy_drop_mean", "accuracy_drop_std"], rows))
     lines.append(f"inputs by permutation importance (accuracy drop on a held-out UDRL table; {out}/permutation.csv):")
-    lines += [
-        f"  {rank:2d}. {names[i]:18s} {p_mean[i]:+.4f} +- {p_std[i]:.4f}"
-        for rank, i in enumerate(np.argsort(-p_mean), 1)
-    ]
+    ranked = enumerate(np.argsort(-p_mean), 1)
+    lines += [f"  {rank:2d}. {names[i]:18s} {p_mean[i]:+.4f} +- {p_std[i]:.4f}" for rank, i in ranked]
     return "\n".join(lines)
 
 
@@ -1432,11 +1376,10 @@ def teacher_actions(agent: Agent, X: np.ndarray) -> np.ndarray:
 
 
 def student_commands(agent: Agent, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Starting commands for n distillation episodes, shape (n, 2). The first half get the
-    evaluation command. The others get the command of a trailing segment of a random episode
-    in the agent's final buffer: the (d_r, d_h) of one of f's own training rows, so the tree
-    also learns what the agent does when asked for more or less. An agent without a buffer
-    (a hand-written policy) gets the evaluation command throughout."""
+    """Starting commands for n distillation episodes, shape (n, 2). The first half get the evaluation command. The
+    others get the command of a trailing segment of a random episode in the agent's final buffer: the (d_r, d_h) of one
+    of f's own training rows, so the tree also learns what the agent does when asked for more or less. An agent without
+    a buffer (a hand-written policy) gets the evaluation command throughout."""
     commands = np.tile(evaluation_command(agent), (n, 1))
     if agent.buffer is not None and len(agent.buffer):
         for k in range(math.ceil(n / 2), n):
@@ -1449,27 +1392,21 @@ def student_commands(agent: Agent, n: int, rng: np.random.Generator) -> np.ndarr
 def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: int = 20, seed: int = 0):
     """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger).
 
-    Round 0 lets the agent play `episodes_per_round` greedy episodes. After that, each round
-    fits a tree on every state seen so far, labelled with the agent's greedy action there; then
-    the tree plays as many episodes itself, and the agent labels the states the tree visited.
-    This is how DAgger (Ross et al. 2011) teaches a student: it learns what to do in the states
-    that it reaches itself, not just in those the teacher reaches. Half the episodes are played
-    with the evaluation command, the other half with commands from the agent's training (see
-    student_commands), so the command is part of what the tree learns.
+    Round 0 lets the agent play `episodes_per_round` greedy episodes. Then each round fits a tree on every state seen so
+    far, labelled with the agent's greedy action there; the tree plays as many episodes itself, and the agent labels the
+    states it visited. This is how DAgger (Ross et al. 2011) teaches a student: it learns what to do in the states it
+    reaches itself, not just in those the teacher reaches. Half the episodes are played with the evaluation command,
+    half with commands from the agent's training (see student_commands): the command is part of what the tree learns.
 
-    Returned is the round's tree whose own evaluation-command episodes scored best, as VIPER
-    chooses (Bastani et al. 2018); on a tie, the later one, which learnt from more states. These
-    episodes are seeded by `seed`, not as the final evaluation (the agent's seed + 1), so the
-    choice is not made on the episodes it is measured on. The trees are unweighted: VIPER
-    weights states by Q-values, and UDRL has none.
+    Returned is the round's tree whose own evaluation-command episodes scored best, as VIPER chooses (Bastani et al.
+    2018); on a tie, the later one, which learnt from more states. These episodes are seeded by `seed`, not as the final
+    evaluation (the agent's seed + 1), so the choice is not made on the episodes it is measured on. The trees are
+    unweighted: VIPER weights states by Q-values, and UDRL has none.
 
-    The tree is fitted on unscaled inputs, so its thresholds read in the environment's units,
-    and the command in reward and steps. Act with it through rules_agent(tree, agent). It needs
-    only the agent's actions, so it works for every learner.
+    The tree is fitted on unscaled inputs, so its thresholds read in the environment's units, and the command in reward
+    and steps. Act with it through rules_agent(tree, agent). It needs only the agent's actions: any learner will do.
     """
-    rng = np.random.default_rng(seed)
-    s = agent.settings
-    n = episodes_per_round
+    rng, s, n = np.random.default_rng(seed), agent.settings, episodes_per_round
     envs = make_envs(s.env, n, rng, s.max_steps)
     n_eval = math.ceil(n / 2) if agent.buffer is not None and len(agent.buffer) else n  # see student_commands
 
@@ -1496,11 +1433,10 @@ def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: i
 
 
 def merged_rules(tree) -> tuple:
-    """A fitted decision tree as nested rules: ("leaf", action) or ("split", feature, threshold,
-    below, above), "below" being x[feature] <= threshold. Working up from the leaves, a split
-    whose two sides end in the same action becomes that one leaf. This changes no decision,
-    and a depth-3 tree then reads as the few rules it is. A leaf's action is the majority of
-    its training labels, as the tree's predict."""
+    """A fitted decision tree as nested rules: ("leaf", action) or ("split", feature, threshold, below, above), "below"
+    being x[feature] <= threshold. Working up from the leaves, a split whose two sides end in the same action becomes
+    that one leaf. This changes no decision, and a depth-3 tree then reads as the few rules it is. A leaf's action is
+    the majority of its training labels, as the tree's predict."""
     t = tree.tree_
 
     def node(i):
@@ -1609,16 +1545,13 @@ def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 
 
 
 def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray]:
-    """The commands that obedience is measured with: n desired returns spread evenly from the
-    5th to the 95th percentile of the returns still to collect at the steps of the agent's
-    buffer (the d_r of f's own training rows), each with the median number of steps that the
-    buffer's steps with about that return to go had left (the nearest 5% of them). So the
-    measure means the same on every environment: commands of the range that f learnt from,
-    with horizons that returns of that size took. On CartPole, where each step pays 1, the
-    horizon is the return itself; on Acrobot, where each step costs 1, its negative."""
+    """The commands obedience is measured with: n desired returns spread evenly from the 5th to the 95th percentile of
+    the returns still to collect at the steps of the agent's buffer (the d_r of f's own training rows), each with the
+    median number of steps that the buffer's steps with about that return to go had left (the nearest 5% of them). So
+    the measure means the same on every environment: commands in the range f learnt from, with the horizons such returns
+    took. On CartPole (each step pays 1) the horizon is the return itself; on Acrobot (each costs 1), its negative."""
     to_go = [np.cumsum(e.rewards[::-1])[::-1] for e in agent.buffer.episodes]
-    R = np.concatenate(to_go)
-    H = np.concatenate([np.arange(len(r), 0, -1) for r in to_go]).astype(float)
+    R, H = np.concatenate(to_go), np.concatenate([np.arange(len(r), 0, -1) for r in to_go]).astype(float)
     returns = np.linspace(*np.percentile(R, [5, 95]), n)
     nearest = max(1, len(R) // 20)
     horizons = np.array([np.median(H[np.argsort(np.abs(R - r), kind="stable")[:nearest]]) for r in returns])
@@ -1632,23 +1565,18 @@ def obedience_error(agent: Agent, commands, episodes: int = 20, seed: int = 0) -
     return float(np.mean([abs(row["achieved_mean"] - row["desired_return"]) for row in swept]))
 
 
-RULES_COLUMNS = (
-    "depth leaves return_mean return_std agent_return_mean agreement_on_rules_states agreement_on_agent_states "
-    "obedience_error agent_obedience_error"
-).split()
+RULES_COLUMNS = "depth leaves return_mean return_std agent_return_mean agreement_on_rules_states".split()
+RULES_COLUMNS += "agreement_on_agent_states obedience_error agent_obedience_error".split()
 RULES_TOLERANCE = 0.05  # rules "keep" the agent's return and obedience within 5% of its return
 
 
 def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0, **distilling) -> tuple[list, list]:
-    """Distil the agent at each depth and measure the rules. Each is played greedily with the
-    agent's evaluation command and episode seeds (`episodes`, default eval_episodes), so its
-    return compares like with like with the agent's. Its agreement with the agent is measured
-    on the states the rules visit and on those the agent visits. Its obedience error is the
-    agent's yardstick (obedience_error, 20 episodes for each of obedience_commands, or
-    `episodes` if fewer, the same for the rules and for the agent; an agent without a buffer
-    has none: NaN). Returns one row
-    per depth (RULES_COLUMNS) and the trees. `distilling` goes to distill (rounds,
-    episodes_per_round)."""
+    """Distil the agent at each depth and measure the rules. Each is played greedily with the agent's evaluation command
+    and episode seeds (`episodes`, default eval_episodes), so its return compares like with like with the agent's. Its
+    agreement with the agent is measured on the states the rules visit and on those the agent visits. Its obedience
+    error is the agent's yardstick (obedience_error, 20 episodes for each of obedience_commands, or `episodes` if fewer,
+    the same for the rules and for the agent; an agent without a buffer has none: NaN). Returns one row per depth
+    (RULES_COLUMNS) and the trees. `distilling` goes to distill (rounds, episodes_per_round)."""
     s = agent.settings
     command, n = evaluation_command(agent), episodes or s.eval_episodes
     agents_own = greedy_episodes(agent, command, n, evaluation_seed(s))
@@ -1668,15 +1596,8 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
         measured = (returns.mean(), returns.std(), agent_mean, agreement(agent, tree, on_rules))
         measured += (agreement(agent, tree, on_agents), error, agent_error)
         digits = (2, 2, 2, 4, 4, 2, 2)
-        rows.append(
-            dict(
-                zip(
-                    RULES_COLUMNS,
-                    [depth, int(tree.get_n_leaves()), *map(round, map(float, measured), digits)],
-                    strict=True,
-                )
-            )
-        )
+        values = [depth, int(tree.get_n_leaves()), *map(round, map(float, measured), digits)]
+        rows.append(dict(zip(RULES_COLUMNS, values, strict=True)))
         trees.append(tree)
     return rows, trees
 
@@ -1703,15 +1624,12 @@ def chosen_index(rows: list[dict]) -> int:
         if keeps_return(rows[k]) and keeps_command(rows[k]):
             return k
     returning = [k for k in by_depth if keeps_return(rows[k])]
-    if returning:
-        return min(returning, key=lambda k: rows[k]["obedience_error"])
-    return by_depth[-1]
+    return min(returning, key=lambda k: rows[k]["obedience_error"]) if returning else by_depth[-1]
 
 
 def rules_summary(agent: Agent, tree, row: dict) -> str:
     """One tree's rules under a line that says what they are and how well they do."""
-    s = agent.settings
-    rules = merged_rules(tree)
+    s, rules = agent.settings, merged_rules(tree)
     head = (
         f"{s.env} / {s.learner} / seed {s.seed} as a tree of depth {row['depth']} ({row['leaves']} leaves, "
         f"{len(rule_paths(rules))} after merging): return {row['return_mean']:.2f} +- {row['return_std']:.2f} "
@@ -1762,16 +1680,10 @@ def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> l
 
 AGENT_FORMAT = "udrl-agent-3"  # 3: a zip of data (JSON, arrays, skops, tensors), no pickle
 AGENT_FILE = "agent.zip"
-# The types beyond skops' defaults (numpy, scikit-learn's estimators) that a saved scikit-learn f
-# holds: trees' arrays, KNN's search trees and metric, and udrl's own SAMME.R. A file that needs
-# any other is refused unless the caller trusts that type by name (load_agent's `trusted`, --trust).
-TRUSTED_TYPES = [
-    "sklearn.tree._tree.Tree",
-    "sklearn.neighbors._kd_tree.KDTree",
-    "sklearn.neighbors._ball_tree.BallTree",
-    "sklearn.metrics._dist_metrics.EuclideanDistance64",
-    "udrl.SAMMERAdaBoost",
-]
+# The types beyond skops' defaults (numpy, scikit-learn's estimators) that a saved scikit-learn f holds: trees' arrays,
+# KNN's search trees and metric, udrl's SAMME.R. Any other is refused unless trusted by name (`trusted`, --trust).
+TRUSTED_TYPES = "sklearn.tree._tree.Tree sklearn.neighbors._kd_tree.KDTree sklearn.neighbors._ball_tree.BallTree"
+TRUSTED_TYPES = [*TRUSTED_TYPES.split(), "sklearn.metrics._dist_metrics.EuclideanDistance64", "udrl.SAMMERAdaBoost"]
 
 
 def library_versions() -> dict:
@@ -1789,22 +1701,17 @@ def machine() -> dict:
     the SIMD extensions numpy found at run time beyond its baseline (show_config), torch's CPU
     capability, and each BLAS library with its kernels' core type (threadpoolctl). Runs of
     nn, gb and adaboost can differ between machines where these differ (see the README)."""
-    import importlib.util
-
     from threadpoolctl import threadpool_info
 
     simd = np.show_config(mode="dicts")["SIMD Extensions"]
-    torch = importlib.util.find_spec("torch") and imported_torch()  # None without torch
-    blas = [
-        f"{i['internal_api']} {i.get('architecture') or ''}".strip()
-        for i in threadpool_info()
-        if i["user_api"] == "blas"
-    ]
-    return {
-        "numpy_simd": [*simd.get("baseline", []), *simd.get("found", [])],
-        "torch_cpu": torch and torch.backends.cpu.get_cpu_capability(),
-        "blas": blas,
-    }
+    try:
+        torch = imported_torch()
+    except UdrlError:  # no PyTorch here
+        torch = None
+    libraries = [i for i in threadpool_info() if i["user_api"] == "blas"]
+    blas = [f"{i['internal_api']} {i.get('architecture') or ''}".strip() for i in libraries]
+    simd = [*simd.get("baseline", []), *simd.get("found", [])]
+    return {"numpy_simd": simd, "torch_cpu": torch and torch.backends.cpu.get_cpu_capability(), "blas": blas}
 
 
 def dispatch(result: dict) -> str | None:
@@ -1819,46 +1726,28 @@ def save_agent(agent: Agent, path: Path) -> None:
 
 
 def agent_bytes(agent: Agent) -> bytes:
-    """The agent as a zip: agent.json (format, library versions, settings, history, commands,
-    times), buffer.npz (the buffer's episodes as plain arrays) and the behaviour function:
-    model.skops for a scikit-learn f (skops, scikit-learn's recommended safe format), model.pt
-    for the network (its weights and Adam's state, tensors only). What acts (acting_policy) is
-    rebuilt from the model when it is loaded."""
-    meta = {
-        "format": AGENT_FORMAT,
-        "versions": library_versions(),
-        "settings": dataclasses.asdict(agent.settings),
-        "history": agent.history,
-        "commands": agent.episode_commands,
-        "seconds": agent.seconds,
-        "env_steps": agent.env_steps,
-    }
-    files = {}
-    if isinstance(agent.model, TorchBehaviour):
-        meta["network"] = {
-            "params": agent.model.get_params(),
-            "classes": agent.model.classes_.tolist(),
-            "n_features_in": agent.model.n_features_in_,
-        }
+    """The agent as a zip: agent.json (format, library versions, settings, history, commands, times), buffer.npz (the
+    buffer's episodes as plain arrays) and the behaviour function: model.skops for a scikit-learn f (skops,
+    scikit-learn's recommended safe format), model.pt for the network (its weights and Adam's state, tensors only). What
+    acts (acting_policy) is rebuilt from the model when it is loaded."""
+    a, f, files = agent, agent.model, {}
+    meta = dict(format=AGENT_FORMAT, versions=library_versions(), settings=dataclasses.asdict(a.settings))
+    meta.update(history=a.history, commands=a.episode_commands, seconds=a.seconds, env_steps=a.env_steps)
+    if isinstance(f, TorchBehaviour):
+        meta["network"] = dict(params=f.get_params(), classes=f.classes_.tolist(), n_features_in=f.n_features_in_)
         weights = io.BytesIO()
-        imported_torch().save(
-            {"net": agent.model.net_.state_dict(), "optimizer": agent.model.optimizer_.state_dict()}, weights
-        )
+        imported_torch().save({"net": f.net_.state_dict(), "optimizer": f.optimizer_.state_dict()}, weights)
         files["model.pt"] = weights.getvalue()
     elif agent.model is not None:
         import skops.io
 
         files["model.skops"] = skops.io.dumps(agent.model)
     if agent.buffer is not None:
-        episodes = agent.buffer.episodes
-        arrays = io.BytesIO()
-        np.savez(
-            arrays,
-            lengths=np.array([len(e) for e in episodes], dtype=np.int64),
-            states=np.concatenate([e.states for e in episodes]) if episodes else np.zeros((0, 0)),
-            actions=np.concatenate([e.actions for e in episodes]) if episodes else np.zeros(0, dtype=np.int64),
-            rewards=np.concatenate([e.rewards for e in episodes]) if episodes else np.zeros(0),
-        )
+        episodes, arrays = agent.buffer.episodes, io.BytesIO()
+        joined = lambda field, empty: np.concatenate([getattr(e, field) for e in episodes]) if episodes else empty  # noqa: E731
+        lengths = np.array([len(e) for e in episodes], dtype=np.int64)
+        states, actions = joined("states", np.zeros((0, 0))), joined("actions", np.zeros(0, dtype=np.int64))
+        np.savez(arrays, lengths=lengths, states=states, actions=actions, rewards=joined("rewards", np.zeros(0)))
         files["buffer.npz"] = arrays.getvalue()
     packed = io.BytesIO()
     with zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
@@ -1869,16 +1758,18 @@ def agent_bytes(agent: Agent) -> bytes:
 
 
 def load_agent(path: Path, quiet: bool = False, trusted=()) -> Agent:
-    """Read a file written by save_agent; nothing in it is run. UdrlError if it is missing,
-    is not one, or its behaviour function needs a type that udrl does not trust: scikit-learn's
-    and udrl's own (TRUSTED_TYPES) and the `trusted` type names (a student's own learner class,
-    e.g. "homework.MyTree"). An old agent.pkl (a pickle, which runs code as it is read) is
-    refused: a seed re-makes the same agent."""
+    """Read a file written by save_agent, as a file from anyone: nothing in it is imported or run, and it is checked
+    before any of it is used (see checked_meta, checked_model, buffer_from). UdrlError, one line, if it is missing, is
+    not one, is malformed or larger than udrl reads (MEMBER_LIMITS, FILE_LIMITS), or its behaviour function needs a type
+    that udrl does not trust: scikit-learn's and udrl's own (TRUSTED_TYPES) and the `trusted` class names (a student's
+    own learner class, e.g. "homework.MyTree"; see trusted_classes). An old agent.pkl (a pickle, which runs code as it
+    is read) is refused: a seed re-makes the same agent."""
+    trusted = trusted_classes(trusted)
     try:
         z = zipfile.ZipFile(path)
     except FileNotFoundError:
         raise UdrlError(f"--load: no such file: {path}") from None
-    except (zipfile.BadZipFile, OSError):
+    except (zipfile.BadZipFile, OSError, EOFError, NotImplementedError, ValueError):  # not a zip, or a damaged one
         with open(path, "rb") as f:
             pickled = f.read(1) == b"\x80"
         if pickled:
@@ -1889,73 +1780,274 @@ def load_agent(path: Path, quiet: bool = False, trusted=()) -> Agent:
         raise UdrlError(
             f"--load: {path} is not a saved udrl agent (expected an {AGENT_FILE} written by --out)"
         ) from None
-    with z:
-        names = set(z.namelist())
-        try:
-            meta = json.loads(z.read("agent.json"))
-        except (KeyError, ValueError):
-            meta = {}
-        if meta.get("format") != AGENT_FORMAT:
-            raise UdrlError(f"--load: {path} is not a saved udrl agent (expected an {AGENT_FILE} written by --out)")
-        settings = Settings(**meta["settings"])
-        if settings.eval_command is not None:
-            settings.eval_command = tuple(settings.eval_command)
-        agent = Agent(
-            settings,
-            history=meta["history"],
-            episode_commands=[tuple(c) for c in meta["commands"]],
-            seconds=meta["seconds"],
-            env_steps=meta["env_steps"],
-        )
-        if "model.skops" in names:
-            import skops.io
-            from skops.io.exceptions import UntrustedTypesFoundException
 
-            data = z.read("model.skops")
-            try:  # skops checks every type the file names before it builds any object
-                agent.model = skops.io.loads(data, trusted=[*TRUSTED_TYPES, *trusted])
-            except UntrustedTypesFoundException:
-                untrusted = sorted(set(skops.io.get_untrusted_types(data=data)) - set(TRUSTED_TYPES) - set(trusted))
-                raise UdrlError(
-                    f"--load: {path} holds types that udrl does not trust: {', '.join(untrusted)}; nothing in it "
-                    "was run. If you made it with your own learner, name its class with --trust"
-                ) from None
-        elif "model.pt" in names:
-            try:  # weights_only: tensors and plain containers, or an error; no object is built, no code run
-                state = imported_torch().load(io.BytesIO(z.read("model.pt")), weights_only=True)
-            except Exception as e:
-                raise UdrlError(
-                    f"--load: {path}'s model.pt holds more than tensors ({type(e).__name__}); nothing in it was run"
-                ) from None
-            agent.model = network_from(meta["network"], state)
-        if "buffer.npz" in names:
-            agent.buffer = buffer_from(np.load(io.BytesIO(z.read("buffer.npz")), allow_pickle=False), settings)
+    def refused(problem: str) -> UdrlError:
+        return UdrlError(f"--load: {path}: {problem}; nothing in it was run")
+
+    with z:
+        files = checked_members(z, MEMBER_LIMITS, refused)
+    meta = checked_meta(files.get("agent.json"), "model.pt" in files, refused, path)
+    settings, env = meta["settings"], make_env(meta["settings"].env)
+    n_inputs, n_actions = gym.spaces.flatdim(env.observation_space) + 2, int(env.action_space.n)
+    env.close()
+    agent = Agent(settings, history=meta["history"], episode_commands=[tuple(c) for c in meta["commands"]])
+    agent.seconds, agent.env_steps = meta["seconds"], meta["env_steps"]
+    if "model.skops" in files:
+        agent.model = checked_model(skops_model(files["model.skops"], trusted, refused), n_inputs, n_actions, refused)
+    elif "model.pt" in files:
+        agent.model = network_from(meta["network"], files["model.pt"], n_inputs, n_actions, refused)
+    expected = type(LEARNERS[settings.learner].make()) if settings.learner in LEARNERS else None
+    kinds = (expected, DummyClassifier) if expected else tuple(trusted.values())
+    if agent.model is not None and not isinstance(agent.model, kinds):
+        raise refused(f"its learner is labelled {settings.learner!r} but its model is a {type(agent.model).__name__}")
+    if "buffer.npz" in files:
+        agent.buffer = buffer_from(files["buffer.npz"], settings, n_inputs - 2, n_actions, refused)
     if agent.model is not None:
         agent.policy = acting_policy(agent.model, settings.acting)
     if meta["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
-        print(
-            f"note: {path} was saved with scikit-learn {meta['versions']['scikit-learn']}, "
-            f"this is {sklearn.__version__}",
-            file=sys.stderr,
-        )
+        saved = shown(meta["versions"]["scikit-learn"])
+        print(f"note: {path} was saved with scikit-learn {saved}, this is {sklearn.__version__}", file=sys.stderr)
     return agent
 
 
-def network_from(network: dict, state: dict) -> TorchBehaviour:
-    """The fitted network again, from its parameters (agent.json) and its tensors (model.pt)."""
-    model = TorchBehaviour(**network["params"])
-    model.classes_, model.n_features_in_ = np.array(network["classes"]), network["n_features_in"]
-    model.make_network()
-    model.net_.load_state_dict(state["net"])
-    model.optimizer_.load_state_dict(state["optimizer"])
+# What udrl reads of an agent file, at most: each member's size once inflated, and the settings'
+# counts (the command line sets no upper limit; a file from someone else gets these).
+MEMBER_LIMITS = {"agent.json": 64 << 20, "buffer.npz": 2 << 30, "model.skops": 2 << 30, "model.pt": 256 << 20}
+FILE_LIMITS = dict(iterations=10**5, episodes_per_iter=10**4, warm_up=10**5, buffer_size=10**5, last_few=10**5)
+FILE_LIMITS.update(nn_steps=10**5, nn_batch=10**5, max_steps=10**6, eval_episodes=10**4)
+NEVER_TRUSTED = {"builtins", "os", "posix", "nt", "subprocess", "sys", "shutil", "importlib", "runpy", "pickle"}
+NEVER_TRUSTED |= {"marshal", "ctypes", "socket", "multiprocessing", "threading", "signal", "code", "pty", "io"}
+NEVER_TRUSTED |= {"pathlib", "tempfile", "types", "functools", "operator", "inspect", "webbrowser", "codecs"}
+
+
+def shown(text, limit: int = 80) -> str:
+    """Text from a file as it may reach a terminal: control characters escaped, at most `limit` long."""
+    text = str(text)
+    return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text[:limit]) + "..." * (len(text) > limit)
+
+
+def trusted_classes(names) -> dict:
+    """--trust: each name a class, "module.Class", imported from the module the grader names (a
+    student's learner). A function, or anything of builtins, os, subprocess and the like
+    (NEVER_TRUSTED), is refused: trusting it would let a file call it. Returns name -> class."""
+    import importlib
+
+    classes = {}
+    for name in names:
+        module, _, attribute = str(name).rpartition(".")
+        if not module or module.split(".")[0] in NEVER_TRUSTED or module.split(".")[0].startswith("_"):
+            raise UdrlError(f"--trust {shown(name)}: name a class of your own module (homework.MyTree), not this")
+        try:
+            found = getattr(importlib.import_module(module), attribute)
+        except (ImportError, AttributeError) as e:
+            raise UdrlError(f"--trust {shown(name)}: not found ({type(e).__name__}: {shown(e)})") from None
+        if not isinstance(found, type):
+            raise UdrlError(f"--trust {shown(name)} is a {type(found).__name__}, not a class: only classes are trusted")
+        classes[name] = found
+    return classes
+
+
+def checked_members(z: zipfile.ZipFile, limits: dict, refused) -> dict:
+    """The members of a zip (an agent.zip, or the zips inside it), each read once and no larger
+    than its limit (name -> bytes; a name not in `limits` is refused, as are two of one name)."""
+    import zlib
+
+    names = z.namelist()
+    if len(set(names)) < len(names) or not set(names) <= set(limits):
+        raise refused(f"its members are not udrl's ({shown(', '.join(names))})")
+    files = {}
+    for info in z.infolist():
+        if info.file_size > limits[info.filename]:
+            raise refused(f"{shown(info.filename)} is {info.file_size} bytes, more than udrl reads")
+        try:
+            with z.open(info) as member:
+                files[info.filename] = member.read(limits[info.filename] + 1)
+        except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError) as e:
+            raise refused(f"{shown(info.filename)} is corrupt ({type(e).__name__})") from None
+    return files
+
+
+def checked_meta(data: bytes | None, network: bool, refused, path) -> dict:
+    """agent.json, read and checked: the keys save_agent writes and only those, settings as a
+    run checks them and within FILE_LIMITS, an environment that Gymnasium has registered (no
+    "module:" prefix, which would import that module), and numbers where numbers belong."""
+    try:
+        meta = json.loads(data)
+    except (TypeError, ValueError, RecursionError):
+        meta = None
+    if not isinstance(meta, dict) or meta.get("format") != AGENT_FORMAT:
+        raise UdrlError(f"--load: {path} is not a saved udrl agent (expected an {AGENT_FILE} written by --out)")
+    keys = {"format", "versions", "settings", "history", "commands", "seconds", "env_steps", *["network"] * network}
+    fields = {f.name for f in dataclasses.fields(Settings)}
+    if set(meta) != keys or not isinstance(meta["settings"], dict) or set(meta["settings"]) != fields:
+        raise refused("its agent.json does not hold what save_agent writes")
+    number = lambda v: isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)  # noqa: E731
+    s = meta["settings"]
+    if not (isinstance(s["env"], str) and s["env"] in gym.registry and ":" not in s["env"]):
+        raise refused(f"its environment {shown(s['env'])!r} is not one Gymnasium has registered (register yours first)")
+    try:
+        settings = Settings(**{**s, "eval_command": s["eval_command"] and tuple(s["eval_command"])}).check()
+        if not isinstance(settings.learner, str) or not all(map(number, (settings.epsilon, *settings.scales))):
+            raise TypeError
+    except (TypeError, ValueError, UdrlError) as e:
+        raise refused(f"its settings are not a run's ({shown(e) or 'a value of the wrong type'})") from None
+    for name, most in FILE_LIMITS.items():
+        if (getattr(settings, name) or 0) > most:
+            raise refused(f"its {name} is {getattr(settings, name)}, more than udrl reads ({most})")
+    history, commands = meta["history"], meta["commands"]
+    rows = isinstance(history, list) and all(isinstance(r, dict) and list(r) == CURVE_COLUMNS for r in history)
+    ok = rows and all(number(v) for r in history for v in r.values()) and isinstance(meta["env_steps"], int)
+    ok = ok and isinstance(commands, list) and all(isinstance(c, list) and len(c) == 2 for c in commands)
+    ok = ok and all(map(number, (v for c in commands for v in c))) and isinstance(meta["seconds"], dict)
+    ok = ok and all(map(number, meta["seconds"].values())) and isinstance(meta["versions"], dict)
+    if not (ok and isinstance(meta["versions"].get("scikit-learn"), str)):
+        raise refused("its agent.json holds a value of the wrong kind")
+    return {**meta, "settings": settings}
+
+
+def skops_model(data: bytes, trusted: dict, refused):
+    """model.skops, loaded by skops once its schema is checked: its size, depth and sharing
+    bounded (no cached node; an array file named at most twice), so that skops' own audit of
+    every type it names is quick. That audit refuses any type beyond TRUSTED_TYPES and `trusted`."""
+    import skops.io
+    from skops.io.exceptions import UntrustedTypesFoundException
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as inner:
+            limits = {name: 512 << 20 for name in inner.namelist() if name.endswith(".npy")} | {"schema.json": 64 << 20}
+            files = checked_members(inner, limits, refused)
+        schema, seen, named = [(json.loads(files["schema.json"]), 0)], 0, collections.Counter()
+    except (zipfile.BadZipFile, KeyError, ValueError, RecursionError):
+        raise refused("its model.skops is not a skops file") from None
+    while schema:  # every value of the schema, at its depth
+        (node, depth), seen = schema.pop(), seen + 1
+        cached = isinstance(node, dict) and node.get("__loader__") == "CachedNode"
+        if seen > 10**6 or depth > 64 or cached:
+            raise refused("its model.skops is larger, deeper or more shared than a model udrl saves")
+        named[node.get("file") if isinstance(node, dict) and isinstance(node.get("file"), str) else None] += 1
+        if isinstance(node, dict | list):
+            schema += [(child, depth + 1) for child in (node.values() if isinstance(node, dict) else node)]
+    if max((n for name, n in named.items() if name is not None), default=0) > 2:
+        raise refused("its model.skops names one array for several (a model udrl saves names each once or twice)")
+    try:  # skops checks every type the file names before it builds any object
+        return skops.io.loads(data, trusted=[*TRUSTED_TYPES, *trusted])
+    except UntrustedTypesFoundException:
+        untrusted = sorted(set(skops.io.get_untrusted_types(data=data)) - set(TRUSTED_TYPES) - set(trusted))
+        raise refused(
+            f"it holds types that udrl does not trust: {shown(', '.join(untrusted), 300)}. If you made it with "
+            "your own learner, name its class with --trust"
+        ) from None
+    except Exception as e:  # a malformed schema: skops' own errors, of many kinds
+        raise refused(f"its model.skops is malformed ({type(e).__name__})") from None
+
+
+def checked_tree(tree, n_features: int, n_classes: int, refused) -> None:
+    """A fitted tree's arrays (a scikit-learn estimator's tree_), which scikit-learn's compiled code follows without
+    bounds checks, make one binary tree over f's inputs: each split's two children exist and come after it (no loop, no
+    read out of bounds), every other node has one parent, the recorded depth is the real one (decision_path sizes its
+    buffer by it), the features split on are inputs, and the values fit the classes and are numbers."""
+    n, left, right = tree.node_count, tree.children_left, tree.children_right
+    split = left != -1
+    node, children = np.arange(n)[split], np.concatenate([left[split], right[split]])
+    ok = n >= 1 and np.array_equal(split, right != -1) and np.all(np.tile(node, 2) < children) and np.all(children < n)
+    ok = ok and np.all(np.bincount(children, minlength=n)[1:] == 1)
+    ok = ok and tree.max_depth == tree.compute_node_depths().max() - 1 and tree.n_features == n_features
+    ok = ok and np.all((0 <= tree.feature[split]) & (tree.feature[split] < n_features)) and tree.n_outputs == 1
+    ok = ok and tree.value.shape == (n, 1, n_classes) and np.isfinite(tree.threshold[split]).all()
+    if not (ok and np.isfinite(tree.value).all()):
+        raise refused("a tree in its model is malformed (its nodes do not make a tree over its inputs)")
+
+
+def checked_model(model, n_inputs: int, n_actions: int, refused):
+    """A behaviour function as skops loaded it, checked before anything uses it: classes among
+    the environment's actions, n_inputs inputs, and every tree sound (checked_tree), wherever
+    the model holds it; a gradient boosting's stages fit its classes. A k-NN is fitted again on
+    its own training rows (the same, deterministically), so no search tree from the file is used."""
+    try:
+        classes = np.asarray(model.classes_)
+        ok = classes.ndim == 1 and classes.size and classes.dtype.kind in "iu" and np.all(np.diff(classes) > 0)
+        if not (ok and 0 <= classes[0] and classes[-1] < n_actions and model.n_features_in_ == n_inputs):
+            raise refused(f"its model does not take {n_inputs} inputs to actions 0 .. {n_actions - 1}")
+        todo, seen = [(None, None, model)], set()  # (owner, attribute, value): all the model holds
+        while todo:
+            owner, name, value = todo.pop()
+            if id(value) in seen:
+                continue
+            seen.add(id(value))
+            if isinstance(value, TREE) or name == "tree_":
+                if not (name == "tree_" and isinstance(value, TREE)):
+                    raise refused("its model holds a tree where no fitted estimator keeps one")
+                checked_tree(value, n_inputs, len(classes) if is_classifier(owner) else 1, refused)
+            if isinstance(value, KDTree | BallTree) and not (owner is model and name == "_tree"):
+                raise refused("its model holds a search tree outside its k-NN")
+            items = value.values() if isinstance(value, dict) else value if isinstance(value, list | tuple) else ()
+            items = value.ravel() if isinstance(value, np.ndarray) and value.dtype == object else items
+            todo += [(None, None, item) for item in items]
+            todo += [(value, key, item) for key, item in getattr(value, "__dict__", {}).items()]
+        if isinstance(model, GradientBoostingClassifier):  # its compiled code adds stage k's tree to column k
+            K, init = (1 if len(classes) == 2 else len(classes)), model.init_
+            ok = model.estimators_.ndim == 2 and model.estimators_.shape[1] == model.n_trees_per_iteration_ == K
+            if not (ok and (init == "zero" if isinstance(init, str) else len(init.class_prior_) == len(classes))):
+                raise refused("its gradient boosting's stages do not fit its classes")
+        if isinstance(model, KNeighborsClassifier):
+            X, y = np.asarray(model._fit_X, dtype=np.float64), np.asarray(model._y)
+            if not (X.shape == (len(y), n_inputs) and y.dtype.kind in "iu" and np.all((0 <= y) & (y < len(classes)))):
+                raise refused("its k-NN's training rows do not fit its inputs and classes")
+            model = KNeighborsClassifier(**model.get_params()).fit(X, classes[y])
+        model.set_params(**{k: None for k in model.get_params() if k.endswith("n_jobs")})  # not the file's threads
+        model.predict_proba(np.zeros((1, n_inputs)))  # it acts (a k-NN asking for more neighbours than rows would not)
+        return model
+    except UdrlError:
+        raise
+    except Exception as e:  # an attribute missing or of the wrong kind, a parameter no fit accepts: many kinds
+        raise refused(f"its model is malformed ({type(e).__name__})") from None
+
+
+TREE = type(DecisionTreeClassifier().fit([[0.0]], [0]).tree_)  # scikit-learn's Tree class, by its public API
+
+
+def network_from(network, data: bytes, n_inputs: int, n_actions: int, refused) -> TorchBehaviour:
+    """The fitted network again, from its parameters (agent.json's "network") and its tensors (model.pt, read with
+    weights_only: tensors and plain containers, no object built, no code run), checked: TorchBehaviour's parameters,
+    n_inputs inputs, actions as classes, and tensors of the shapes the network has."""
+    torch = imported_torch()
+    try:
+        params, classes = network["params"], network["classes"]
+        ok = set(params) <= set(TorchBehaviour().get_params()) and network["n_features_in"] == n_inputs
+        ok = ok and all(isinstance(v, int | float | None) and not isinstance(v, bool) for v in params.values())
+        ok = ok and isinstance(classes, list) and classes == sorted(set(classes))
+        if not (ok and set(classes) <= set(range(n_actions))):
+            raise ValueError
+        state = torch.load(io.BytesIO(data), weights_only=True)
+        model = TorchBehaviour(**params)
+        model.classes_, model.n_features_in_ = np.array(classes), n_inputs
+        model.make_network()
+        model.net_.load_state_dict(state["net"])
+        model.optimizer_.load_state_dict(state["optimizer"])
+    except Exception as e:  # torch's refusal of a non-tensor, a wrong shape, a missing key: many kinds
+        raise refused(f"its network is malformed or holds more than tensors ({type(e).__name__})") from None
     return model
 
 
-def buffer_from(arrays, settings: Settings) -> ReplayBuffer:
-    """The replay buffer again, from its episodes' arrays (buffer.npz), in their order."""
-    buffer = ReplayBuffer(settings.buffer_size)
-    lengths, states, actions, rewards = (arrays[name] for name in ("lengths", "states", "actions", "rewards"))
-    ends = np.cumsum(lengths)  # each array read once: an npz reads an array again at every lookup
+def buffer_from(data: bytes, settings: Settings, n_state: int, n_actions: int, refused) -> ReplayBuffer:
+    """The replay buffer again, from its episodes' arrays (buffer.npz, plain arrays: no object
+    arrays), in their order (best first), checked: episodes of 1 step or more, as many as the
+    buffer holds, states of n_state numbers and actions among the environment's."""
+    buffer, names = ReplayBuffer(settings.buffer_size), ("lengths", "states", "actions", "rewards")
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as inner:
+            checked_members(inner, {f"{name}.npy": MEMBER_LIMITS["buffer.npz"] for name in names}, refused)
+        arrays = np.load(io.BytesIO(data), allow_pickle=False)
+        lengths, states, actions, rewards = (arrays[name] for name in names)
+        ends = np.cumsum(lengths)  # each array read once: an npz reads an array again at every lookup
+        ok = lengths.ndim == 1 and len(lengths) <= settings.buffer_size and lengths.dtype.kind in "iu"
+        total = int(ends[-1]) if len(ends) else 0
+        ok = ok and np.all(lengths > 0) and (states.shape == (total, n_state) or total == states.size == 0)
+        ok = ok and actions.shape == rewards.shape == (total,) and actions.dtype.kind in "iu"
+        if not (ok and np.all((0 <= actions) & (actions < n_actions)) and np.isfinite(rewards).all()):
+            raise ValueError
+    except (zipfile.BadZipFile, KeyError, ValueError, TypeError):
+        raise refused("its buffer.npz is malformed") from None
     for start, end in zip(ends - lengths, ends, strict=True):
         buffer.episodes.append(Episode(states[start:end], actions[start:end], rewards[start:end]))  # sorted, best first
     return buffer
@@ -1996,8 +2088,7 @@ class ProgressLine:
         self.width = 0  # of the line last printed in place
 
     def __call__(self, agent: Agent) -> None:
-        row, total = agent.history[-1], agent.settings.iterations
-        i = row["iteration"]
+        i, total = agent.history[-1]["iteration"], agent.settings.iterations
         if not self.in_place and i % math.ceil(total / 10) and i != total:
             return
         end = "" if self.in_place and i != total else "\n"
@@ -2029,13 +2120,9 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
     starting command of every exploratory episode, from which any evaluation rule can be
     recomputed), agent.zip (once f is fitted) and result.json (once evaluated). Returns them."""
     per_iteration = agent.settings.episodes_per_iter
-    files = {
-        "curve.csv": csv_text(CURVE_COLUMNS, ([row[c] for c in CURVE_COLUMNS] for row in agent.history)),
-        "commands.csv": csv_text(
-            ["episode", "iteration", "desired_return", "desired_horizon"],
-            ([k, k // per_iteration + 1, d_r, d_h] for k, (d_r, d_h) in enumerate(agent.episode_commands)),
-        ),
-    }
+    commands = ([k, k // per_iteration + 1, d_r, d_h] for k, (d_r, d_h) in enumerate(agent.episode_commands))
+    files = {"curve.csv": csv_text(CURVE_COLUMNS, ([row[c] for c in CURVE_COLUMNS] for row in agent.history))}
+    files["commands.csv"] = csv_text(["episode", "iteration", "desired_return", "desired_horizon"], commands)
     if result is not None:
         files["result.json"] = json.dumps(result, indent=1) + "\n"  # last: a run is done once it is there
     saved = save_model and agent.model is not None
@@ -2057,9 +2144,8 @@ def named_as_registered(settings: Settings) -> Settings:
 def run_one(
     settings: Settings, out: Path | None, quiet: bool, save_model: bool = True, explained=False, rules=None
 ) -> dict:
-    """Train, evaluate and report one (env, learner, seed); with `out`, write its files
-    (see write_run; if `explained`, the importances: see explain; with `rules`, a list of
-    depths, the rules: see distill_and_report).
+    """Train, evaluate and report one (env, learner, seed); with `out`, write its files (see write_run; if `explained`,
+    the importances: see explain; with `rules`, a list of depths, the rules: see distill_and_report).
 
     Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files
     so far are written (a finished training's agent too) and named, then the interrupt goes on.
@@ -2084,38 +2170,36 @@ def run_one(
             written = ", ".join(str(p) for p in write_run(agent, out, save_model=save_model))
             print(f"\ninterrupted after {where}; wrote {written}", file=sys.stderr)
         raise
-    result = dict(
-        **evaluation_summary(settings, command, returns),
-        settings=dataclasses.asdict(settings),
-        env_steps=agent.env_steps,
-        fit_seconds=agent.seconds.get("fit", 0.0),
-        act_seconds=agent.seconds.get("act", 0.0),
-        env_seconds=agent.seconds.get("env", 0.0),
-        eval_seconds=time.perf_counter() - start - train_seconds,
-        train_seconds=train_seconds,
-        total_seconds=time.perf_counter() - start,
-        versions=library_versions(),
-        machine=machine(),
-    )
+    result = dict(**evaluation_summary(settings, command, returns), settings=dataclasses.asdict(settings))
+    seconds = {f"{k}_seconds": agent.seconds.get(k, 0.0) for k in ("fit", "act", "env")}
+    result.update(env_steps=agent.env_steps, **seconds)
+    now = time.perf_counter()
+    result.update(eval_seconds=now - start - train_seconds, train_seconds=train_seconds, total_seconds=now - start)
+    result.update(versions=library_versions(), machine=machine())
     if out is not None:
         write_run(agent, out, result, save_model)
     return report_and_inspect(result, agent, out, explained, quiet, rules)
 
 
-def evaluate_saved(
-    path: Path, eval_command, episodes: int, out=None, explained=False, quiet=False, rules=None, trusted=()
-) -> dict:
-    """--load, run_one's twin for a saved agent: evaluate it and report it; with `out`, write the
-    evaluation's result.json there (and, if `explained`, the importances; with `rules`, the rules)."""
-    agent = load_agent(path, quiet, trusted)
-    command = {} if eval_command is None else {"eval_command": tuple(eval_command)}
-    agent.settings = dataclasses.replace(agent.settings, eval_episodes=episodes, **command).check()  # --rules too
+def evaluate_saved(path: Path, args: argparse.Namespace) -> dict:
+    """--load, run_one's twin for a saved agent: evaluate it and report it; with args.out, write
+    the evaluation's result.json there (and with --explain the importances, with --rules the rules).
+
+    The grade is the grader's: the evaluation (and --rules) takes its episodes, its seed (the
+    episodes seeded --seed + 1), its command rule and command (--eval-rule, --eval-command; on
+    CartPole its fixed command) from the command line, and the environment's own time limit;
+    of the file, only what it learnt (f, its buffer and its training's commands)."""
+    agent = load_agent(path, args.quiet, args.trust)
+    trained_with, command = agent.settings.seed, args.eval_command and tuple(args.eval_command)
+    own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule, eval_command=command)
+    agent.settings = dataclasses.replace(agent.settings, max_steps=None, **own).check()
     command = evaluation_command(agent)
-    returns = evaluate(agent, command, episodes, evaluation_seed(agent.settings))
+    returns = evaluate(agent, command, args.eval_episodes, evaluation_seed(agent.settings))
     result = dict(**evaluation_summary(agent.settings, command, returns), loaded_from=str(path))
-    if out is not None:
-        write_atomically(out / "result.json", json.dumps(result, indent=1) + "\n")
-    return report_and_inspect(result, agent, out, explained, quiet, rules)
+    result.update(trained_seed=trained_with, eval_seed=evaluation_seed(agent.settings))
+    if args.out is not None:
+        write_atomically(args.out / "result.json", json.dumps(result, indent=1) + "\n")
+    return report_and_inspect(result, agent, args.out, args.explain, args.quiet, args.rules)
 
 
 def report_and_inspect(result: dict, agent: Agent, out: Path | None, explained: bool, quiet: bool, rules=None) -> dict:
@@ -2149,6 +2233,8 @@ def report(result: dict) -> str:
         f"evaluation {result['eval_mean']:.2f} +- {result['eval_std']:.2f} "
         f"over {len(result['eval_returns'])} greedy episodes with command d_r={d_r:g}, d_h={d_h:g}"
     ]
+    if "loaded_from" in result:
+        lines[0] += f" (episodes seeded {result['eval_seed']}; trained with seed {result['trained_seed']})"
     if "train_seconds" in result:
         other = result["train_seconds"] - result["fit_seconds"] - result["act_seconds"] - result["env_seconds"]
         lines.append(
@@ -2192,16 +2278,13 @@ def cross_pairs(agent: Agent | Path, commands: dict, trusted=()) -> list[dict]:
         agent = load_agent(agent, quiet=True, trusted=trusted)
     s = agent.settings
     play = lambda c: evaluate(agent, c, s.eval_episodes, evaluation_seed(s)).tolist()  # noqa: E731
-    return [
-        {"agent_seed": s.seed, "command_seed": k, "command": list(c), "returns": play(c)} for k, c in commands.items()
-    ]
+    return [dict(agent_seed=s.seed, command_seed=k, command=list(c), returns=play(c)) for k, c in commands.items()]
 
 
 def authors_score(returns) -> float:
     """The composite score by which the authors' script picks one (agent, command) pair:
-    0.5 (median + s) + 0.1 (mean + s) + 1 / (1 + 0.3 std) + 1 / (1 + 0.1 (max - min)), with
-    s = 1000 where the median is negative. Taken as written: a pair whose median is negative
-    outranks every pair whose median is positive."""
+    0.5 (median + s) + 0.1 (mean + s) + 1 / (1 + 0.3 std) + 1 / (1 + 0.1 (max - min)), with s = 1000 where the median is
+    negative. Taken as written: a pair whose median is negative outranks every pair whose median is positive."""
     r = np.asarray(returns, dtype=np.float64)
     median = np.median(r)
     s = 1000.0 if median < 0 else 0.0
@@ -2224,13 +2307,11 @@ def cross_file(out: Path, settings: Settings) -> Path:
 
 
 def grid_run(settings: Settings, out: Path, rules=None, learner=None, trusted=()) -> tuple[Settings, dict | None]:
-    """One (env, learner, seed) of the grid, as a task in a worker process: one thread, quiet,
-    its agent kept. An exclusive lock on the run's folder keeps two grids on one --out from
-    running the same run twice; the one that finds it taken leaves it to the other (result None).
-    With `rules` (depths), the agent is also distilled (rules.txt, rules.csv): a finished run
-    without them is distilled from its agent.zip, or trained again (the same agent) without one.
-    `learner` is its registry entry: a worker knows a learner registered at run time (homework)
-    only so; `trusted` goes to load_agent."""
+    """One (env, learner, seed) of the grid, as a task in a worker process: one thread, quiet, its agent kept. A lock on
+    the run's folder keeps two grids on one --out from running the same run twice; the one that finds it taken leaves it
+    to the other (result None). With `rules` (depths), the agent is also distilled (rules.txt, rules.csv): a finished
+    run without them is distilled from its agent.zip, or trained again (the same agent) without one. `learner` is its
+    registry entry: a worker knows a learner registered at run time (homework) only so; `trusted` goes to load_agent."""
     limit_threads()
     if learner is not None:
         LEARNERS.setdefault(settings.learner, learner)
@@ -2291,11 +2372,10 @@ def run_grid(
     `scheduler`, on that Dask cluster's workers (`out` a folder they all see); with `rules`, each
     agent distilled too (see grid_run); `trusted`: a homework learner's classes (load_agent).
 
-    Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has
-    one (see cross_evaluated), its cross-evaluation runs (one task per agent, cross_pairs, its
-    commands read from the runs' result.json) and is written: from then on the cell needs its
-    agents no more, and its files hold all that the summaries read. Runs and cross-evaluations
-    go to one executor: the cluster's (Client.get_executor; Dask gives a lost worker's task to
+    Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has one (see cross_evaluated),
+    its cross-evaluation runs (one task per agent, cross_pairs, its commands read from the runs' result.json) and is
+    written: from then on the cell needs its agents no more, and its files hold all that the summaries read. Runs and
+    cross-evaluations go to one executor: the cluster's (Client.get_executor; Dask gives a lost worker's task to
     another) or a pool of `jobs` processes here, started afresh as on Windows and macOS (spawn).
 
     Resumable: a run whose result.json exists is kept and skipped, so an interrupted grid
@@ -2303,15 +2383,12 @@ def run_grid(
     run whose agent.zip is gone (a fresh clone: agents are not committed) is trained again if
     its cell still awaits its cross-evaluation: training is deterministic, so it is the same agent.
     """
+    import concurrent.futures
     import multiprocessing
 
-    cells = {
-        (env, learner): [
-            named_as_registered(dataclasses.replace(base, env=env, learner=learner, seed=k)) for k in seeds
-        ]
-        for env in envs
-        for learner in learners
-    }
+    cells = {(env, learner): [] for env in envs for learner in learners}  # each cell's runs, one per seed
+    for (env, learner), runs in cells.items():
+        runs += [named_as_registered(dataclasses.replace(base, env=env, learner=learner, seed=k)) for k in seeds]
     todo, to_distil = [], 0  # to_distil: trained runs that only lack their rules
     for runs in cells.values():
         awaits_cross = cross_evaluated(runs) and not cross_file(out, runs[0]).exists()
@@ -2332,17 +2409,11 @@ def run_grid(
         executor = InProcess() if jobs == 1 else concurrent.futures.ProcessPoolExecutor(jobs, mp_context=spawn)
     else:
         client = dask_client(scheduler)
-        executor, where = (
-            client.get_executor(pure=False),
-            f"on the cluster at {scheduler} ({len(client.nthreads())} workers)",
-        )
-    if not quiet:
-        kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
-        print(
-            f"grid: {total} runs, {kept} already on disk, {len(todo) - to_distil} to go{distil}, {where}",
-            file=sys.stderr,
-        )
+        executor = client.get_executor(pure=False)
+        where = f"on the cluster at {scheduler} ({len(client.nthreads())} workers)"
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
+    kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
+    say(f"grid: {total} runs, {kept} already on disk, {len(todo) - to_distil} to go{distil}, {where}")
     tasks, crossing, start, queue = {}, {}, time.perf_counter(), list(todo)  # tasks: task -> its run, or None
 
     def submit_runs():  # `jobs` runs at a time here (each a process's), all at once to a cluster
@@ -2354,9 +2425,8 @@ def run_grid(
         runs = cells[cell]
         if left[cell] == 0 and cross_evaluated(runs) and not cross_file(out, runs[0]).exists():
             commands = {s.seed: read_json(run_dir(out, s) / "result.json")["eval_command"] for s in runs}
-            crossing[cell] = [
-                executor.submit(cross_pairs, run_dir(out, s) / AGENT_FILE, commands, trusted) for s in runs
-            ]
+            agents = [run_dir(out, s) / AGENT_FILE for s in runs]
+            crossing[cell] = [executor.submit(cross_pairs, agent, commands, trusted) for agent in agents]
             tasks.update(dict.fromkeys(crossing[cell]))
 
     try:
@@ -2403,10 +2473,15 @@ def run_grid(
     say(f"wrote {out}/summary.csv, summary.md, and per environment <env>.csv and <env>.png")
 
 
-class InProcess(concurrent.futures.Executor):
+class InProcess:
     """A grid's executor for --jobs 1: each task runs here, when it is submitted (Ctrl-C reaches it)."""
 
+    def shutdown(self, wait: bool = True) -> None:
+        pass
+
     def submit(self, fn, /, *args):
+        import concurrent.futures
+
         task = concurrent.futures.Future()
         try:
             task.set_result(fn(*args))
@@ -2421,11 +2496,10 @@ CLUSTER_TIMEOUT = 60  # seconds: how long a grid waits for a cluster to show tha
 def dask_client(address: str):
     """A client of the Dask cluster whose scheduler is at `address` (see the README), checked.
 
-    udrl.py is sent to the scheduler and to every worker (Client.upload_file; a worker that
-    joins later gets it too), so no one has to start them in a checkout. Then the cluster must
-    show, within CLUSTER_TIMEOUT seconds, that it can run udrl: at least one worker, and the
-    scheduler and each worker importing udrl with this machine's library versions. Any other
-    outcome is one UdrlError that names the problem, never a silent wait."""
+    udrl.py is sent to the scheduler and to every worker (Client.upload_file; a worker that joins later gets it too), so
+    no one has to start them in a checkout. Then the cluster must show, within CLUSTER_TIMEOUT seconds, that it can run
+    udrl: at least one worker, and the scheduler and each worker importing udrl with this machine's library versions.
+    Any other outcome is one UdrlError that names the problem, never a silent wait."""
     try:
         from distributed import Client
     except ImportError:
@@ -2474,78 +2548,61 @@ def summarize(out: Path, quiet: bool = False) -> None:
     <env>.csv     per iteration, each learner's training return, mean and std over seeds
     <env>.png     those training curves (the paper's Figure 3)
     """
-    runs = collections.defaultdict(list)  # (env, learner) -> [(result, curve rows)]
+    runs = stored_runs(out)
+    machines = collections.Counter(dispatch(r) for found in runs.values() for r, _ in found)
+    machines.pop(None, None)  # runs made before machines were recorded
+    if len(machines) > 1 and not quiet:
+        kinds = "; ".join(f"{kind}: {n} run{'s' * (n > 1)}" for kind, n in machines.most_common())
+        note = f"note: {out} mixes machines that dispatch differently ({kinds}): nn, gb, adaboost may differ"
+        print(note, file=sys.stderr)
+    paper_order = {env: i for i, env in enumerate(PAPER_TABLE4)}
+    envs = sorted({env for env, _ in runs}, key=lambda env: (paper_order.get(env, len(paper_order)), env))
+    found = {learner for _, learner in runs}  # the registry's order first, then any it does not know (homework)
+    learners = [name for name in learner_names() if name in found] + sorted(found - set(learner_names()))
+    rows = [summary_row(out, env, name, runs[env, name]) for env in envs for name in learners if (env, name) in runs]
+    summary_csv = csv_text(list(rows[0]), (r.values() for r in rows))
+    write_files({out / "summary.csv": summary_csv, out / "summary.md": summary_table(rows)})
+    for env in envs:
+        curves = {}  # learner -> its seeds' training returns (seeds, iterations)
+        for learner in learners:
+            if found := runs.get((env, learner)):
+                length = min(len(c) for _, c in found)  # runs still growing are cut to the shortest
+                curves[learner] = np.array([[float(row["return_mean"]) for row in c[:length]] for _, c in found])
+        length = min(len(c[0]) for c in curves.values())
+        stats = [f(c[:, :length], axis=0) for c in curves.values() for f in (np.mean, np.std)]
+        header = ["iteration"] + [f"{name}_{stat}" for name in curves for stat in ("mean", "std")]
+        table = ([i + 1, *(round(float(s[i]), 3) for s in stats)] for i in range(length))
+        write_atomically(out / f"{env}.csv", csv_text(header, table))
+        plot_curves(env, curves, out / f"{env}.png")
+
+
+def stored_runs(out: Path) -> dict:
+    """The runs on disk under out: (env, learner) -> [(result.json, curve.csv's rows)], one per seed."""
+    runs = collections.defaultdict(list)
     for path in sorted(out.glob("*/*/seed*/result.json")):
         try:
             result = read_json(path)
         except (ValueError, UnicodeDecodeError):
             raise UdrlError(f"--summarize: {path} is corrupt (not JSON); resume the grid to run it again") from None
         with open(path.parent / "curve.csv", newline="", encoding="utf-8") as f:
-            curve = list(csv.DictReader(f))
-        runs[result["env"], result["learner"]].append((result, curve))
+            runs[result["env"], result["learner"]].append((result, list(csv.DictReader(f))))
     if not runs:
         raise UdrlError(f"--summarize: no runs under {out} (expected {out}/<env>/<learner>/seed<k>/result.json)")
-    machines = collections.Counter(dispatch(r) for found in runs.values() for r, _ in found)
-    machines.pop(None, None)  # runs made before machines were recorded
-    if len(machines) > 1 and not quiet:
-        kinds = "; ".join(f"{kind}: {n} run{'s' * (n > 1)}" for kind, n in machines.most_common())
-        print(
-            f"note: {out} mixes machines that dispatch differently ({kinds}): nn, gb, adaboost may differ",
-            file=sys.stderr,
-        )
-    paper_order = {env: i for i, env in enumerate(PAPER_TABLE4)}
-    envs = sorted({env for env, _ in runs}, key=lambda env: (paper_order.get(env, len(paper_order)), env))
-    found = {learner for _, learner in runs}  # the registry's order first, then any it does not know (homework)
-    learners = [name for name in learner_names() if name in found] + sorted(found - set(learner_names()))
+    return runs
 
-    rows = []
-    for env in envs:
-        for learner in learners:
-            found = sorted(runs.get((env, learner), []), key=lambda rc: rc[0]["seed"])
-            if not found:
-                continue
-            results = [r for r, _ in found]
-            returns = np.concatenate([r["eval_returns"] for r in results])
-            cross = out / env / learner / "cross.json"
-            statistic = authors_statistic(results, read_json(cross)["pairs"] if cross.exists() else None)
-            paper = PAPER_TABLE4.get(env, {}).get(learner, (None, None))
-            rows.append(
-                {
-                    "env": env,
-                    "learner": learner,
-                    "seeds": " ".join(str(r["seed"]) for r in results),
-                    "eval_mean": round(float(returns.mean()), 2),
-                    "eval_std": round(float(returns.std()), 2),
-                    "seed_means": " ".join(f"{r['eval_mean']:.2f}" for r in results),
-                    **statistic,
-                    "eval_commands": " ".join(f"({r['eval_command'][0]:g},{r['eval_command'][1]:g})" for r in results),
-                    "mean_wall_seconds": round(float(np.mean([r["total_seconds"] for r in results])), 1),
-                    "paper_mean": paper[0],
-                    "paper_std": paper[1],
-                }
-            )
-    write_files(
-        {
-            out / "summary.csv": csv_text(list(rows[0]), (r.values() for r in rows)),
-            out / "summary.md": summary_table(rows),
-        }
-    )
 
-    for env in envs:
-        curves = {}
-        for learner in learners:
-            found = runs.get((env, learner))
-            if found:
-                length = min(len(c) for _, c in found)  # runs still growing are cut to the shortest
-                curves[learner] = np.array([[float(row["return_mean"]) for row in c[:length]] for _, c in found])
-        length = min(len(c[0]) for c in curves.values())
-        header = ["iteration"] + [f"{name}_{stat}" for name in curves for stat in ("mean", "std")]
-        table = (
-            [i + 1] + [round(float(f(c[:, i])), 3) for c in curves.values() for f in (np.mean, np.std)]
-            for i in range(length)
-        )
-        write_atomically(out / f"{env}.csv", csv_text(header, table))
-        plot_curves(env, curves, out / f"{env}.png")
+def summary_row(out: Path, env: str, learner: str, found: list) -> dict:
+    """One (env, learner)'s line of summary.csv, from its runs (stored_runs) and cross.json."""
+    results = sorted((r for r, _ in found), key=lambda r: r["seed"])
+    returns, cross = np.concatenate([r["eval_returns"] for r in results]), out / env / learner / "cross.json"
+    row = dict(env=env, learner=learner, seeds=" ".join(str(r["seed"]) for r in results))
+    row.update(eval_mean=round(float(returns.mean()), 2), eval_std=round(float(returns.std()), 2))
+    row.update(seed_means=" ".join(f"{r['eval_mean']:.2f}" for r in results))
+    row.update(authors_statistic(results, read_json(cross)["pairs"] if cross.exists() else None))
+    row.update(eval_commands=" ".join(f"({r['eval_command'][0]:g},{r['eval_command'][1]:g})" for r in results))
+    row.update(mean_wall_seconds=round(float(np.mean([r["total_seconds"] for r in results])), 1))
+    paper = PAPER_TABLE4.get(env, {}).get(learner, (None, None))
+    return row | dict(paper_mean=paper[0], paper_std=paper[1])
 
 
 def authors_statistic(results: list[dict], pairs: list[dict] | None) -> dict:
@@ -2557,21 +2614,12 @@ def authors_statistic(results: list[dict], pairs: list[dict] | None) -> dict:
     """
     if pairs:
         best = authors_selection(pairs)
-        r = np.asarray(best["returns"])
-        return {
-            "authors_rule": f"best of {len(pairs)} pairs",
-            "authors_value": round(float(np.median(r)), 2),
-            "authors_std": round(float(r.std()), 2),
-            "authors_pair": f"agent {best['agent_seed']}, command {best['command_seed']} "
-            f"({best['command'][0]:g},{best['command'][1]:g})",
-        }
-    means = [r["eval_mean"] for r in results]
-    return {
-        "authors_rule": "median of seed means",
-        "authors_value": round(float(np.median(means)), 2),
-        "authors_std": None,
-        "authors_pair": None,
-    }
+        r, c = np.asarray(best["returns"]), best["command"]
+        pair = f"agent {best['agent_seed']}, command {best['command_seed']} ({c[0]:g},{c[1]:g})"
+        found = dict(authors_rule=f"best of {len(pairs)} pairs", authors_value=round(float(np.median(r)), 2))
+        return found | dict(authors_std=round(float(r.std()), 2), authors_pair=pair)
+    median = round(float(np.median([r["eval_mean"] for r in results])), 2)
+    return dict(authors_rule="median of seed means", authors_value=median, authors_std=None, authors_pair=None)
 
 
 def summary_table(rows: list[dict]) -> str:
@@ -2586,22 +2634,14 @@ def summary_table(rows: list[dict]) -> str:
             marks[name], reach[name] = " ✓" * at_paper, reach[name] + at_paper
         compared += r["paper_mean"] is not None
         paper = " [-]" if r["paper_mean"] is None else f" [{r['paper_mean']:.2f}]"
-        cell[r["env"], r["learner"]] = (r, marks, paper)
+        shown_in_grid = f"{r['eval_mean']:.2f}{marks['pooled']} / {r['authors_value']:.2f}{marks['authors']}{paper}"
+        cell[r["env"], r["learner"]] = (r, marks, shown_in_grid)
     envs = list(dict.fromkeys(r["env"] for r in rows))
     learners = list(dict.fromkeys(r["learner"] for r in rows))
     lines = ["| learner | " + " | ".join(envs) + " |", "|---" * (len(envs) + 1) + "|"]
     for learner in learners:
-        found = [cell.get((env, learner)) for env in envs]
-        lines.append(
-            f"| {learner} | "
-            + " | ".join(
-                "not run"
-                if c is None
-                else f"{c[0]['eval_mean']:.2f}{c[1]['pooled']} / {c[0]['authors_value']:.2f}{c[1]['authors']}{c[2]}"
-                for c in found
-            )
-            + " |"
-        )
+        found = [cell[env, learner][2] if (env, learner) in cell else "not run" for env in envs]
+        lines.append(f"| {learner} | " + " | ".join(found) + " |")
     lines += [
         "",
         "Each cell: pooled / authors' statistic [paper]. pooled: the mean over all seeds' greedy episodes, each agent",
@@ -2648,8 +2688,7 @@ def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
         (line,) = ax.plot(x, moving_average(mean, smooth), label=f"{name} ({seeds})")
         band = [moving_average(mean + sign * std, smooth) for sign in (-1, 1)]  # smoothed as the line is
         ax.fill_between(x, *band, color=line.get_color(), alpha=0.12, linewidth=0)
-    ax.set_title(f"{env}: training return, mean over seeds")
-    ax.set_xlabel("iteration")
+    ax.set(title=f"{env}: training return, mean over seeds", xlabel="iteration")
     ax.set_ylabel(f"return ({smooth}-iteration moving average)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -2680,13 +2719,12 @@ def depths(text: str) -> list[int]:
     try:
         return list(dict.fromkeys(positive_int(part) for part in text.split(",")))
     except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(
-            f"expected depths of 1 or more, separated by commas (1,2,3), got {text!r}"
-        ) from None
+        expected = "expected depths of 1 or more, separated by commas (1,2,3)"
+        raise argparse.ArgumentTypeError(f"{expected}, got {text!r}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
-    learners = "\n".join(f"  {name:9s} {Learner(*LEARNERS[name]).about}" for name in learner_names())
+    learners = "\n".join(f"  {name:9s} {LEARNERS[name].about}" for name in learner_names())
     parser = Parser(
         prog="udrl.py",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -2721,42 +2759,24 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, metavar="DIR", help="write curve.csv, commands.csv, result.json and agent.zip here"
     )
     parser.add_argument("--load", type=Path, metavar="FILE", help="evaluate a saved agent.zip instead of training")
-    parser.add_argument(
-        "--trust",
-        nargs="+",
-        default=(),
-        metavar="TYPE",
-        help="with --load, or a grid's cross-evaluation: also trust these classes in agent files (your own "
-        "learner's, e.g. homework.MyTree); scikit-learn's and udrl's are trusted, a file needing any other refused",
-    )
+    trust = "with --load, or a grid's cross-evaluation: also trust these classes in agent files (your own learner's, "
+    trust += "e.g. homework.MyTree); scikit-learn's and udrl's are trusted, a file needing any other refused"
+    parser.add_argument("--trust", nargs="+", default=(), metavar="TYPE", help=trust)
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
-    parser.add_argument(
-        "--explain",
-        action="store_true",
-        help="with --out: per-state importance along one greedy episode (DIR/importance.csv, tree learners) and "
-        "permutation importance (DIR/permutation.csv, all learners), with the inputs ranked",
-    )
-    parser.add_argument(
-        "--rules",
-        type=depths,
-        metavar="DEPTH[,DEPTH...]",
-        help="distil the agent into a decision tree per depth (e.g. 1,2,3,4); print the rules of the smallest that"
-        " keeps its return (within 5%%) and obedience (error <= agent's + 5%% of it); with --out, DIR/rules.txt, .csv",
-    )
-    grid = parser.add_argument_group(
-        "the comparison grid",
-        "Several --env or --learner values, 'all' learners, or --seeds run every combination, each "
-        "in DIR/<env>/<learner>/seed<k>/, then write DIR/summary.csv, summary.md, <env>.csv, <env>.png.",
-    )
+    explain = "with --out: per-state importance along one greedy episode (DIR/importance.csv, tree learners) and "
+    explain += "permutation importance (DIR/permutation.csv, all learners), with the inputs ranked"
+    parser.add_argument("--explain", action="store_true", help=explain)
+    rules = "distil the agent into a decision tree per depth (e.g. 1,2,3,4); print the rules of the smallest that keeps"
+    rules += " its return (within 5%%) and obedience (error <= agent's + 5%% of it); with --out, DIR/rules.txt, .csv"
+    parser.add_argument("--rules", type=depths, metavar="DEPTH[,DEPTH...]", help=rules)
+    grid_about = "Several --env or --learner values, 'all' learners, or --seeds run every combination, each in "
+    grid_about += "DIR/<env>/<learner>/seed<k>/, then write DIR/summary.csv, summary.md, <env>.csv, <env>.png."
+    grid = parser.add_argument_group("the comparison grid", grid_about)
     grid.add_argument("--seeds", type=positive_int, metavar="N", help="run seeds --seed, --seed+1, ... (paper: 5)")
     grid.add_argument("--jobs", type=positive_int, default=1, metavar="N", help="runs at a time (default: 1)")
     grid.add_argument("--summarize", type=Path, metavar="DIR", help="only rebuild the summaries of DIR from disk")
-    grid.add_argument(
-        "--scheduler",
-        metavar="ADDRESS",
-        help="run the grid on a Dask cluster, e.g. tcp://lab-pc-1:8786 (see the README), instead of --jobs",
-    )
-
+    scheduler = "run the grid on a Dask cluster, e.g. tcp://lab-pc-1:8786 (see the README), instead of --jobs"
+    grid.add_argument("--scheduler", metavar="ADDRESS", help=scheduler)
     return parser
 
 
@@ -2786,29 +2806,20 @@ def main(argv: list[str] | None = None) -> int:
         if args.out is not None:
             check_out(args.out)
         if args.load is not None:
-            kept = ("eval_command", "eval_episodes", "load", "out", "explain", "quiet", "rules", "trust")  # --load's
+            kept = ("eval_command", "eval_episodes", "eval_rule", "seed", "load", "out", "explain", "quiet", "rules")
             defaults = vars(build_parser().parse_args([]))
-            given = ["--" + k.replace("_", "-") for k, v in vars(args).items() if k not in kept and v != defaults[k]]
+            given = [k for k, v in vars(args).items() if k not in (*kept, "trust") and v != defaults[k]]
+            given = ["--" + k.replace("_", "-") for k in given]
             if given:
                 raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
-            evaluate_saved(
-                args.load,
-                args.eval_command,
-                args.eval_episodes,
-                args.out,
-                args.explain,
-                args.quiet,
-                args.rules,
-                args.trust,
-            )
+            evaluate_saved(args.load, args)
             return 0
         every = any(name.lower() == "all" for name in args.learner)
         if every and len(args.learner) > 1:
             raise UdrlError("--learner all means the paper's six: give it alone, or name the learners to run")
         learners = PAPER_LEARNERS if every else list(dict.fromkeys(map(learner_name, args.learner)))
         values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)}
-        values.update(env=args.env[0], learner=learners[0])
-        values.update(eval_command=tuple(args.eval_command) if args.eval_command else None)
+        values.update(env=args.env[0], learner=learners[0], eval_command=args.eval_command and tuple(args.eval_command))
         settings = named_as_registered(Settings(**values))
         for env_id in args.env:
             make_env(env_id, settings.max_steps).close()  # fail early, before any training, on a bad env
