@@ -2386,11 +2386,24 @@ def tutorial_function(name: str):
     return namespace[name], code
 
 
-@pytest.mark.parametrize("name", ["rf", "nn"])
-def test_the_tutorials_algorithm_1_by_hand_gives_exactly_the_curve_of_train(name):
+ALGORITHM_1_SETTINGS = {  # every setting algorithm_1 can express (all but acting='fast': it acts with f itself)
+    "rf": dict(learner="rf"),
+    "nn": dict(learner="nn", warm_up=None),
+    "one command an iteration": dict(learner="et", commands="iteration"),
+    "every segment": dict(learner="knn", segments="all", iterations=2, warm_up=4),
+    "rf sampling": dict(learner="rf", exploration="sample"),
+    "another return scale": dict(learner="gb", return_scale=0.05, horizon_scale=0.01),
+    "max steps": dict(learner="adaboost", max_steps=20),
+    "a registered learner": dict(learner="homework"),
+}
+
+
+@pytest.mark.parametrize("name", list(ALGORITHM_1_SETTINGS))
+def test_the_tutorials_algorithm_1_by_hand_gives_exactly_the_curve_of_train(name, monkeypatch):
+    monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))
     algorithm_1, code = tutorial_function("algorithm_1")
     assert len(code.splitlines()) <= 40
-    settings = tiny(learner=name, iterations=4, warm_up=None if name == "nn" else 10)
+    settings = tiny(**{"iterations": 4, **ALGORITHM_1_SETTINGS[name]})
     trained = udrl.train(udrl.Agent(settings))
     assert algorithm_1(settings) == [row["return_mean"] for row in trained.history]
 

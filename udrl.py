@@ -97,13 +97,13 @@ class Settings:
 
     Each field is also a command-line flag (--episodes-per-iter for episodes_per_iter), with
     this help text; `check` validates them, for the command line and the Python API alike.
-    Two fields default to None, "the learner's own": `resolved` (section 6) gives a run's
-    settings with each filled in, so that inside `train` every setting has one value.
+    Two fields default to None, "the learner's own": `resolved(settings)` gives a run's settings
+    with each filled in (train calls it; call it first in a loop of your own, as algorithm_1 does).
     """
 
     env: str = setting("CartPole-v0", "Gymnasium environment id(s), discrete actions; the paper's is v0", metavar="ID")
     learner: str = setting("rf", "behaviour function(s): a name below, or 'all' (the paper's six)", metavar="NAME")
-    seed: int = setting(42, "one seed (0 or more) makes the run exactly reproducible")
+    seed: int = setting(42, "one seed (0 or more) makes the run exactly reproducible; with --load, the evaluation's")
     iterations: int = setting(500, "refit / sample / collect rounds; the paper's '500 training episodes'")
     episodes_per_iter: int = setting(15, "exploratory episodes collected (in lockstep) per iteration")
     warm_up: int | None = setting(None, "random episodes before the first fit (default 50; 260 for nn, as the authors)")
@@ -285,7 +285,7 @@ class Segment(NamedTuple):
 def trailing_segment(episode: Episode, rng: np.random.Generator) -> Segment:
     """One training row from one episode, as Algorithm 1's Train makes it.
 
-    Pick t1 uniformly in {0, ..., T-1} and let the segment run to the end (t2 = T). The row says:
+    Pick t1 uniformly in {0, ..., T-1} (one rng.integers) and let the segment run to the end. The row:
     in state s_t1, the agent achieved d_r = r_t1 + ... + r_(T-1) in d_h = T - t1 steps by
     starting with action a_t1. (The authors' code never picks t1 = T-1; this one does, so
     that the last, often decisive, action of an episode can be learnt too.)
@@ -324,8 +324,8 @@ def behaviour_table(rows: list[Segment], scales: tuple[float, float]) -> tuple[n
 def training_table(
     episodes: list[Episode], scales: tuple[float, float], rng: np.random.Generator, segments: str = "trailing"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Train(episodes) of Algorithm 1: one trailing segment per episode (<= buffer_size rows),
-    or every segment of every episode with segments='all'."""
+    """Train(episodes) of Algorithm 1: one trailing segment per episode, drawn in the episodes' order
+    (the buffer's, best first), or every segment of every episode (segments='all', no draw)."""
     if segments == "all":
         rows = [row for e in episodes for row in all_segments(e)]
     else:
@@ -338,7 +338,7 @@ def fit_table(model, X: np.ndarray, y: np.ndarray):
     the network, as in the authors' code): returns the fitted f.
 
     Edge case: a table with a single action (possible early, with few episodes) cannot be fit
-    by every classifier (gradient boosting refuses it), so f then always predicts that action.
+    by every classifier (gradient boosting refuses it): a DummyClassifier that predicts it is returned.
     """
     if len(np.unique(y)) < 2:
         return DummyClassifier(strategy="most_frequent").fit(X, y)
@@ -346,9 +346,9 @@ def fit_table(model, X: np.ndarray, y: np.ndarray):
 
 
 def minibatch_steps(model, episodes: list[Episode], steps: int, batch: int, scales, rng: np.random.Generator):
-    """UpdateBehaviorFunction for an incremental learner (the network): f keeps its weights and
-    takes `steps` partial_fit steps, each on `batch` episodes drawn without replacement with
-    one trailing segment each (the authors' protocol; fewer while fewer episodes are kept)."""
+    """UpdateBehaviorFunction for an incremental learner (the network), returning f: it keeps its weights
+    and takes `steps` partial_fit steps, each on `batch` episodes drawn without replacement (rng.choice)
+    with one trailing segment each (the authors' protocol; fewer while fewer episodes are kept)."""
     batch = min(batch, len(episodes))
     for _ in range(steps):
         picked = rng.choice(len(episodes), size=batch, replace=False)
@@ -402,7 +402,7 @@ def make_env(env_id: str, max_steps: int | None = None, render_mode: str | None 
 
 
 def make_envs(env_id: str, n: int, rng: np.random.Generator, max_steps: int | None = None) -> list[gym.Env]:
-    """n copies of the environment, each with its own seeded action space (for random actions)."""
+    """n copies of the environment, each with its own action space seeded (one rng.integers each)."""
     envs = [make_env(env_id, max_steps) for _ in range(n)]
     for env in envs:
         env.action_space.seed(int(rng.integers(2**31)))
@@ -1322,6 +1322,27 @@ def command_sweep(agent: Agent, returns, horizon, episodes: int = 20, seed: int 
     return rows
 
 
+def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray]:
+    """The commands obedience is measured with: n desired returns spread evenly from the 5th to the 95th percentile of
+    the returns still to collect at the steps of the agent's buffer (the d_r of f's own training rows), each with the
+    median number of steps that the buffer's steps with about that return to go had left (the nearest 5% of them). So
+    the measure means the same on every environment: commands in the range f learnt from, with the horizons such returns
+    took. On CartPole (each step pays 1) the horizon is the return itself; on Acrobot (each costs 1), its negative."""
+    to_go = [returns_to_go(e) for e in agent.buffer.episodes]
+    R, H = np.concatenate(to_go), np.concatenate([np.arange(len(r), 0, -1) for r in to_go]).astype(float)
+    returns = np.linspace(*np.percentile(R, [5, 95]), n)
+    nearest = max(1, len(R) // 20)
+    horizons = np.array([np.median(H[np.argsort(np.abs(R - r), kind="stable")[:nearest]]) for r in returns])
+    return returns, horizons
+
+
+def obedience_error(agent: Agent, commands, episodes: int = 20, seed: int = 0) -> float:
+    """How far what the agent achieves is from what it is asked: the mean over `commands`
+    (desired returns, horizons) of |achieved mean - desired return| (command_sweep)."""
+    swept = command_sweep(agent, *commands, episodes=episodes, seed=seed)
+    return float(np.mean([abs(row["achieved_mean"] - row["desired_return"]) for row in swept]))
+
+
 def explain(agent: Agent, out: Path) -> str:
     """--explain: play one greedy evaluation episode and write, for each step, the state, the action and each input's
     per-state importance to out/importance.csv (tree ensembles), and each input's permutation importance to
@@ -1544,27 +1565,6 @@ def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 
     return captions
 
 
-def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray]:
-    """The commands obedience is measured with: n desired returns spread evenly from the 5th to the 95th percentile of
-    the returns still to collect at the steps of the agent's buffer (the d_r of f's own training rows), each with the
-    median number of steps that the buffer's steps with about that return to go had left (the nearest 5% of them). So
-    the measure means the same on every environment: commands in the range f learnt from, with the horizons such returns
-    took. On CartPole (each step pays 1) the horizon is the return itself; on Acrobot (each costs 1), its negative."""
-    to_go = [np.cumsum(e.rewards[::-1])[::-1] for e in agent.buffer.episodes]
-    R, H = np.concatenate(to_go), np.concatenate([np.arange(len(r), 0, -1) for r in to_go]).astype(float)
-    returns = np.linspace(*np.percentile(R, [5, 95]), n)
-    nearest = max(1, len(R) // 20)
-    horizons = np.array([np.median(H[np.argsort(np.abs(R - r), kind="stable")[:nearest]]) for r in returns])
-    return returns, horizons
-
-
-def obedience_error(agent: Agent, commands, episodes: int = 20, seed: int = 0) -> float:
-    """How far what the agent achieves is from what it is asked: the mean over `commands`
-    (desired returns, horizons) of |achieved mean - desired return| (command_sweep)."""
-    swept = command_sweep(agent, *commands, episodes=episodes, seed=seed)
-    return float(np.mean([abs(row["achieved_mean"] - row["desired_return"]) for row in swept]))
-
-
 RULES_COLUMNS = "depth leaves return_mean return_std agent_return_mean agreement_on_rules_states".split()
 RULES_COLUMNS += "agreement_on_agent_states obedience_error agent_obedience_error".split()
 RULES_TOLERANCE = 0.05  # rules "keep" the agent's return and obedience within 5% of its return
@@ -1744,10 +1744,9 @@ def agent_bytes(agent: Agent) -> bytes:
         files["model.skops"] = skops.io.dumps(agent.model)
     if agent.buffer is not None:
         episodes, arrays = agent.buffer.episodes, io.BytesIO()
-        joined = lambda field, empty: np.concatenate([getattr(e, field) for e in episodes]) if episodes else empty  # noqa: E731
-        lengths = np.array([len(e) for e in episodes], dtype=np.int64)
-        states, actions = joined("states", np.zeros((0, 0))), joined("actions", np.zeros(0, dtype=np.int64))
-        np.savez(arrays, lengths=lengths, states=states, actions=actions, rewards=joined("rewards", np.zeros(0)))
+        empty = {"states": np.zeros((0, 0)), "actions": np.zeros(0, dtype=np.int64), "rewards": np.zeros(0)}
+        joined = {k: np.concatenate([getattr(e, k) for e in episodes]) if episodes else v for k, v in empty.items()}
+        np.savez(arrays, lengths=np.array([len(e) for e in episodes], dtype=np.int64), **joined)
         files["buffer.npz"] = arrays.getvalue()
     packed = io.BytesIO()
     with zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
@@ -1862,7 +1861,7 @@ def checked_members(z: zipfile.ZipFile, limits: dict, refused) -> dict:
         try:
             with z.open(info) as member:
                 files[info.filename] = member.read(limits[info.filename] + 1)
-        except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError) as e:
+        except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError, OSError) as e:
             raise refused(f"{shown(info.filename)} is corrupt ({type(e).__name__})") from None
     return files
 
@@ -2693,7 +2692,9 @@ def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=120)
+    write_atomically(path, png.getvalue())
 
 
 # =========================================================================================
@@ -2758,9 +2759,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--out", type=Path, metavar="DIR", help="write curve.csv, commands.csv, result.json and agent.zip here"
     )
-    parser.add_argument("--load", type=Path, metavar="FILE", help="evaluate a saved agent.zip instead of training")
-    trust = "with --load, or a grid's cross-evaluation: also trust these classes in agent files (your own learner's, "
-    trust += "e.g. homework.MyTree); scikit-learn's and udrl's are trusted, a file needing any other refused"
+    load = "evaluate a saved agent.zip, anyone's: it is checked, nothing in it run; its evaluation takes --seed "
+    load += "(episodes seeded N + 1), --eval-episodes, --eval-rule and --eval-command from here, not from the file"
+    parser.add_argument("--load", type=Path, metavar="FILE", help=load)
+    trust = "with --load, or a grid's cross-evaluation: also trust these classes (only classes) in agent files (your "
+    trust += (
+        "own learner's, e.g. homework.MyTree); scikit-learn's and udrl's are trusted, a file needing any other refused"
+    )
     parser.add_argument("--trust", nargs="+", default=(), metavar="TYPE", help=trust)
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
     explain = "with --out: per-state importance along one greedy episode (DIR/importance.csv, tree learners) and "
