@@ -662,20 +662,20 @@ def train(agent: Agent, progress=None) -> Agent:
     (Ctrl-C) holds all learnt so far. `progress(agent)` is called after each iteration.
 
     Each exploratory episode gets its own command (settings.commands == 'episode'), as in the
-    authors' code. Departure: their code samples each command from a buffer that already
-    holds the episodes before it; here an iteration's episodes run in lockstep
-    (collect_episodes), so all their commands come from the buffer as the iteration starts.
-    They share d_h (the best episodes' mean length) and differ in d_r. With 'iteration', one
-    command is shared by all (on CartPole-v0: lower for rf, gb, adaboost; see results/).
+    authors' code. Departure: their code samples each command from a buffer that already holds
+    the episodes before it; here an iteration's episodes run in lockstep (collect_episodes), so
+    all their commands come from the buffer as the iteration starts: one d_h (the best episodes'
+    mean length), a d_r each. With 'iteration', one command is shared by all. scikit-learn's
+    check of a learner's parameters at every fit is skipped for the paper's six (valid, and ~10%
+    of a gb, adaboost or knn refit); any other keeps it, and its messages.
 
-    scikit-learn's check of a learner's parameters at every fit is skipped for the paper's six
-    (valid, and ~10% of a gb, adaboost or knn refit); any other keeps it, and its messages.
-
-    Draws from default_rng(seed), in this order (a loop of your own that draws the same gets the
-    same curve): make_envs of the iteration's environments, then of the warm-up's; the warm-up's
-    collect_episodes; first_seed (one integer, for every learner: results/ was made with it); then
-    each iteration, for a refit learner its random_state (one integer), then training_table (or
-    minibatch_steps), sample_commands, collect_episodes. Each piece's docstring says what it draws.
+    Draws from rng = default_rng(seed), in this order (a loop that draws the same gets the same
+    curve): make_envs(episodes_per_iter), kept for every iteration, then make_envs(warm_up); the
+    warm-up's collect_episodes; first_seed = rng.integers(2**31), drawn for every learner (results/
+    was made so), an incremental f's random_state; then per iteration a refit f's random_state (the
+    same draw), training_table (or minibatch_steps), sample_commands, collect_episodes (their
+    docstrings say what they draw). n_actions: the env's action_space.n; return_mean: the mean of
+    the iteration's episodes' total_return. With acting 'fast', acting_policy(f) acts: the same numbers.
     """
     s = resolved(agent.settings)
     agent.settings = dataclasses.replace(agent.settings, learner=s.learner)  # kept: None stays "the learner's"
