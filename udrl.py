@@ -156,6 +156,9 @@ class Settings:
         None, "evaluate with this (d_r, d_h) instead of the rule", metavar=("R", "H")
     )
 
+    def __post_init__(self):  # a command given as a list (the command line, JSON) is kept as a tuple
+        self.eval_command = None if self.eval_command is None else tuple(self.eval_command)
+
     @property
     def scales(self) -> tuple[float, float]:
         """(return_scale, horizon_scale): what d_r and d_h are multiplied by in f's input."""
@@ -187,8 +190,7 @@ class Settings:
             allowed = choices if f.default is not None else (*(choices or ()), None)  # None: the learner's default
             if choices and getattr(self, f.name) not in allowed:
                 refuse(f.name, " or ".join(repr(c) for c in choices), getattr(self, f.name))
-        if self.eval_command is not None:
-            command = tuple(self.eval_command)
+        if (command := self.eval_command) is not None:
             if len(command) != 2 or not all(math.isfinite(v) for v in command) or command[1] < 1:
                 refuse("eval_command", "two finite numbers R H with the horizon H at least 1", command)
         return self
@@ -418,14 +420,13 @@ def encode_state(space: gym.Space, obs) -> np.ndarray:
 def greedy_actions(policy, X: np.ndarray) -> np.ndarray:
     """argmax of f's probabilities, mapped through classes_ to actions.
 
-    predict_proba's columns follow `classes_`, the actions seen in training: if action 1
-    never occurred, column 1 is action 2, and reading the column index as the action would
-    silently shift every action after the missing one. A classifier without probabilities
-    acts by its predict (epsilon-greedy exploration needs no more).
+    predict_proba's columns follow `classes_`, the actions seen in training: if action 1 never
+    occurred, column 1 is action 2, and reading the column index as the action would silently shift
+    every action after the missing one. Without probabilities, a classifier acts by its predict.
     """
     if not hasattr(policy, "predict_proba"):  # RidgeClassifier, LinearSVC: the argmax of their own scores
         return policy.predict(X)
-    p = policy.predict_proba(X)
+    p = policy.predict_proba(X)  # before classes_: an unfitted f raises NotFittedError here
     return policy.classes_[np.argmax(p, axis=1)]
 
 
@@ -1885,7 +1886,7 @@ def checked_meta(data: bytes | None, network: bool, refused, path) -> dict:
     if not (isinstance(s["env"], str) and s["env"] in gym.registry and ":" not in s["env"]):
         raise refused(f"its environment {shown(s['env'])!r} is not one Gymnasium has registered (register yours first)")
     try:
-        settings = Settings(**{**s, "eval_command": s["eval_command"] and tuple(s["eval_command"])}).check()
+        settings = Settings(**s).check()
         if not isinstance(settings.learner, str) or not all(map(number, (settings.epsilon, *settings.scales))):
             raise TypeError
     except (TypeError, ValueError, UdrlError) as e:
@@ -2189,8 +2190,10 @@ def evaluate_saved(path: Path, args: argparse.Namespace) -> dict:
     CartPole its fixed command) from the command line, and the environment's own time limit;
     of the file, only what it learnt (f, its buffer and its training's commands)."""
     agent = load_agent(path, args.quiet, args.trust)
-    trained_with, command = agent.settings.seed, args.eval_command and tuple(args.eval_command)
-    own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule, eval_command=command)
+    trained_with = agent.settings.seed
+    own = dict(
+        seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule, eval_command=args.eval_command
+    )
     agent.settings = dataclasses.replace(agent.settings, max_steps=None, **own).check()
     command = evaluation_command(agent)
     returns = evaluate(agent, command, args.eval_episodes, evaluation_seed(agent.settings))
@@ -2824,7 +2827,7 @@ def main(argv: list[str] | None = None) -> int:
             raise UdrlError("--learner all means the paper's six: give it alone, or name the learners to run")
         learners = PAPER_LEARNERS if every else list(dict.fromkeys(map(learner_name, args.learner)))
         values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)}
-        values.update(env=args.env[0], learner=learners[0], eval_command=args.eval_command and tuple(args.eval_command))
+        values.update(env=args.env[0], learner=learners[0], eval_command=args.eval_command)
         settings = named_as_registered(Settings(**values))
         for env_id in args.env:
             make_env(env_id, settings.max_steps).close()  # fail early, before any training, on a bad env
