@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from filelock import FileLock
+from sklearn.dummy import DummyClassifier
 from sklearn.ensemble import (
     ExtraTreesClassifier,
     GradientBoostingClassifier,
@@ -660,7 +661,8 @@ def zipped(entries) -> bytes:
     with warnings.catch_warnings(), zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED) as z:
         warnings.simplefilter("ignore", UserWarning)  # "Duplicate name"
         for name, data in entries.items() if isinstance(entries, dict) else entries:
-            z.writestr(name, data)
+            if data is not None:  # None: the member left out
+                z.writestr(name, data)
     return packed.getvalue()
 
 
@@ -748,6 +750,14 @@ def one_array_for_all(schema, arrays):
         node["file"] = files[0]["file"]
 
 
+def torch_saved(state) -> bytes:
+    import torch
+
+    out = io.BytesIO()
+    torch.save(state, out)
+    return out.getvalue()
+
+
 def wrong_shape(real: bytes) -> bytes:
     import torch
 
@@ -787,6 +797,56 @@ def corrupt_member(real: bytes, name="model.skops") -> bytes:
     start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra) + info.compress_size // 2
     data[start : start + 64] = bytes(b ^ 0xFF for b in data[start : start + 64])
     return bytes(data)
+
+
+def with_model(change):
+    """An attack on the fitted model itself: change(model) edits it in place or returns what replaces it, and
+    skops saves it again (as an attacker with scikit-learn at hand would)."""
+
+    def attack(real: bytes) -> bytes:
+        import skops.io
+
+        files = members(real)
+        model = skops.io.loads(files["model.skops"], trusted=udrl.TRUSTED_TYPES)
+        changed = change(model)
+        return zipped({**files, "model.skops": skops.io.dumps(model if changed is None else changed)})
+
+    return attack
+
+
+def svc_among_the_trees(model):  # libsvm trusts its arrays as scikit-learn's trees do theirs
+    from sklearn.svm import SVC
+
+    model.estimators_ = [SVC().fit(np.random.default_rng(0).random((40, 6)), np.arange(40) % 2), *model.estimators_[1:]]
+
+
+def multinomial_loss(model):  # three classes' loss for two: the compiled code would write past its buffer
+    three = GradientBoostingClassifier(n_estimators=1).fit(np.random.default_rng(0).random((30, 6)), np.arange(30) % 3)
+    model._loss = three._loss
+
+
+def encrypted(real: bytes) -> bytes:
+    """The first member flagged as encrypted, in its local header and in the central directory."""
+    data = bytearray(real)
+    with zipfile.ZipFile(io.BytesIO(real)) as z:
+        info = z.infolist()[0]
+    data[info.header_offset + 6] |= 1
+    central = data.rfind(b"PK\x01\x02", 0, len(data))
+    while central > 0 and int.from_bytes(data[central + 42 : central + 46], "little") != info.header_offset:
+        central = data.rfind(b"PK\x01\x02", 0, central)
+    data[central + 8] |= 1
+    return bytes(data)
+
+
+def claimed(real: bytes) -> bytes:
+    """buffer.npz's lengths.npy claiming, in its header, 4e12 rows more than the bytes after it hold."""
+    files = members(real)
+    inner = members(files["buffer.npz"])
+    array = inner["lengths.npy"]
+    end = array.index(b"\n")  # the header, padded with spaces to its length
+    header = re.sub(rb"\(\d+,\)", b"(4000000000000,)", array[:end])
+    inner["lengths.npy"] = header[:end] + array[end:]  # as long as it was: the padding gives way
+    return zipped({**files, "buffer.npz": zipped(inner)})
 
 
 MALFORMED_TREE = "a tree in its model is malformed"
@@ -848,13 +908,39 @@ CRAFTED = {  # name: (the learner whose file it starts from, the attack, what th
     "model.pt, a tensor of the wrong shape": ("nn", wrong_shape, "its network is malformed"),
     "nn with 4e6 inputs": ("nn", with_meta(lambda m: m["network"].__setitem__("n_features_in", 4 * 10**6)), "network"),
     "a corrupt compressed member": ("rf", corrupt_member, "model.skops is corrupt"),
+    "an encrypted member": ("knn", encrypted, "is corrupt (RuntimeError)"),
+    "an SVC among AdaBoost's trees": ("adaboost-samme", with_model(svc_among_the_trees), "holds a SVC, which no"),
+    "gb with three classes' loss for two": ("gb", with_model(multinomial_loss), "stages, loss or prior do not fit"),
+    "AdaBoost with two weights": (
+        "adaboost-samme",
+        with_model(lambda m: setattr(m, "estimator_weights_", m.estimator_weights_[:2])),
+        "its AdaBoost's weights are not one per tree",
+    ),
+    "a DummyClassifier of two actions": (
+        "rf",
+        with_model(lambda m: DummyClassifier(strategy="uniform").fit(np.zeros((2, 6)), [0, 1])),
+        "a DummyClassifier of more than one action",
+    ),
+    "a k-NN of a million neighbours": ("knn", with_model(lambda m: m.set_params(n_neighbors=10**6)), "neighbours"),
+    "no behaviour function": ("knn", lambda real: zipped(members(real) | {"model.skops": None}), "no behaviour"),
+    "a learner named with escapes": ("knn", setting("learner", "\x1b[2K\rrf"), "is not a learner's name"),
+    "a return scale of 1e308": ("knn", setting("return_scale", 1e308), "its settings are not a run's"),
+    "rewards of 1e308": ("knn", buffer_with(lambda a: a["rewards"].__setitem__(0, 1e308)), "buffer.npz is malformed"),
+    "a buffer header claiming 4e12 rows": ("knn", claimed, "its buffer.npz is malformed"),
+    "an env whose module needs jax": ("knn", setting("env", "phys2d/CartPole-v0"), "cannot be made here"),
+    "model.pt with a tensor beside": (
+        "nn",
+        lambda real: zipped({**members(real), "model.pt": torch_saved({"net": {}, "optimizer": {}, "junk": 0})}),
+        "its network is malformed",
+    ),
 }
 
 
 @pytest.mark.parametrize("name", list(CRAFTED))
 def test_a_crafted_agent_file_is_refused_in_one_line_before_any_of_it_is_used(name, tmp_path, monkeypatch):
     learner, attack, said = CRAFTED[name]
-    (tmp_path / "notes.py").write_text(f"open({str(tmp_path / 'RAN')!r}, 'w').close()\n", encoding="utf-8")
+    for module in ("notes", "jax"):  # a student's own modules beside the submission
+        (tmp_path / f"{module}.py").write_text(f"open({str(tmp_path / 'RAN')!r}, 'w').close()\n", encoding="utf-8")
     monkeypatch.syspath_prepend(str(tmp_path))  # a student's notes.py beside the submission
     (tmp_path / "agent.zip").write_bytes(attack(real_agent(learner)))
     done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2")

@@ -71,7 +71,7 @@ from sklearn.ensemble import (
 )
 from sklearn.inspection import permutation_importance
 from sklearn.neighbors import BallTree, KDTree, KNeighborsClassifier
-from sklearn.tree import DecisionTreeClassifier
+from sklearn.tree import DecisionTreeClassifier, DecisionTreeRegressor, ExtraTreeClassifier
 from sklearn.utils.multiclass import check_classification_targets
 from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
 from threadpoolctl import threadpool_limits
@@ -853,12 +853,11 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
     Not refit from scratch: each `partial_fit(X, y)` takes ONE Adam step (lr 1e-3, cross-entropy
     on the logits; the authors' code softmaxes twice) on the minibatch, so the weights carry over.
 
-    Its classes are learnt from y, as a scikit-learn classifier's are (or from partial_fit's
-    `classes` on the first call), unless `n_actions` is given, as UDRL gives it: then classes_
-    is every action 0 .. n_actions - 1, seen in y or not, one output each. The last two inputs
-    are the command (d_r, d_h). `fit` (for scikit-learn's tools; UDRL's loop calls partial_fit,
-    see minibatch_steps) starts a fresh network and makes `max_iter` passes over X in minibatches of `batch_size`.
-    """
+    Its classes are learnt from y, as a scikit-learn classifier's are (or from partial_fit's `classes` on
+    the first call), unless `n_actions` is given, as UDRL gives it: then classes_ is every action 0 ..
+    n_actions - 1, seen in y or not, one output each. The last two inputs are the command (d_r, d_h).
+    `fit` (for scikit-learn's tools; UDRL's loop calls partial_fit, see minibatch_steps) starts a fresh
+    network and makes `max_iter` passes over X in minibatches of `batch_size`."""
 
     def __init__(self, n_actions=None, lr=1e-3, max_iter=100, batch_size=256, random_state=0):
         self.n_actions, self.lr, self.max_iter = n_actions, lr, max_iter
@@ -883,8 +882,7 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
             with torch.random.fork_rng(devices=[]):  # torch's own random numbers are left as they were
                 torch.manual_seed(int(seed))
                 self.make_network()
-        unknown = np.setdiff1d(y, self.classes_)
-        if len(unknown):
+        if len(unknown := np.setdiff1d(y, self.classes_)):
             raise ValueError(f"y has labels {unknown.tolist()} that are not in classes_ {self.classes_.tolist()}")
         return self.adam_step(X, y)
 
@@ -998,8 +996,7 @@ class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
             self.estimators_ = [DecisionTreeClassifier(max_depth=1).fit(X, y)]
             return self
         y_coding = np.where(self.classes_ == np.asarray(y)[:, None], 1.0, -1.0 / (K - 1))
-        weight = np.full(len(y), 1.0 / len(y))
-        self.estimators_ = []
+        weight, self.estimators_ = np.full(len(y), 1.0 / len(y)), []
         for m in range(self.n_estimators):
             weight = np.clip(weight, eps, None)
             stump = DecisionTreeClassifier(max_depth=1, random_state=rng.randint(np.iinfo(np.int32).max))
@@ -1011,8 +1008,7 @@ class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
             log_p = np.log(np.clip(p, eps, None))
             boost = -self.learning_rate * ((K - 1) / K) * (y_coding * log_p).sum(axis=1)
             weight = weight * np.exp(boost * ((weight > 0) | (boost < 0)))
-            total = weight.sum()
-            if not np.isfinite(total) or total <= 0:
+            if not np.isfinite(total := weight.sum()) or total <= 0:
                 break
             weight /= total
         return self
@@ -1054,9 +1050,7 @@ def samme_adaboost() -> AdaBoostClassifier:
     """scikit-learn's AdaBoost with SAMME: its default from scikit-learn 1.6 on; before 1.6 the
     default was SAMME.R (the paper's), so it is asked for by name there."""
     model = AdaBoostClassifier()
-    if model.get_params().get("algorithm") == "SAMME.R":
-        model.set_params(algorithm="SAMME")
-    return model
+    return model.set_params(algorithm="SAMME") if model.get_params().get("algorithm") == "SAMME.R" else model
 
 
 LEARNERS["adaboost"] = Learner(SAMMERAdaBoost, "AdaBoost (SAMME.R) with decision stumps, as the paper ran it")
@@ -1098,17 +1092,14 @@ class FlatForest:
         self.threshold_ = np.concatenate([t.threshold for t in trees])
         self.value_ = np.concatenate([t.value[:, 0, :] for t in trees])
         self.is_leaf_ = np.concatenate([t.children_left == -1 for t in trees])
-        self.roots_ = starts
-        self.max_depth_ = max(t.max_depth for t in trees)
-        self.classes_ = forest.classes_
+        self.roots_, self.max_depth_, self.classes_ = starts, max(t.max_depth for t in trees), forest.classes_
 
     def leaves(self, X: np.ndarray) -> np.ndarray:
         """The leaf that each row of X reaches in each tree: shape (rows, trees)."""
         X = np.asarray(X, dtype=np.float32)  # trees compare in float32, as scikit-learn does
         n_rows, n_features = X.shape
         node = np.tile(self.roots_, (n_rows, 1))  # (rows, trees): where each row is in each tree
-        row_start = (np.arange(n_rows) * n_features)[:, None]
-        x = X.ravel()
+        row_start, x = (np.arange(n_rows) * n_features)[:, None], X.ravel()
         for depth in range(1, self.max_depth_ + 1):
             go_right = x.take(row_start + self.feature_.take(node)) > self.threshold_.take(node)
             node = self.children_.take(2 * node + go_right)
@@ -1121,17 +1112,14 @@ class FlatForest:
 
 
 class FlatAdaBoost(FlatForest):
-    """A fitted AdaBoost (SAMME) classifier on the same flat arrays (its trees, stumps or deeper).
-    Each tree votes with its weight w for the class its leaf predicts and with -w / (K - 1) for
-    the others; the votes over the total weight go through SAMME.R's softmax (Zhu et al. 2009,
-    eq. 15): scikit-learn's arithmetic, in its order, so the probabilities equal its own.
-    """
+    """A fitted AdaBoost (SAMME) on the same flat arrays (its trees, stumps or deeper). Each tree votes with
+    its weight w for its leaf's class and -w / (K - 1) for the others; the votes over the total weight go
+    through SAMME.R's softmax (Zhu et al. 2009, eq. 15) as scikit-learn does: the same probabilities."""
 
     def __init__(self, model: AdaBoostClassifier):
         super().__init__(model)
         self.leaf_class_ = np.argmax(self.value_, axis=1)
-        self.weights_ = model.estimator_weights_[: len(self.roots_)]
-        self.total_weight_ = model.estimator_weights_.sum()
+        self.weights_, self.total_weight_ = model.estimator_weights_[: len(self.roots_)], model.estimator_weights_.sum()
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         K = len(self.classes_)
@@ -1250,10 +1238,8 @@ def ensemble_trees(model) -> list:
         return list(model.estimators_.ravel())  # n_stages x (1 or n_classes) regression trees
     if isinstance(model, DecisionTreeClassifier):
         return [model]  # a single tree: the most interpretable behaviour function of all
-    raise UdrlError(
-        f"per-state importance needs trees (rf, et, gb, adaboost, a decision tree), not {type(model).__name__}; "
-        "permutation importance works for every learner"
-    )
+    problem = f"per-state importance needs trees (rf, et, gb, adaboost, a decision tree), not {type(model).__name__}"
+    raise UdrlError(f"{problem}; permutation importance works for every learner")
 
 
 def path_drops(tree, X: np.ndarray) -> np.ndarray:
@@ -1261,13 +1247,11 @@ def path_drops(tree, X: np.ndarray) -> np.ndarray:
 
     Each split node n on the row's path credits its feature with impurity(n) - impurity(c), c being the child the row
     enters. Written as a product: decision_path(X) is the 0/1 matrix "row visits node"; `credit` puts, at each non-root
-    node c, the drop from c's parent in the column of the parent's split feature. A leaf credits nothing.
-    """
+    node c, the drop from c's parent in the column of the parent's split feature. A leaf credits nothing."""
     t = tree.tree_
     splits = np.flatnonzero(t.children_left != -1)
     parent = np.full(t.node_count, -1)
-    parent[t.children_left[splits]] = splits
-    parent[t.children_right[splits]] = splits
+    parent[t.children_left[splits]] = parent[t.children_right[splits]] = splits
     child = np.flatnonzero(parent >= 0)
     drop = t.impurity[parent[child]] - t.impurity[child]
     credit = scipy.sparse.csr_matrix((drop, (child, t.feature[parent[child]])), shape=(t.node_count, t.n_features))
@@ -1282,9 +1266,8 @@ def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     drops are exactly that tree's mean decrease in impurity (scikit-learn's feature_importances_ before normalisation),
     so this is MDI "for one state". Drops can be negative: a child can be less pure than its parent.
 
-    The paper (Figures 4-6) sums the drops over trees: the same ranking. For gradient boosting
-    the impurity is the regression trees' MSE of the gradients; for AdaBoost the stumps' Gini.
-    """
+    The paper (Figures 4-6) sums the drops over trees: the same ranking. For gradient boosting the impurity is
+    the regression trees' MSE of the gradients; for AdaBoost the stumps' Gini."""
     drops = np.stack([path_drops(tree, X) for tree in ensemble_trees(model)])
     return drops.mean(axis=0), drops.std(axis=0)
 
@@ -1314,8 +1297,7 @@ def permutation_importances(agent: Agent, episodes: int = 20, repeats: int = 10,
 def command_sweep(agent: Agent, returns, horizon, episodes: int = 20, seed: int = 0) -> list[dict]:
     """Does the agent obey its command? Greedy episodes for each desired return in `returns` (with `horizon`, one value
     or one per return), and what they achieved: UDRL's central promise is that asking for less gets less."""
-    horizons = np.broadcast_to(np.asarray(horizon, dtype=float), (len(returns),))
-    rows = []
+    horizons, rows = np.broadcast_to(np.asarray(horizon, dtype=float), (len(returns),)), []
     for d_r, d_h in zip(returns, horizons, strict=True):
         achieved = evaluate(agent, (float(d_r), float(d_h)), episodes, seed)
         rows.append(dict(desired_return=float(d_r), desired_horizon=float(d_h), achieved_mean=float(achieved.mean())))
@@ -1362,10 +1344,8 @@ def explain(agent: Agent, out: Path) -> str:
         stats = [[round(v, 6) for v in row] for row in np.stack([mean, std], axis=2).reshape(len(X), -1).tolist()]
         table = ([t, *np.round(unscaled[t], 6), int(episode.actions[t]), *stats[t]] for t in range(len(X)))
         write_atomically(out / "importance.csv", csv_text(header, table))
-        lines.append(
-            f"inputs by per-state importance, averaged over the {len(X)} steps of one greedy episode "
-            f"(return {episode.total_return:g}; {out}/importance.csv):"
-        )
+        where = f"(return {episode.total_return:g}; {out}/importance.csv)"
+        lines.append(f"inputs by per-state importance, averaged over the {len(X)} steps of one greedy episode {where}:")
         ranked = enumerate(np.argsort(-mean.mean(axis=0)), 1)
         lines += [f"  {rank:2d}. {names[i]:18s} {mean[:, i].mean():+.4f}" for rank, i in ranked]
     p_mean, p_std = permutation_importances(agent, seed=evaluation_seed(s) + 2)
@@ -1405,8 +1385,7 @@ def student_commands(agent: Agent, n: int, rng: np.random.Generator) -> np.ndarr
     commands = np.tile(evaluation_command(agent), (n, 1))
     if agent.buffer is not None and len(agent.buffer):
         for k in range(math.ceil(n / 2), n):
-            episode = agent.buffer.episodes[rng.integers(len(agent.buffer))]
-            _, d_r, d_h, _ = trailing_segment(episode, rng)
+            _, d_r, d_h, _ = trailing_segment(agent.buffer.episodes[rng.integers(len(agent.buffer))], rng)
             commands[k] = d_r, d_h
     return commands
 
@@ -1439,8 +1418,7 @@ def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: i
         return X, float(np.mean([e.total_return for e in found[:n_eval]]))
 
     X, _ = play(agent.policy, s.scales)
-    inputs, labels = [X], [teacher_actions(agent, X)]
-    best, best_return = None, -np.inf
+    inputs, labels, best, best_return = [X], [teacher_actions(agent, X)], None, -np.inf
     for _ in range(rounds):
         tree = DecisionTreeClassifier(max_depth=depth, random_state=seed)
         tree.fit(np.concatenate(inputs), np.concatenate(labels))
@@ -1578,8 +1556,7 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
     error is the agent's yardstick (obedience_error, 20 episodes for each of obedience_commands, or `episodes` if fewer,
     the same for the rules and for the agent; an agent without a buffer has none: NaN). Returns one row per depth
     (RULES_COLUMNS) and the trees. `distilling` goes to distill (rounds, episodes_per_round)."""
-    s = agent.settings
-    command, n = evaluation_command(agent), episodes or s.eval_episodes
+    s, command, n = agent.settings, evaluation_command(agent), episodes or agent.settings.eval_episodes
     agents_own = greedy_episodes(agent, command, n, evaluation_seed(s))
     on_agents = np.concatenate([episode_inputs(e, command, UNSCALED) for e in agents_own])
     agent_mean = float(np.mean([e.total_return for e in agents_own]))
@@ -1596,8 +1573,7 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
         error = round(obedience_error(rules, commands, sweep, seed), 2) if commands else math.nan
         measured = (returns.mean(), returns.std(), agent_mean, agreement(agent, tree, on_rules))
         measured += (agreement(agent, tree, on_agents), error, agent_error)
-        digits = (2, 2, 2, 4, 4, 2, 2)
-        values = [depth, int(tree.get_n_leaves()), *map(round, map(float, measured), digits)]
+        values = [depth, int(tree.get_n_leaves()), *map(round, map(float, measured), (2, 2, 2, 4, 4, 2, 2))]
         rows.append(dict(zip(RULES_COLUMNS, values, strict=True)))
         trees.append(tree)
     return rows, trees
@@ -1631,18 +1607,14 @@ def chosen_index(rows: list[dict]) -> int:
 def rules_summary(agent: Agent, tree, row: dict) -> str:
     """One tree's rules under a line that says what they are and how well they do."""
     s, rules = agent.settings, merged_rules(tree)
-    head = (
-        f"{s.env} / {s.learner} / seed {s.seed} as a tree of depth {row['depth']} ({row['leaves']} leaves, "
-        f"{len(rule_paths(rules))} after merging): return {row['return_mean']:.2f} +- {row['return_std']:.2f} "
-        f"(the agent: {row['agent_return_mean']:.2f}); "
-        f"takes the agent's action in {100 * row['agreement_on_rules_states']:.1f}% of its own states "
-        f"and {100 * row['agreement_on_agent_states']:.1f}% of the agent's"
-    )
+    head = f"{s.env} / {s.learner} / seed {s.seed} as a tree of depth {row['depth']} ({row['leaves']} leaves, "
+    head += f"{len(rule_paths(rules))} after merging): return {row['return_mean']:.2f} +- {row['return_std']:.2f} "
+    head += f"(the agent: {row['agent_return_mean']:.2f}); "
+    head += f"takes the agent's action in {100 * row['agreement_on_rules_states']:.1f}% of its own states "
+    head += f"and {100 * row['agreement_on_agent_states']:.1f}% of the agent's"
     if not math.isnan(row["agent_obedience_error"]):
-        head += (
-            f"; asked for other returns, misses by {row['obedience_error']:.1f} on average "
-            f"(the agent: {row['agent_obedience_error']:.1f})"
-        )
+        head += f"; asked for other returns, misses by {row['obedience_error']:.1f} on average "
+        head += f"(the agent: {row['agent_obedience_error']:.1f})"
     if not (keeps_return(row) and keeps_command(row)):
         head += f"\nno depth keeps both the agent's return and its obedience (within {RULES_TOLERANCE:.0%}): "
         head += "these rules come nearest"
@@ -1660,13 +1632,11 @@ def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> l
     rows, trees = rules_table(agent, depths)
     k = chosen_index(rows)
     text = rules_summary(agent, trees[k], rows[k])
-    table = [
-        f"depth {r['depth']}: {r['leaves']:3d} leaves | return {r['return_mean']:8.2f} +- {r['return_std']:7.2f} "
-        f"(agent {r['agent_return_mean']:.2f}) | agreement {r['agreement_on_rules_states']:.3f} on its states, "
-        f"{r['agreement_on_agent_states']:.3f} on the agent's | obedience error {r['obedience_error']:.1f} "
-        f"(agent {r['agent_obedience_error']:.1f})"
-        for r in rows
-    ]
+    line = "depth {depth}: {leaves:3d} leaves | return {return_mean:8.2f} +- {return_std:7.2f} "
+    line += "(agent {agent_return_mean:.2f}) | agreement {agreement_on_rules_states:.3f} on its states, "
+    line += "{agreement_on_agent_states:.3f} on the agent's | obedience error {obedience_error:.1f} "
+    line += "(agent {agent_obedience_error:.1f})"
+    table = [line.format(**r) for r in rows]
     if out is not None:
         write_atomically(out / "rules.txt", text + "\n")
         write_atomically(out / "rules.csv", csv_text(RULES_COLUMNS, ([r[c] for c in RULES_COLUMNS] for r in rows)))
@@ -1784,25 +1754,32 @@ def load_agent(path: Path, quiet: bool = False, trusted=()) -> Agent:
     def refused(problem: str) -> UdrlError:
         return UdrlError(f"--load: {path}: {problem}; nothing in it was run")
 
-    with z:
+    with z, warnings.catch_warnings(), imports_not_from(Path(path).parent):
+        warnings.simplefilter("ignore")  # a library's warning about the file's values: the refusal is the one line
         files = checked_members(z, MEMBER_LIMITS, refused)
-    meta = checked_meta(files.get("agent.json"), "model.pt" in files, refused, path)
-    settings, env = meta["settings"], make_env(meta["settings"].env)
-    n_inputs, n_actions = gym.spaces.flatdim(env.observation_space) + 2, int(env.action_space.n)
-    env.close()
-    agent = Agent(settings, history=meta["history"], episode_commands=[tuple(c) for c in meta["commands"]])
-    agent.seconds, agent.env_steps = meta["seconds"], meta["env_steps"]
-    if "model.skops" in files:
-        agent.model = checked_model(skops_model(files["model.skops"], trusted, refused), n_inputs, n_actions, refused)
-    elif "model.pt" in files:
-        agent.model = network_from(meta["network"], files["model.pt"], n_inputs, n_actions, refused)
-    expected = type(LEARNERS[settings.learner].make()) if settings.learner in LEARNERS else None
-    kinds = (expected, DummyClassifier) if expected else tuple(trusted.values())
-    if agent.model is not None and not isinstance(agent.model, kinds):
-        raise refused(f"its learner is labelled {settings.learner!r} but its model is a {type(agent.model).__name__}")
-    if "buffer.npz" in files:
-        agent.buffer = buffer_from(files["buffer.npz"], settings, n_inputs - 2, n_actions, refused)
-    if agent.model is not None:
+        if ("model.skops" in files) == ("model.pt" in files):
+            raise refused("it holds no behaviour function (model.skops or model.pt), or two")
+        meta = checked_meta(files.get("agent.json"), "model.pt" in files, refused, path)
+        settings = meta["settings"]
+        try:  # the environment's own modules, installed ones (see imports_not_from)
+            with contextlib.closing(make_env(settings.env)) as env:
+                n_inputs, n_actions = gym.spaces.flatdim(env.observation_space) + 2, int(env.action_space.n)
+        except Exception as e:
+            raise refused(f"its environment {settings.env} cannot be made here ({type(e).__name__})") from None
+        agent = Agent(settings, history=meta["history"], episode_commands=[tuple(c) for c in meta["commands"]])
+        agent.seconds, agent.env_steps = meta["seconds"], meta["env_steps"]
+        if "model.skops" in files:
+            agent.model = skops_model(files["model.skops"], trusted, refused)
+            agent.model = checked_model(agent.model, n_inputs, n_actions, tuple(trusted.values()), refused)
+        else:
+            agent.model = network_from(meta["network"], files["model.pt"], n_inputs, n_actions, refused)
+        expected = (type(LEARNERS[settings.learner].make()), DummyClassifier) if settings.learner in LEARNERS else ()
+        if type(agent.model) not in (expected or tuple(trusted.values())):
+            raise refused(
+                f"its learner is labelled {settings.learner!r} but its model is a {type(agent.model).__name__}"
+            )
+        if "buffer.npz" in files:
+            agent.buffer = buffer_from(files["buffer.npz"], settings, n_inputs - 2, n_actions, refused)
         agent.policy = acting_policy(agent.model, settings.acting)
     if meta["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
         saved = shown(meta["versions"]["scikit-learn"])
@@ -1818,6 +1795,18 @@ FILE_LIMITS.update(nn_steps=10**5, nn_batch=10**5, max_steps=10**6, eval_episode
 NEVER_TRUSTED = {"builtins", "os", "posix", "nt", "subprocess", "sys", "shutil", "importlib", "runpy", "pickle"}
 NEVER_TRUSTED |= {"marshal", "ctypes", "socket", "multiprocessing", "threading", "signal", "code", "pty", "io"}
 NEVER_TRUSTED |= {"pathlib", "tempfile", "types", "functools", "operator", "inspect", "webbrowser", "codecs"}
+
+
+@contextlib.contextmanager
+def imports_not_from(folder: Path):
+    """While a file is loaded, sys.path without the folder that holds it (nor the working directory, if it is that
+    folder): a student's jax.py or skops.py beside the submission cannot stand in for a module that loading imports."""
+    saved = sys.path[:]
+    sys.path[:] = [p for p in saved if Path(p or ".").resolve() != folder.resolve()]
+    try:
+        yield
+    finally:
+        sys.path[:] = saved
 
 
 def shown(text, limit: int = 80) -> str:
@@ -1852,9 +1841,11 @@ def checked_members(z: zipfile.ZipFile, limits: dict, refused) -> dict:
     than its limit (name -> bytes; a name not in `limits` is refused, as are two of one name)."""
     import zlib
 
-    names = z.namelist()
+    names, infos = z.namelist(), z.infolist()
     if len(set(names)) < len(names) or not set(names) <= set(limits):
         raise refused(f"its members are not udrl's ({shown(', '.join(names))})")
+    if sum(info.file_size for info in infos) > max(limits.values(), default=0):
+        raise refused(f"its members add up to more than udrl reads ({shown(', '.join(names))})")
     files = {}
     for info in z.infolist():
         if info.file_size > limits[info.filename]:
@@ -1862,7 +1853,7 @@ def checked_members(z: zipfile.ZipFile, limits: dict, refused) -> dict:
         try:
             with z.open(info) as member:
                 files[info.filename] = member.read(limits[info.filename] + 1)
-        except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError, OSError) as e:
+        except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError, OSError, RuntimeError) as e:
             raise refused(f"{shown(info.filename)} is corrupt ({type(e).__name__})") from None
     return files
 
@@ -1883,11 +1874,14 @@ def checked_meta(data: bytes | None, network: bool, refused, path) -> dict:
         raise refused("its agent.json does not hold what save_agent writes")
     number = lambda v: isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)  # noqa: E731
     s = meta["settings"]
+    name = s["learner"] if isinstance(s["learner"], str) else ""
+    if not (len(name) <= 64 and name.replace("-", "_").replace(".", "_").isidentifier()):
+        raise refused(f"its learner {shown(s['learner'])!r} is not a learner's name (letters, digits, _ . -)")
     if not (isinstance(s["env"], str) and s["env"] in gym.registry and ":" not in s["env"]):
         raise refused(f"its environment {shown(s['env'])!r} is not one Gymnasium has registered (register yours first)")
     try:
         settings = Settings(**s).check()
-        if not isinstance(settings.learner, str) or not all(map(number, (settings.epsilon, *settings.scales))):
+        if not all(map(number, (settings.epsilon, *settings.scales))) or max(settings.scales) > 1e3:
             raise TypeError
     except (TypeError, ValueError, UdrlError) as e:
         raise refused(f"its settings are not a run's ({shown(e) or 'a value of the wrong type'})") from None
@@ -1958,11 +1952,12 @@ def checked_tree(tree, n_features: int, n_classes: int, refused) -> None:
         raise refused("a tree in its model is malformed (its nodes do not make a tree over its inputs)")
 
 
-def checked_model(model, n_inputs: int, n_actions: int, refused):
-    """A behaviour function as skops loaded it, checked before anything uses it: classes among
-    the environment's actions, n_inputs inputs, and every tree sound (checked_tree), wherever
-    the model holds it; a gradient boosting's stages fit its classes. A k-NN is fitted again on
-    its own training rows (the same, deterministically), so no search tree from the file is used."""
+def checked_model(model, n_inputs: int, n_actions: int, trusted: tuple, refused):
+    """A behaviour function as skops loaded it, checked before anything uses it: classes among the environment's
+    actions, n_inputs inputs, every estimator inside it a tree (or a `trusted` class, or a gradient boosting's prior),
+    every tree sound (checked_tree); a gradient boosting's stages, loss and prior, and AdaBoost's weights, fit its
+    classes. A k-NN is fitted again on its own training rows, and a one-action DummyClassifier (fit_table's) on its
+    class: the same, deterministically, and nothing compiled reads their arrays from the file. Then it must act."""
     try:
         classes = np.asarray(model.classes_)
         ok = classes.ndim == 1 and classes.size and classes.dtype.kind in "iu" and np.all(np.diff(classes) > 0)
@@ -1980,6 +1975,14 @@ def checked_model(model, n_inputs: int, n_actions: int, refused):
                 checked_tree(value, n_inputs, len(classes) if is_classifier(owner) else 1, refused)
             if isinstance(value, KDTree | BallTree) and not (owner is model and name == "_tree"):
                 raise refused("its model holds a search tree outside its k-NN")
+            inner = isinstance(value, BaseEstimator) and value is not model
+            prior = type(value) is DummyClassifier and name == "init_" and type(owner) is GradientBoostingClassifier
+            if (
+                inner
+                and not prior
+                and type(value) not in (DecisionTreeClassifier, ExtraTreeClassifier, DecisionTreeRegressor, *trusted)
+            ):
+                raise refused(f"its model holds a {type(value).__name__}, which no learner of udrl's holds")
             items = value.values() if isinstance(value, dict) else value if isinstance(value, list | tuple) else ()
             items = value.ravel() if isinstance(value, np.ndarray) and value.dtype == object else items
             todo += [(None, None, item) for item in items]
@@ -1987,15 +1990,31 @@ def checked_model(model, n_inputs: int, n_actions: int, refused):
         if isinstance(model, GradientBoostingClassifier):  # its compiled code adds stage k's tree to column k
             K, init = (1 if len(classes) == 2 else len(classes)), model.init_
             ok = model.estimators_.ndim == 2 and model.estimators_.shape[1] == model.n_trees_per_iteration_ == K
-            if not (ok and (init == "zero" if isinstance(init, str) else len(init.class_prior_) == len(classes))):
-                raise refused("its gradient boosting's stages do not fit its classes")
+            loss = "HalfBinomialLoss" if len(classes) == 2 else "HalfMultinomialLoss"
+            ok = ok and type(model._loss).__name__ == loss and model._loss.n_classes == len(classes)
+            prior = init == "zero" or (  # a DummyClassifier's class priors, as GradientBoostingClassifier fits it
+                init.strategy == vars(init).get("_strategy", "prior") == "prior"
+                and np.array_equal(init.classes_, np.arange(len(classes)))  # gb fits on the classes' indices
+                and np.asarray(init.class_prior_).shape == classes.shape
+                and init.n_classes_ == len(classes)
+            )
+            if not (ok and prior):
+                raise refused("its gradient boosting's stages, loss or prior do not fit its classes")
+        if isinstance(model, AdaBoostClassifier) and len(model.estimator_weights_) != len(model.estimators_):
+            raise refused("its AdaBoost's weights are not one per tree")
+        if type(model) is DummyClassifier:  # fit_table's f for a table of one action
+            if len(classes) != 1:
+                raise refused("its model is a DummyClassifier of more than one action, which no refit makes")
+            model = DummyClassifier(strategy="most_frequent").fit(np.zeros((1, n_inputs)), classes)
         if isinstance(model, KNeighborsClassifier):
             X, y = np.asarray(model._fit_X, dtype=np.float64), np.asarray(model._y)
-            if not (X.shape == (len(y), n_inputs) and y.dtype.kind in "iu" and np.all((0 <= y) & (y < len(classes)))):
-                raise refused("its k-NN's training rows do not fit its inputs and classes")
+            ok = X.shape == (len(y), n_inputs) and y.dtype.kind in "iu" and np.all((0 <= y) & (y < len(classes)))
+            if not (ok and np.isfinite(X).all() and 1 <= model.n_neighbors <= min(len(y), 1000)):
+                raise refused("its k-NN's training rows or neighbours do not fit its inputs and classes")
             model = KNeighborsClassifier(**model.get_params()).fit(X, classes[y])
         model.set_params(**{k: None for k in model.get_params() if k.endswith("n_jobs")})  # not the file's threads
-        model.predict_proba(np.zeros((1, n_inputs)))  # it acts (a k-NN asking for more neighbours than rows would not)
+        probe = np.zeros((1, n_inputs))
+        model.predict_proba(probe), acting_policy(model).predict_proba(probe)  # it acts, and so does its faster twin
         return model
     except UdrlError:
         raise
@@ -2018,7 +2037,11 @@ def network_from(network, data: bytes, n_inputs: int, n_actions: int, refused) -
         ok = ok and isinstance(classes, list) and classes == sorted(set(classes))
         if not (ok and set(classes) <= set(range(n_actions))):
             raise ValueError
+        with zipfile.ZipFile(io.BytesIO(data)) as inner:  # torch's file is a zip: each of its arrays bounded too
+            checked_members(inner, dict.fromkeys(inner.namelist(), MEMBER_LIMITS["model.pt"]), refused)
         state = torch.load(io.BytesIO(data), weights_only=True)
+        if set(state) != {"net", "optimizer"}:
+            raise ValueError
         model = TorchBehaviour(**params)
         model.classes_, model.n_features_in_ = np.array(classes), n_inputs
         model.make_network()
@@ -2036,17 +2059,23 @@ def buffer_from(data: bytes, settings: Settings, n_state: int, n_actions: int, r
     buffer, names = ReplayBuffer(settings.buffer_size), ("lengths", "states", "actions", "rewards")
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as inner:
-            checked_members(inner, {f"{name}.npy": MEMBER_LIMITS["buffer.npz"] for name in names}, refused)
-        arrays = np.load(io.BytesIO(data), allow_pickle=False)
-        lengths, states, actions, rewards = (arrays[name] for name in names)
+            arrays = checked_members(inner, {f"{name}.npy": MEMBER_LIMITS["buffer.npz"] for name in names}, refused)
+        for array in arrays.values():  # the shape an array's header claims fits the bytes that follow it
+            stream, f = io.BytesIO(array), np.lib.format
+            read = f.read_array_header_1_0 if f.read_magic(stream) == (1, 0) else f.read_array_header_2_0
+            shape, _, dtype = read(stream)
+            if math.prod(shape) * dtype.itemsize > len(array):
+                raise ValueError
+        lengths, states, actions, rewards = (np.load(io.BytesIO(arrays[f"{n}.npy"]), allow_pickle=False) for n in names)
         ends = np.cumsum(lengths)  # each array read once: an npz reads an array again at every lookup
         ok = lengths.ndim == 1 and len(lengths) <= settings.buffer_size and lengths.dtype.kind in "iu"
         total = int(ends[-1]) if len(ends) else 0
         ok = ok and np.all(lengths > 0) and (states.shape == (total, n_state) or total == states.size == 0)
         ok = ok and actions.shape == rewards.shape == (total,) and actions.dtype.kind in "iu"
-        if not (ok and np.all((0 <= actions) & (actions < n_actions)) and np.isfinite(rewards).all()):
+        ok = ok and np.all((0 <= actions) & (actions < n_actions)) and np.isfinite(states).all()
+        if not (ok and np.all(np.abs(rewards) <= 1e9)):  # also no NaN
             raise ValueError
-    except (zipfile.BadZipFile, KeyError, ValueError, TypeError):
+    except (zipfile.BadZipFile, KeyError, ValueError, TypeError, MemoryError):
         raise refused("its buffer.npz is malformed") from None
     for start, end in zip(ends - lengths, ends, strict=True):
         buffer.episodes.append(Episode(states[start:end], actions[start:end], rewards[start:end]))  # sorted, best first
@@ -2084,8 +2113,7 @@ class ProgressLine:
 
     def __init__(self, stream=None):
         self.stream = stream  # None: sys.stderr as it is at each call (redirect_stderr sees it)
-        self.in_place = (stream or sys.stderr).isatty()
-        self.width = 0  # of the line last printed in place
+        self.in_place, self.width = (stream or sys.stderr).isatty(), 0  # width: of the line last printed in place
 
     def __call__(self, agent: Agent) -> None:
         i, total = agent.history[-1]["iteration"], agent.settings.iterations
@@ -2106,10 +2134,8 @@ class ProgressLine:
             newer, older = (history[-1 - k]["env_steps"] - history[-1 - k - h]["env_steps"] for k in (0, h))
             if newer > 1.1 * older or newer < older / 1.1:
                 eta += " or more (episodes are lengthening)" if newer > older else " or less (episodes are shortening)"
-        line = (
-            f"iteration {i}/{total} | return {row['return_mean']:.1f} | "
-            f"command ({row['desired_return']:.1f}, {row['desired_horizon']:.1f}) | {rate:.2f} it/s | {eta}"
-        )
+        command = f"command ({row['desired_return']:.1f}, {row['desired_horizon']:.1f})"
+        line = f"iteration {i}/{total} | return {row['return_mean']:.1f} | {command} | {rate:.2f} it/s | {eta}"
         if self.in_place:
             line, self.width = "\r" + line.ljust(self.width), len(line)
         return line
@@ -2147,9 +2173,8 @@ def run_one(
     """Train, evaluate and report one (env, learner, seed); with `out`, write its files (see write_run; if `explained`,
     the importances: see explain; with `rules`, a list of depths, the rules: see distill_and_report).
 
-    Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files
-    so far are written (a finished training's agent too) and named, then the interrupt goes on.
-    """
+    Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files so far are written
+    (a finished training's agent too) and named, then the interrupt goes on."""
     if explained and out is None:
         raise UdrlError("explaining writes importance.csv and permutation.csv: give `out`, a folder for them")
     agent = Agent(named_as_registered(settings))
@@ -2191,9 +2216,7 @@ def evaluate_saved(path: Path, args: argparse.Namespace) -> dict:
     of the file, only what it learnt (f, its buffer and its training's commands)."""
     agent = load_agent(path, args.quiet, args.trust)
     trained_with = agent.settings.seed
-    own = dict(
-        seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule, eval_command=args.eval_command
-    )
+    own = {name: getattr(args, name) for name in ("seed", "eval_episodes", "eval_rule", "eval_command")}
     agent.settings = dataclasses.replace(agent.settings, max_steps=None, **own).check()
     command = evaluation_command(agent)
     returns = evaluate(agent, command, args.eval_episodes, evaluation_seed(agent.settings))
@@ -2229,22 +2252,17 @@ def evaluation_summary(settings: Settings, command, returns: np.ndarray) -> dict
 
 def report(result: dict) -> str:
     """The evaluation and where the time went, for a person to read."""
-    d_r, d_h = result["eval_command"]
-    lines = [
-        f"{result['env']} / {result['learner']} / seed {result['seed']}: "
-        f"evaluation {result['eval_mean']:.2f} +- {result['eval_std']:.2f} "
-        f"over {len(result['eval_returns'])} greedy episodes with command d_r={d_r:g}, d_h={d_h:g}"
-    ]
-    if "loaded_from" in result:
-        lines[0] += f" (episodes seeded {result['eval_seed']}; trained with seed {result['trained_seed']})"
-    if "train_seconds" in result:
-        other = result["train_seconds"] - result["fit_seconds"] - result["act_seconds"] - result["env_seconds"]
-        lines.append(
-            f"time: {format_seconds(result['total_seconds'])} in all; training {result['train_seconds']:.1f}s = "
-            f"fitting {result['fit_seconds']:.1f}s + acting {result['act_seconds']:.1f}s + "
-            f"environment {result['env_seconds']:.1f}s + other {other:.1f}s; "
-            f"evaluation {result['eval_seconds']:.1f}s; {result['env_steps']} environment steps"
-        )
+    r, (d_r, d_h) = result, result["eval_command"]
+    lines = [f"{r['env']} / {r['learner']} / seed {r['seed']}: evaluation {r['eval_mean']:.2f} +- {r['eval_std']:.2f} "]
+    lines[0] += f"over {len(r['eval_returns'])} greedy episodes with command d_r={d_r:g}, d_h={d_h:g}"
+    if "loaded_from" in r:
+        lines[0] += f" (episodes seeded {r['eval_seed']}; trained with seed {r['trained_seed']})"
+    if "train_seconds" in r:
+        other = r["train_seconds"] - r["fit_seconds"] - r["act_seconds"] - r["env_seconds"]
+        spent = f"time: {format_seconds(r['total_seconds'])} in all; training {r['train_seconds']:.1f}s = fitting "
+        spent += f"{r['fit_seconds']:.1f}s + acting {r['act_seconds']:.1f}s + environment {r['env_seconds']:.1f}s + "
+        spent += f"other {other:.1f}s; evaluation {r['eval_seconds']:.1f}s; {r['env_steps']} environment steps"
+        lines.append(spent)
     return "\n".join(lines)
 
 
@@ -2353,8 +2371,7 @@ def check_same_settings(result: dict, settings: Settings, path: Path) -> None:
     now = json.loads(json.dumps(dataclasses.asdict(settings)))  # tuples as JSON lists, as stored
     defaults = json.loads(json.dumps(dataclasses.asdict(Settings())))
     for name, value in now.items():
-        stored = result["settings"].get(name, defaults[name])
-        if stored != value:
+        if (stored := result["settings"].get(name, defaults[name])) != value:
             raise UdrlError(
                 f"{path} was made with --{name.replace('_', '-')} {stored}, this grid has {value}: "
                 "resume with the same settings, or give another --out"
@@ -2380,11 +2397,9 @@ def run_grid(
     cross-evaluations go to one executor: the cluster's (Client.get_executor; Dask gives a lost worker's task to
     another) or a pool of `jobs` processes here, started afresh as on Windows and macOS (spawn).
 
-    Resumable: a run whose result.json exists is kept and skipped, so an interrupted grid
-    continues where it stopped; a run cut off half-way starts again from its beginning. A kept
-    run whose agent.zip is gone (a fresh clone: agents are not committed) is trained again if
-    its cell still awaits its cross-evaluation: training is deterministic, so it is the same agent.
-    """
+    Resumable: a run whose result.json exists is kept and skipped, so an interrupted grid continues where it
+    stopped; a run cut off half-way starts over. A kept run whose agent.zip is gone (a fresh clone: agents are
+    not committed) is trained again, deterministically the same, if its cell awaits its cross-evaluation."""
     import concurrent.futures
     import multiprocessing
 
@@ -2395,8 +2410,7 @@ def run_grid(
     for runs in cells.values():
         awaits_cross = cross_evaluated(runs) and not cross_file(out, runs[0]).exists()
         for s in runs:
-            result = stored_result(run_dir(out, s) / "result.json", quiet)
-            if result is not None:
+            if (result := stored_result(run_dir(out, s) / "result.json", quiet)) is not None:
                 check_same_settings(result, s, run_dir(out, s) / "result.json")
             lost = awaits_cross and not (run_dir(out, s) / AGENT_FILE).exists()
             if result is None or lost:
@@ -2447,11 +2461,9 @@ def run_grid(
                 left[settings.env, settings.learner] -= 1
                 done = len(todo) - len(queue) - sum(s is not None for s in tasks.values())
                 eta = format_seconds((time.perf_counter() - start) / done * (len(todo) - done))
-                say(
-                    f"runs {total - len(todo) + done}/{total} | last: {result['env']} {result['learner']} seed "
-                    f"{result['seed']} -> {result['eval_mean']:.2f} in {format_seconds(result['total_seconds'])} "
-                    f"| ETA {eta}"
-                )
+                last = f"{result['env']} {result['learner']} seed {result['seed']} -> {result['eval_mean']:.2f}"
+                took = format_seconds(result["total_seconds"])
+                say(f"runs {total - len(todo) + done}/{total} | last: {last} in {took} | ETA {eta}")
                 cross_evaluate_when_ready((settings.env, settings.learner))
             for (env, learner), pairs in list(crossing.items()):
                 if all(task.done() for task in pairs):
@@ -2531,10 +2543,8 @@ def dask_client(address: str):
         minor = lambda versions: {**versions, "python": versions["python"].rsplit(".", 1)[0]}  # noqa: E731
         for where, versions in found.items():  # 3.11.7 and 3.11.9 pickle alike
             for name, version in minor(library_versions()).items():
-                if minor(versions).get(name) != version:
-                    raise UdrlError(
-                        f"--scheduler: {where} has {name} {minor(versions).get(name)}, this machine {version}: {same}"
-                    )
+                if (theirs := minor(versions).get(name)) != version:
+                    raise UdrlError(f"--scheduler: {where} has {name} {theirs}, this machine {version}: {same}")
     except UdrlError:
         client.close()
         raise
@@ -2610,10 +2620,8 @@ def summary_row(out: Path, env: str, learner: str, found: list) -> dict:
 def authors_statistic(results: list[dict], pairs: list[dict] | None) -> dict:
     """The statistic behind the paper's Table 4, computed as the authors' scripts do.
 
-    With a cross-evaluation (Acrobot, LunarLander): the median +- std of the pair that
-    authors_selection picks among all (agent, command) pairs, a best-of-25 selection.
-    Otherwise (CartPole): the median over seeds of each seed's mean evaluation.
-    """
+    With a cross-evaluation (Acrobot, LunarLander): the median +- std of the pair authors_selection picks of all
+    (agent, command) pairs (best of 25). Otherwise (CartPole): the median of the seeds' mean evaluations."""
     if pairs:
         best = authors_selection(pairs)
         r, c = np.asarray(best["returns"]), best["command"]
@@ -2638,8 +2646,7 @@ def summary_table(rows: list[dict]) -> str:
         paper = " [-]" if r["paper_mean"] is None else f" [{r['paper_mean']:.2f}]"
         shown_in_grid = f"{r['eval_mean']:.2f}{marks['pooled']} / {r['authors_value']:.2f}{marks['authors']}{paper}"
         cell[r["env"], r["learner"]] = (r, marks, shown_in_grid)
-    envs = list(dict.fromkeys(r["env"] for r in rows))
-    learners = list(dict.fromkeys(r["learner"] for r in rows))
+    envs, learners = list(dict.fromkeys(r["env"] for r in rows)), list(dict.fromkeys(r["learner"] for r in rows))
     lines = ["| learner | " + " | ".join(envs) + " |", "|---" * (len(envs) + 1) + "|"]
     for learner in learners:
         found = [cell[env, learner][2] if (env, learner) in cell else "not run" for env in envs]
@@ -2662,10 +2669,8 @@ def summary_table(rows: list[dict]) -> str:
         authors = f"{r['authors_value']:.2f}" + (f" +- {r['authors_std']:.2f}" if r["authors_std"] is not None else "")
         authors += f" ({r['authors_rule']}{'; ' + r['authors_pair'] if r['authors_pair'] else ''})"
         paper = "-" if r["paper_mean"] is None else f"{r['paper_mean']:.2f} +- {r['paper_std']:.2f}"
-        lines.append(
-            f"| {env} | {learner} | {len(r['seeds'].split())} | {r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
-            f"{marks['pooled']} | {authors}{marks['authors']} | {paper} |"
-        )
+        pooled, seeds = f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}{marks['pooled']}", len(r["seeds"].split())
+        lines.append(f"| {env} | {learner} | {seeds} | {pooled} | {authors}{marks['authors']} | {paper} |")
     return "\n".join(lines) + "\n"
 
 
@@ -2684,10 +2689,8 @@ def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
     fig = Figure(figsize=(6, 4))
     ax = fig.subplots()
     for name, c in curves.items():
-        mean, std = c.mean(axis=0), c.std(axis=0)
-        x = np.arange(1, len(mean) + 1)
-        seeds = f"{len(c)} seed" + ("s" if len(c) > 1 else "")
-        (line,) = ax.plot(x, moving_average(mean, smooth), label=f"{name} ({seeds})")
+        mean, std, x = c.mean(axis=0), c.std(axis=0), np.arange(1, c.shape[1] + 1)
+        (line,) = ax.plot(x, moving_average(mean, smooth), label=f"{name} ({len(c)} seed{'s' * (len(c) > 1)})")
         band = [moving_average(mean + sign * std, smooth) for sign in (-1, 1)]  # smoothed as the line is
         ax.fill_between(x, *band, color=line.get_color(), alpha=0.12, linewidth=0)
     ax.set(title=f"{env}: training return, mean over seeds", xlabel="iteration")
@@ -2734,8 +2737,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Train an Upside-Down RL agent whose behaviour function f(state, d_r, d_h) -> action\n"
         "is a classifier, then evaluate it greedily with one fixed command.",
-        epilog=f"learners:\n{learners}\n\n"
-        "examples:\n"
+        epilog=f"learners:\n{learners}\n\nexamples:\n"
         "  python udrl.py --env CartPole-v1 --learner rf\n"
         "  python udrl.py --env CartPole-v0 --learner et --iterations 100 --out runs/et\n"
         "  python udrl.py --load runs/et/agent.zip --eval-command 150 150\n"
@@ -2744,8 +2746,7 @@ def build_parser() -> argparse.ArgumentParser:
         "  python udrl.py --summarize results          # rebuild its tables and plots\n\n"
         "The defaults are the protocol behind the paper's numbers: 50 random episodes, then 500\n"
         "iterations of (refit f on the 700 best episodes, sample a command from the 75 best,\n"
-        "collect 15 episodes with epsilon = 0.2, or sampling the network's softmax), then 100 greedy\n"
-        "episodes.",
+        "collect 15 episodes with epsilon = 0.2, or sampling the network's softmax), then 100 greedy\nepisodes.",
     )
     for f in dataclasses.fields(Settings):  # one flag per setting, its help text from the field
         several = f.name in ("env", "learner")  # several values make a grid
@@ -2759,16 +2760,14 @@ def build_parser() -> argparse.ArgumentParser:
             nargs="+" if several else 2 if kind.startswith("tuple") else None,
             type={"int": int, "float": float}.get(kind, float if kind.startswith("tuple") else str),
         )
-    parser.add_argument(
-        "--out", type=Path, metavar="DIR", help="write curve.csv, commands.csv, result.json and agent.zip here"
-    )
+    out = "write curve.csv, commands.csv, result.json and agent.zip here"
+    parser.add_argument("--out", type=Path, metavar="DIR", help=out)
     load = "evaluate a saved agent.zip, anyone's: it is checked, nothing in it run; its evaluation takes --seed "
     load += "(episodes seeded N + 1), --eval-episodes, --eval-rule and --eval-command from here, not from the file"
     parser.add_argument("--load", type=Path, metavar="FILE", help=load)
-    trust = "with --load, or a grid's cross-evaluation: also trust these classes (only classes) in agent files (your "
-    trust += (
-        "own learner's, e.g. homework.MyTree); scikit-learn's and udrl's are trusted, a file needing any other refused"
-    )
+    trust = "with --load, or a grid's cross-evaluation: also trust these classes (only classes) in agent files "
+    trust += "(your own learner's, e.g. homework.MyTree); scikit-learn's and udrl's are trusted, "
+    trust += "a file needing any other refused"
     parser.add_argument("--trust", nargs="+", default=(), metavar="TYPE", help=trust)
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
     explain = "with --out: per-state importance along one greedy episode (DIR/importance.csv, tree learners) and "
@@ -2827,8 +2826,7 @@ def main(argv: list[str] | None = None) -> int:
             raise UdrlError("--learner all means the paper's six: give it alone, or name the learners to run")
         learners = PAPER_LEARNERS if every else list(dict.fromkeys(map(learner_name, args.learner)))
         values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)}
-        values.update(env=args.env[0], learner=learners[0], eval_command=args.eval_command)
-        settings = named_as_registered(Settings(**values))
+        settings = named_as_registered(Settings(**{**values, "env": args.env[0], "learner": learners[0]}))
         for env_id in args.env:
             make_env(env_id, settings.max_steps).close()  # fail early, before any training, on a bad env
         if len(args.env) == 1 and len(learners) == 1 and args.seeds is None:
