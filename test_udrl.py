@@ -961,6 +961,16 @@ def test_a_knns_search_tree_from_the_file_is_never_used_it_is_built_again_from_i
     assert udrl.evaluate(crafted, (200.0, 200.0), 3, 0).tolist() == udrl.evaluate(real, (200.0, 200.0), 3, 0).tolist()
 
 
+def test_an_agent_whose_f_is_fit_tables_one_action_dummy_saves_and_loads_to_the_same_evaluation(tmp_path):
+    agent = udrl.train(udrl.Agent(tiny(iterations=1)))
+    agent.model = udrl.fit_table(udrl.new_learner("gb", 2, 0), np.zeros((3, 6)), np.array([1, 1, 1]))  # one action
+    agent.policy = udrl.acting_policy(agent.model)
+    udrl.save_agent(agent, tmp_path / "agent.zip")
+    loaded = udrl.load_agent(tmp_path / "agent.zip")
+    assert type(loaded.model) is DummyClassifier and loaded.model.classes_.tolist() == [1]
+    assert udrl.evaluate(loaded, (200.0, 200.0), 3, 0).tolist() == udrl.evaluate(agent, (200.0, 200.0), 3, 0).tolist()
+
+
 def test_text_from_a_file_reaches_the_terminal_escaped_and_a_member_larger_than_allowed_is_not_read(
     tmp_path, monkeypatch
 ):

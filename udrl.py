@@ -1961,7 +1961,8 @@ def checked_model(model, n_inputs: int, n_actions: int, trusted: tuple, refused)
     try:
         classes = np.asarray(model.classes_)
         ok = classes.ndim == 1 and classes.size and classes.dtype.kind in "iu" and np.all(np.diff(classes) > 0)
-        if not (ok and 0 <= classes[0] and classes[-1] < n_actions and model.n_features_in_ == n_inputs):
+        inputs = getattr(model, "n_features_in_", n_inputs)  # an older scikit-learn's DummyClassifier records none
+        if not (ok and 0 <= classes[0] and classes[-1] < n_actions and inputs == n_inputs):
             raise refused(f"its model does not take {n_inputs} inputs to actions 0 .. {n_actions - 1}")
         todo, seen = [(None, None, model)], set()  # (owner, attribute, value): all the model holds
         while todo:
