@@ -815,6 +815,7 @@ def evaluation_seed(settings: Settings) -> int:
 # AdaBoost), faster acting for tree ensembles, then the tooling: importance, rules, saving, runs, grid, command line.
 
 
+@functools.cache  # imported once; each later call, in the acting loop too, is a lookup
 def imported_torch():
     """PyTorch, imported when the network is first made or loaded: every other learner runs
     without it (a machine without a PyTorch wheel, an Intel Mac with Python 3.13)."""
@@ -898,7 +899,8 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         Srivastava et al. 2019), then three 64-unit ReLU layers and one logit per action. With two inputs or fewer (no
         UDRL table) the state's embedding goes on alone. Its weights are drawn from torch's random numbers as they
         stand: partial_fit seeds them with random_state first, then puts them back."""
-        torch, nn = imported_torch(), imported_torch().nn
+        torch = imported_torch()
+        nn = torch.nn
         n_command = 2 if self.n_features_in_ > 2 else 0
         embedding = lambda n: nn.Sequential(nn.Linear(n, 64), nn.Sigmoid())  # noqa: E731
         parts = {"state_embedding": embedding(self.n_features_in_ - n_command)}
