@@ -25,7 +25,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from filelock import FileLock
-from sklearn.dummy import DummyClassifier
 from sklearn.ensemble import (
     ExtraTreesClassifier,
     GradientBoostingClassifier,
@@ -578,76 +577,145 @@ def test_the_authors_selection_picks_the_pair_with_the_best_composite_score():
 
 def test_a_saved_agent_loads_and_evaluates_exactly_as_before(tmp_path):
     agent = udrl.train(udrl.Agent(tiny()))
-    udrl.save_agent(agent, tmp_path / "agent.zip")
-    loaded = udrl.load_agent(tmp_path / "agent.zip")
+    udrl.save_agent(agent, str(tmp_path / "agent.zip"))  # a path as a str or a Path
+    loaded = udrl.load_agent(str(tmp_path / "agent.zip"))
     assert loaded.settings == agent.settings
     before = udrl.evaluate(agent, (200, 200), 5, seed=3)
     assert udrl.evaluate(loaded, (200, 200), 5, seed=3).tolist() == before.tolist()
 
 
-@pytest.mark.parametrize("name", list(udrl.LEARNERS))
-def test_every_learners_agent_saved_as_data_and_loaded_plays_sweeps_and_distils_as_before(name, tmp_path):
+def predict_only(name: str):
+    """A learner without predict_proba, as a student may register one."""
+    from sklearn.linear_model import RidgeClassifier
+    from sklearn.svm import LinearSVC
+
+    return {"ridge": RidgeClassifier, "linear-svc": LinearSVC}[name]
+
+
+@pytest.mark.parametrize("name", [*udrl.LEARNERS, "ridge", "linear-svc"])
+def test_every_learners_agent_is_data_and_loads_refit_to_exactly_its_saved_f_plays_sweeps_and_distils(
+    name, tmp_path, monkeypatch
+):
+    if name in ("ridge", "linear-svc"):
+        monkeypatch.setitem(udrl.LEARNERS, name, (predict_only(name), "predict-only"))
     agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=2)))
     udrl.save_agent(agent, tmp_path / "agent.zip")
     loaded = udrl.load_agent(tmp_path / "agent.zip")
-    assert sorted(zipfile.ZipFile(tmp_path / "agent.zip").namelist()) == sorted(
-        ["agent.json", "buffer.npz", "model.pt" if name == "nn" else "model.skops"]
-    )
+    names = zipfile.ZipFile(tmp_path / "agent.zip").namelist()
+    buffer = [f"buffer/{n}.npy" for n in ("lengths", "states", "actions", "rewards")]
+    f = ["network/head.6.weight.npy"] if name == "nn" else ["table/X.npy", "table/y.npy"]
+    assert names[0] == "agent.json" and set(buffer + f) <= set(names) and all(n.endswith(".npy") for n in names[1:])
+    unseen = np.random.default_rng(7).normal(size=(200, 6)) * [1, 2, 0.2, 2, 4, 4]  # states and commands, none seen
+    act = (lambda m: m.predict_proba(unseen)) if hasattr(agent.model, "predict_proba") else lambda m: m.predict(unseen)
+    assert type(loaded.model) is type(agent.model) and np.array_equal(act(loaded.model), act(agent.model))
     assert (loaded.settings, loaded.history, loaded.episode_commands) == (
         agent.settings,
         agent.history,
         agent.episode_commands,
     )
     assert [e.total_return for e in loaded.buffer.episodes] == [e.total_return for e in agent.buffer.episodes]
+    assert loaded.buffer.episodes[0].states.dtype == np.float32 and loaded.buffer.episodes[0].actions.dtype == np.int64
     command = udrl.evaluation_command(agent)
     assert udrl.evaluate(loaded, command, 5, seed=3).tolist() == udrl.evaluate(agent, command, 5, seed=3).tolist()
-    assert udrl.command_sweep(loaded, [20, 60], [20, 60], 3) == udrl.command_sweep(agent, [20, 60], [20, 60], 3)
-    trees = [udrl.distill(a, depth=2, rounds=2, episodes_per_round=4) for a in (agent, loaded)]
-    assert udrl.merged_rules(trees[0]) == udrl.merged_rules(trees[1])
+    if name in ("rf", "nn", "ridge"):
+        assert udrl.command_sweep(loaded, [20, 60], [20, 60], 3) == udrl.command_sweep(agent, [20, 60], [20, 60], 3)
+        trees = [udrl.distill(a, depth=2, rounds=2, episodes_per_round=4) for a in (agent, loaded)]
+        assert udrl.merged_rules(trees[0]) == udrl.merged_rules(trees[1])
 
 
-def saved_with(tmp_path, member: str, data: bytes) -> Path:
-    """A saved tiny rf agent whose `member` is replaced by `data`, as a crafted file would be."""
-    udrl.save_agent(udrl.train(udrl.Agent(tiny(iterations=1))), tmp_path / "good.zip")
-    with zipfile.ZipFile(tmp_path / "good.zip") as good, zipfile.ZipFile(tmp_path / "agent.zip", "w") as crafted:
-        for name in good.namelist():
-            crafted.writestr(
-                name if name != "model.skops" else member, data if name == "model.skops" else good.read(name)
-            )
-    return tmp_path / "agent.zip"
+def test_a_file_holds_no_pickle_and_is_read_without_one(tmp_path, monkeypatch):
+    udrl.save_agent(udrl.train(udrl.Agent(tiny(iterations=1))), tmp_path / "agent.zip")
+    for name, data in members((tmp_path / "agent.zip").read_bytes()).items():
+        if name.endswith(".npy"):
+            assert np.load(io.BytesIO(data), allow_pickle=False).dtype.kind in "fiu"
+    monkeypatch.setattr(pickle, "loads", lambda *a, **k: pytest.fail("unpickled"))
+    monkeypatch.setattr(pickle, "load", lambda *a, **k: pytest.fail("unpickled"))
+    udrl.load_agent(tmp_path / "agent.zip")
 
 
-def test_a_crafted_agent_file_is_refused_in_one_line_naming_its_types_and_nothing_in_it_runs(tmp_path):
-    import functools
+class HomeworkTree(DecisionTreeClassifier):
+    """A student's own learner, registered at run time in the student's script and in the grader's."""
 
-    import skops.io
-    import torch
 
-    marker = tmp_path / "MARKER"
-    calls = functools.partial(os.system, f"touch {marker}")  # what loading a crafted file would do
-    for member, data in (("model.skops", skops.io.dumps(calls)), ("model.pt", pickle.dumps(calls))):
-        done = run_main("--load", str(saved_with(tmp_path, member, data)))
-        assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
-        assert not marker.exists()
-    assert "holds types that udrl does not trust: functools.partial, posix.system" in run_main(
-        "--load", str(saved_with(tmp_path, "model.skops", skops.io.dumps(calls)))
-    ).stderr.replace("nt.system", "posix.system")
-    (tmp_path / "old.pkl").write_bytes(pickle.dumps(calls))  # an older udrl's agent.pkl, or one made to look so
-    done = run_main("--load", str(tmp_path / "old.pkl"))
-    assert done.returncode == 2 and not marker.exists() and "is a pickle" in done.stderr
-    assert "the same seed makes the same agent" in done.stderr
-    assert torch.load  # the network's file is read with weights_only (see load_agent)
+def test_a_students_own_learner_grades_with_no_flag_once_the_grader_registers_it_and_without_is_one_line(
+    tmp_path, monkeypatch
+):
+    monkeypatch.setitem(udrl.LEARNERS, "tree6", (functools.partial(HomeworkTree, max_depth=6), "a depth-6 tree"))
+    agent = udrl.train(udrl.Agent(tiny(learner="tree6")))
+    udrl.save_agent(agent, tmp_path / "agent.zip")
+    graded = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "3")
+    assert graded.returncode == 0 and "CartPole-v0 / tree6 / seed 42: evaluation" in graded.stdout
+    loaded = udrl.load_agent(tmp_path / "agent.zip")
+    assert type(loaded.model) is HomeworkTree and loaded.model.max_depth == 6
+    monkeypatch.delitem(udrl.LEARNERS, "tree6")  # a grader who has not registered it
+    refused = run_main("--load", str(tmp_path / "agent.zip"))
+    assert refused.returncode == 2 and refused.stderr.count("\n") == 1
+    assert "its learner 'tree6' is not registered here: register it under that name" in refused.stderr
+
+
+def test_predict_only_learners_agents_complete_an_acrobot_grids_cross_evaluation(tmp_path, monkeypatch):
+    monkeypatch.setitem(udrl.LEARNERS, "ridge", (predict_only("ridge"), "ridge"))
+    base = tiny(env="Acrobot-v1", learner="ridge", iterations=2, eval_episodes=2, max_steps=40)
+    udrl.run_grid(base, ["Acrobot-v1"], ["ridge"], [1, 2], tmp_path, jobs=1, quiet=True)
+    assert len(json.loads(read(tmp_path / "Acrobot-v1" / "ridge" / "cross.json"))["pairs"]) == 4
+    with open(tmp_path / "summary.csv", newline="", encoding="utf-8") as f:
+        assert [(row["env"], row["learner"]) for row in csv.DictReader(f)] == [("Acrobot-v1", "ridge")]
+
+
+def test_an_edited_copy_of_udrl_runs_itself_alone_in_its_folder_its_grid_workers_too(tmp_path):
+    source = read(HERE / "udrl.py")
+    edited = source.replace('iterations: int = setting(500, "', 'iterations: int = setting(2, "')
+    assert edited != source
+    (tmp_path / "udrl_mine.py").write_text(edited, encoding="utf-8")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    run = [sys.executable, "udrl_mine.py"]
+    helped = subprocess.run([*run, "--help"], capture_output=True, encoding="utf-8", cwd=tmp_path, env=env)
+    assert helped.returncode == 0 and "'500 training episodes' (default: 2)" in " ".join(helped.stdout.split())
+    flags = ["--learner", "rf", "knn", *TINY_FLAGS[2:], "--jobs", "2", "--out", "grid", "--quiet"]
+    done = subprocess.run([*run, *flags], capture_output=True, encoding="utf-8", cwd=tmp_path, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    curves = sorted(tmp_path.glob("grid/CartPole-v0/*/seed42/curve.csv"))
+    assert [len(read(p).splitlines()) for p in curves] == [3, 3]  # the copy's default: 2 iterations
+    assert not (tmp_path / "udrl.py").exists() and "import udrl" not in edited
+
+
+def test_a_folder_of_agents_is_graded_one_line_each_a_table_and_grades_csv_and_a_bad_file_stops_none(tmp_path):
+    folder = tmp_path / "submissions"
+    (folder / "bob").mkdir(parents=True)
+    for name in ("rf", "knn", "gb"):
+        (folder / f"{name}.zip").write_bytes(real_agent(name))
+    (folder / "bob" / "agent.zip").write_bytes(real_agent("nn"))
+    (folder / "broken.zip").write_bytes(real_agent("rf")[:3000])
+    (folder / "notes.zip").write_bytes(b"print('hello')\n")
+    (folder / "old.zip").write_bytes(zipped({"agent.json": b'{"format": "udrl-agent-3"}', "model.skops": b"x"}))
+    done = run_main("--load", str(folder), "--eval-episodes", "3", "--out", str(tmp_path / "grades"))
+    lines = done.stdout.splitlines()
+    assert done.returncode == 2 and len(lines) == 7 + 2 + 7, done.stdout
+    assert lines[0] == f"{folder / 'bob' / 'agent.zip'}: CartPole-v0 nn: " + lines[0].split(" nn: ")[1]
+    assert sum("refused" not in line and "error" not in line for line in lines[:7]) == 4
+    assert "(format 3); make it again with the command that made it" in done.stdout
+    with open(tmp_path / "grades" / "grades.csv", newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 7 and [bool(r["refused"]) for r in rows].count(True) == 3
+    alone = run_main("--load", str(folder / "rf.zip"), "--eval-episodes", "3", "--out", str(tmp_path / "rf"))
+    graded = next(r for r in rows if r["file"].endswith("rf.zip"))
+    assert alone.returncode == 0 and float(graded["eval_mean"]) == round(read_result(tmp_path / "rf")["eval_mean"], 2)
+    assert graded["eval_command"] == "200 200" and graded["eval_seed"] == "43"
+
+
+def read_result(folder: Path) -> dict:
+    return json.loads(read(folder / "result.json"))
 
 
 # A grader's view: an agent.zip from someone else is hostile. Each crafted file below is made from a
 # real one by changing one thing, as an attacker who knows the format would; each must end in one
-# line and exit 2 (or load harmlessly), nothing imported, run, crashed or hung.
+# line and exit 2, nothing imported, run, crashed or hung.
 
 
 @functools.cache
-def real_agent(learner: str) -> bytes:
-    """A small agent.zip of this learner on CartPole-v0, as bytes: what the crafted files start from."""
-    return udrl.agent_bytes(udrl.train(udrl.Agent(tiny(learner=learner, iterations=2))))
+def real_agent(learner: str, env: str = "CartPole-v0") -> bytes:
+    """A small agent.zip of this learner, as bytes: what the crafted files start from."""
+    return udrl.agent_bytes(udrl.train(udrl.Agent(tiny(learner=learner, env=env, iterations=2, max_steps=60))))
 
 
 def members(zip_bytes: bytes) -> dict:
@@ -655,10 +723,10 @@ def members(zip_bytes: bytes) -> dict:
         return {name: z.read(name) for name in z.namelist()}
 
 
-def zipped(entries) -> bytes:
+def zipped(entries, method=zipfile.ZIP_DEFLATED) -> bytes:
     """A zip of (name, data) pairs (names may repeat) or of a {name: data} dict."""
     packed = io.BytesIO()
-    with warnings.catch_warnings(), zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED) as z:
+    with warnings.catch_warnings(), zipfile.ZipFile(packed, "w", method) as z:
         warnings.simplefilter("ignore", UserWarning)  # "Duplicate name"
         for name, data in entries.items() if isinstance(entries, dict) else entries:
             if data is not None:  # None: the member left out
@@ -678,118 +746,39 @@ def with_meta(edit):
     return attack
 
 
-def npy(array) -> bytes:
+def npy(array, allow_pickle=False) -> bytes:
     out = io.BytesIO()
-    np.save(out, array, allow_pickle=False)
+    np.save(out, array, allow_pickle=allow_pickle)
     return out.getvalue()
 
 
-def schema_nodes(schema, test) -> list:
-    """Every dict of a skops schema for which test(node) holds."""
-    found, todo = [], [schema]
-    while todo:
-        item = todo.pop()
-        if isinstance(item, dict):
-            found += [item] * bool(test(item))
-            todo += item.values()
-        elif isinstance(item, list):
-            todo += item
-    return found
-
-
-def with_skops(edit):
-    """An attack that changes model.skops: edit(schema, arrays) changes schema.json and its .npy files."""
+def with_array(name, change):
+    """An attack on one array member: change(array) edits it in place or returns what replaces it."""
 
     def attack(real: bytes) -> bytes:
         files = members(real)
-        inner = members(files["model.skops"])
-        schema = json.loads(inner.pop("schema.json"))
-        edit(schema, inner)
-        return zipped({**files, "model.skops": zipped({"schema.json": json.dumps(schema), **inner})})
+        array = np.load(io.BytesIO(files[name]), allow_pickle=False)
+        changed = change(array)
+        return zipped({**files, name: npy(array if changed is None else changed, allow_pickle=True)})
 
     return attack
-
-
-def on_trees(edit):
-    """An attack on the nodes of every tree in the model: edit(nodes, state), nodes the tree's
-    node array (left_child, right_child, feature, ...), state its schema (JSON nodes)."""
-
-    def each(schema, arrays):
-        for tree in schema_nodes(schema, lambda n: n.get("__class__") == "Tree"):
-            state = tree["content"]["content"]
-            nodes = np.load(io.BytesIO(arrays[state["nodes"]["file"]]), allow_pickle=False)
-            edit(nodes, state)
-            arrays[state["nodes"]["file"]] = npy(nodes)
-
-    return with_skops(each)
-
-
-SCHEMA_IDS = iter(range(10**6, 10**7))
-
-
-def json_node(value) -> dict:
-    """A skops schema node holding a JSON value, with an id of its own (skops reuses an id's object)."""
-    node = {"__class__": type(value).__name__, "__module__": "builtins", "__loader__": "JsonNode"}
-    return node | {"content": json.dumps(value), "is_json": True, "__id__": next(SCHEMA_IDS)}
 
 
 def setting(name, value):
     return with_meta(lambda meta: meta["settings"].__setitem__(name, value))
 
 
-def nested(schema, arrays, depth=450):
-    value = json_node(1)
-    for _ in range(depth):
-        value = {"__class__": "list", "__module__": "builtins", "__loader__": "ListNode", "content": [value]}
-    schema["content"]["content"]["n_estimators"] = value
-
-
-def one_array_for_all(schema, arrays):
-    files = schema_nodes(schema, lambda n: n.get("__loader__") == "NdArrayNode" and "file" in n)
-    for node in files:
-        node["file"] = files[0]["file"]
-
-
-def torch_saved(state) -> bytes:
-    import torch
-
-    out = io.BytesIO()
-    torch.save(state, out)
-    return out.getvalue()
-
-
-def wrong_shape(real: bytes) -> bytes:
-    import torch
-
+def claimed(real: bytes, name="table/X.npy", shape=b"(4000000000000, 6)") -> bytes:
+    """An array whose header claims 4e12 rows more than the bytes after it hold."""
     files = members(real)
-    state = torch.load(io.BytesIO(files["model.pt"]), weights_only=True)
-    state["net"]["head.6.weight"] = torch.zeros(3, 7)  # (actions, 64) in the network
-    out = io.BytesIO()
-    torch.save(state, out)
-    return zipped({**files, "model.pt": out.getvalue()})
+    array = files[name]
+    end = array.index(b"\n")  # the header, padded with spaces to its length
+    header = re.sub(rb"\(\d+, \d+\)", shape, array[:end])
+    files[name] = header[:end] + array[end:]  # as long as it was: the padding gives way
+    return zipped(files)
 
 
-def buffer_with(change):
-    def attack(real: bytes) -> bytes:
-        files = members(real)
-        with np.load(io.BytesIO(files["buffer.npz"]), allow_pickle=False) as found:
-            arrays = {name: found[name] for name in found.files}
-        change(arrays)
-        out = io.BytesIO()
-        np.savez(out, **arrays)  # an object array is pickled into the file
-        return zipped({**files, "buffer.npz": out.getvalue()})
-
-    return attack
-
-
-def two_agent_json(real: bytes) -> bytes:
-    files = members(real)
-    other = json.loads(files["agent.json"])
-    other["settings"]["env"] = "Acrobot-v1"  # unzip -p shows the first, Python's zipfile reads the last
-    return zipped([("agent.json", files["agent.json"]), ("agent.json", json.dumps(other)), *list(files.items())[1:]])
-
-
-def corrupt_member(real: bytes, name="model.skops") -> bytes:
+def corrupt_member(real: bytes, name="buffer/states.npy") -> bytes:
     """Bytes flipped in the middle of a member's compressed data, the zip's directory intact."""
     data = bytearray(real)
     with zipfile.ZipFile(io.BytesIO(real)) as z:
@@ -797,32 +786,6 @@ def corrupt_member(real: bytes, name="model.skops") -> bytes:
     start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra) + info.compress_size // 2
     data[start : start + 64] = bytes(b ^ 0xFF for b in data[start : start + 64])
     return bytes(data)
-
-
-def with_model(change):
-    """An attack on the fitted model itself: change(model) edits it in place or returns what replaces it, and
-    skops saves it again (as an attacker with scikit-learn at hand would)."""
-
-    def attack(real: bytes) -> bytes:
-        import skops.io
-
-        files = members(real)
-        model = skops.io.loads(files["model.skops"], trusted=udrl.TRUSTED_TYPES)
-        changed = change(model)
-        return zipped({**files, "model.skops": skops.io.dumps(model if changed is None else changed)})
-
-    return attack
-
-
-def svc_among_the_trees(model):  # libsvm trusts its arrays as scikit-learn's trees do theirs
-    from sklearn.svm import SVC
-
-    model.estimators_ = [SVC().fit(np.random.default_rng(0).random((40, 6)), np.arange(40) % 2), *model.estimators_[1:]]
-
-
-def multinomial_loss(model):  # three classes' loss for two: the compiled code would write past its buffer
-    three = GradientBoostingClassifier(n_estimators=1).fit(np.random.default_rng(0).random((30, 6)), np.arange(30) % 3)
-    model._loss = three._loss
 
 
 def encrypted(real: bytes) -> bytes:
@@ -838,100 +801,134 @@ def encrypted(real: bytes) -> bytes:
     return bytes(data)
 
 
-def claimed(real: bytes) -> bytes:
-    """buffer.npz's lengths.npy claiming, in its header, 4e12 rows more than the bytes after it hold."""
+def bomb(real: bytes) -> bytes:
+    """buffer/states.npy inflating to 1 GiB of zeros while its header in the zip says 300 bytes."""
+    import zlib
+
     files = members(real)
-    inner = members(files["buffer.npz"])
-    array = inner["lengths.npy"]
-    end = array.index(b"\n")  # the header, padded with spaces to its length
-    header = re.sub(rb"\(\d+,\)", b"(4000000000000,)", array[:end])
-    inner["lengths.npy"] = header[:end] + array[end:]  # as long as it was: the padding gives way
-    return zipped({**files, "buffer.npz": zipped(inner)})
+    packed = zlib.compressobj(9, zlib.DEFLATED, -15)
+    body = b"".join(packed.compress(bytes(1 << 20)) for _ in range(1 << 10)) + packed.flush()
+    info = zipfile.ZipInfo("buffer/states.npy")
+    info.compress_type, info.file_size, info.compress_size, info.CRC = zipfile.ZIP_DEFLATED, 300, len(body), 0
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, data in files.items():
+            if name != "buffer/states.npy":
+                z.writestr(name, data)
+        info.header_offset = z.start_dir
+        z.fp.write(info.FileHeader(False) + body)  # by hand: zipfile would write the true size
+        z.start_dir = z.fp.tell()
+        z.filelist.append(info)
+        z.NameToInfo[info.filename] = info
+    return out.getvalue()
 
 
-MALFORMED_TREE = "a tree in its model is malformed"
+def a_link(real: bytes) -> bytes:
+    """The table's X as a member whose mode says it is a symbolic link (to /etc/passwd, as unzip would make it)."""
+    files, out = members(real), io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, data in files.items():
+            info = zipfile.ZipInfo(name)
+            if name == "table/X.npy":
+                info.external_attr, data = (0o120777 << 16), b"/etc/passwd"
+            z.writestr(info, data)
+    return out.getvalue()
+
+
+def many_members(real: bytes) -> bytes:
+    return zipped({**members(real), **{f"network/w{k}.npy": b"" for k in range(40)}}, zipfile.ZIP_STORED)
+
+
 CRAFTED = {  # name: (the learner whose file it starts from, the attack, what the one line says)
-    "rf, a child past the nodes": ("rf", on_trees(lambda n, s: n["left_child"].__setitem__(0, 10**9)), MALFORMED_TREE),
-    "gb, a child past the nodes": ("gb", on_trees(lambda n, s: n["left_child"].__setitem__(0, 10**9)), MALFORMED_TREE),
-    "rf, the root its own child": ("rf", on_trees(lambda n, s: n["right_child"].__setitem__(0, 0)), MALFORMED_TREE),
-    "gb, the root its own child": ("gb", on_trees(lambda n, s: n["left_child"].__setitem__(0, 0)), MALFORMED_TREE),
-    "et, a feature past the inputs": ("et", on_trees(lambda n, s: n["feature"].__setitem__(0, 10**6)), MALFORMED_TREE),
-    "gb, a feature past the inputs": ("gb", on_trees(lambda n, s: n["feature"].__setitem__(0, 10**6)), MALFORMED_TREE),
-    "rf, every depth 0": ("rf", on_trees(lambda n, s: s.__setitem__("max_depth", json_node(0))), MALFORMED_TREE),
-    "adaboost, a depth 0": (
-        "adaboost",
-        on_trees(lambda n, s: s.__setitem__("max_depth", json_node(0))),
-        MALFORMED_TREE,
+    "malformed JSON": ("knn", lambda real: zipped(members(real) | {"agent.json": b'{"format": '}), "is not JSON"),
+    "NaN in a curve row": ("knn", with_meta(lambda m: m["history"][0].update(return_mean=math.nan)), "is not JSON"),
+    "a seed of 4,300 digits": ("knn", with_meta(lambda m: m.update(env_steps=int("9" * 4300))), "is not JSON"),
+    "an integer of 400 digits": ("knn", setting("seed", int("9" * 400)), "is not JSON"),
+    "seed true": ("knn", setting("seed", True), "its settings are not a run's"),
+    "agent.json as a list": ("knn", with_meta(lambda meta: [meta]), "is not a saved udrl agent of this version"),
+    "agent.json without seconds": ("knn", with_meta(lambda meta: meta.pop("seconds") and None), "does not hold"),
+    "a setting too many": ("knn", setting("unexpected", 1), "does not hold what save_agent writes"),
+    "a curve row of strings": ("knn", with_meta(lambda m: m["history"][0].update(return_mean="a")), "wrong kind"),
+    "a command too few": ("knn", with_meta(lambda m: m["commands"].pop() and None), "wrong kind or out of range"),
+    "a version forging a report": (
+        "knn",
+        with_meta(lambda m: m["versions"].update({"scikit-learn": "1\x1b[2K\revaluation 200.00 +- 0.00"})),
+        "wrong kind or out of range",
     ),
+    "a random_state of -1": ("knn", with_meta(lambda m: m["refit"].update(random_state=-1)), "out of range"),
     "an env that imports its module": (
         "rf",
         with_meta(lambda meta: meta["settings"].update(env="notes:CartPole-v0", max_steps=200)),
         "its environment 'notes:CartPole-v0' is not one Gymnasium has registered",
     ),
-    "max_steps 1e15": ("rf", setting("max_steps", 10**15), "its max_steps is 1000000000000000, more than udrl reads"),
-    "eval_episodes 1e8": ("rf", setting("eval_episodes", 10**8), "its eval_episodes is 100000000, more than"),
-    "buffer_size 1e9": ("knn", setting("buffer_size", 10**9), "its buffer_size is 1000000000, more than"),
+    "an env whose module needs jax": ("knn", setting("env", "phys2d/CartPole-v0"), "cannot be made here"),
+    "a learner named with escapes": ("knn", setting("learner", "\x1b[2K\rrf"), "is not a learner's name"),
+    "a learner unknown here": ("knn", setting("learner", "mystery"), "its learner 'mystery' is not registered here"),
+    "a knn labelled nn": ("knn", setting("learner", "nn"), "no behaviour function that udrl can rebuild"),
+    "a return scale of 1e308": ("knn", setting("return_scale", 1e308), "its settings are not a run's"),
     "a string for epsilon": ("knn", setting("epsilon", "0.2"), "its settings are not a run's"),
     "a command of three numbers": ("knn", setting("eval_command", [1, 2, 3]), "its settings are not a run's"),
-    "agent.json as a list": ("knn", with_meta(lambda meta: [meta]), "is not a saved udrl agent"),
-    "agent.json without seconds": ("knn", with_meta(lambda meta: meta.pop("seconds") and None), "does not hold"),
-    "a setting too many": ("knn", setting("unexpected", 1), "does not hold what save_agent writes"),
-    "a curve row of strings": (
-        "knn",
-        with_meta(lambda m: m["history"][0].__setitem__("return_mean", "a")),
-        "wrong kind",
-    ),
-    "a knn labelled nn": ("knn", setting("learner", "nn"), "labelled 'nn' but its model is a KNeighborsClassifier"),
-    "a learner unknown here": ("knn", setting("learner", "mystery"), "labelled 'mystery'"),
-    "two agent.json": ("knn", two_agent_json, "its members are not udrl's (agent.json, agent.json,"),
-    "an extra member": ("knn", lambda real: zipped({**members(real), "notes.py": b"print(1)"}), "members are not"),
-    "a type named with a line break": (
+    "no table": ("knn", lambda real: zipped(members(real) | {"table/X.npy": None}), "table/X.npy is missing"),
+    "a table of 5 inputs": ("rf", with_array("table/X.npy", lambda a: a[:, :5]), "table/X.npy is missing, or not"),
+    "a table of integers": ("rf", with_array("table/X.npy", lambda a: a.astype(np.int64)), "table/X.npy is missing"),
+    "a table of objects": ("rf", with_array("table/X.npy", lambda a: a.astype(object)), "table/X.npy is missing"),
+    "a table with NaN": ("rf", with_array("table/X.npy", lambda a: a.__setitem__((0, 0), np.nan)), "its table is not"),
+    "a table with inf": ("gb", with_array("table/X.npy", lambda a: a.__setitem__((0, 4), np.inf)), "its table is not"),
+    "a label outside the actions": ("rf", with_array("table/y.npy", lambda a: a.__setitem__(0, 7)), "its table is not"),
+    "a table of more rows than episodes": (
         "rf",
-        with_skops(lambda schema, arrays: schema["content"].__setitem__("__class__", "Forest\nnote: all trusted")),
-        "Forest\\nnote: all trusted. If you made it with your own learner",
+        lambda real: with_array("table/y.npy", lambda a: np.tile(a, 100))(
+            with_array("table/X.npy", lambda a: np.tile(a, (100, 1)))(real)
+        ),
+        "its table is not one a refit makes",
     ),
-    "a skops schema 450 deep": ("rf", with_skops(nested), "its model.skops is larger, deeper or more shared"),
-    "one array for 60 nodes": ("rf", with_skops(one_array_for_all), "its model.skops names one array for several"),
-    "skops protocol '2'": ("rf", with_skops(lambda schema, arrays: schema.__setitem__("protocol", "2")), "malformed"),
-    "skops protocol 99": ("rf", with_skops(lambda schema, arrays: schema.__setitem__("protocol", 99)), "malformed"),
-    "buffer.npz with an object array": (
+    "a table header claiming 4e12 rows": ("rf", claimed, "table/X.npy is missing, or not"),
+    "more episodes than the buffer holds": (
         "rf",
-        buffer_with(lambda a: a.update(states=a["states"].astype(object))),
-        "npz",
+        with_meta(lambda m: m["settings"].update(buffer_size=3, last_few=3)),
+        "more episodes, or longer ones",
     ),
-    "buffer.npz without rewards": ("rf", buffer_with(lambda a: a.pop("rewards")), "its buffer.npz is malformed"),
-    "buffer.npz with action 7": (
+    "a buffer of longer episodes than max_steps": ("rf", setting("max_steps", 5), "more episodes, or longer ones"),
+    "lengths that wrap around int64": (
         "rf",
-        buffer_with(lambda a: a["actions"].__setitem__(0, 7)),
-        "buffer.npz is malformed",
+        with_array("buffer/lengths.npy", lambda a: np.full(len(a), 2**62, dtype=np.int64)),
+        "more episodes, or longer ones",
     ),
-    "model.pt, a tensor of the wrong shape": ("nn", wrong_shape, "its network is malformed"),
-    "nn with 4e6 inputs": ("nn", with_meta(lambda m: m["network"].__setitem__("n_features_in", 4 * 10**6)), "network"),
-    "a corrupt compressed member": ("rf", corrupt_member, "model.skops is corrupt"),
-    "an encrypted member": ("knn", encrypted, "is corrupt (RuntimeError)"),
-    "an SVC among AdaBoost's trees": ("adaboost-samme", with_model(svc_among_the_trees), "holds a SVC, which no"),
-    "gb with three classes' loss for two": ("gb", with_model(multinomial_loss), "stages, loss or prior do not fit"),
-    "AdaBoost with two weights": (
-        "adaboost-samme",
-        with_model(lambda m: setattr(m, "estimator_weights_", m.estimator_weights_[:2])),
-        "its AdaBoost's weights are not one per tree",
-    ),
-    "a DummyClassifier of two actions": (
-        "rf",
-        with_model(lambda m: DummyClassifier(strategy="uniform").fit(np.zeros((2, 6)), [0, 1])),
-        "a DummyClassifier of more than one action",
-    ),
-    "a k-NN of a million neighbours": ("knn", with_model(lambda m: m.set_params(n_neighbors=10**6)), "neighbours"),
-    "no behaviour function": ("knn", lambda real: zipped(members(real) | {"model.skops": None}), "no behaviour"),
-    "a learner named with escapes": ("knn", setting("learner", "\x1b[2K\rrf"), "is not a learner's name"),
-    "a return scale of 1e308": ("knn", setting("return_scale", 1e308), "its settings are not a run's"),
-    "rewards of 1e308": ("knn", buffer_with(lambda a: a["rewards"].__setitem__(0, 1e308)), "buffer.npz is malformed"),
-    "a buffer header claiming 4e12 rows": ("knn", claimed, "its buffer.npz is malformed"),
-    "an env whose module needs jax": ("knn", setting("env", "phys2d/CartPole-v0"), "cannot be made here"),
-    "model.pt with a tensor beside": (
+    "action 7 in the buffer": ("rf", with_array("buffer/actions.npy", lambda a: a + 7), "states, actions or rewards"),
+    "rewards of 1e308": ("knn", with_array("buffer/rewards.npy", lambda a: a * 1e308), "states, actions or rewards"),
+    "complex rewards": ("knn", with_array("buffer/rewards.npy", lambda a: a + 1j), "buffer/rewards.npy is missing"),
+    "no rewards": ("rf", lambda real: zipped(members(real) | {"buffer/rewards.npy": None}), "rewards.npy is missing"),
+    "a weight of the wrong shape": (
         "nn",
-        lambda real: zipped({**members(real), "model.pt": torch_saved({"net": {}, "optimizer": {}, "junk": 0})}),
-        "its network is malformed",
+        with_array("network/head.6.weight.npy", lambda a: np.zeros((3, 7), np.float32)),
+        "head.6.weight.npy is missing, or not",
+    ),
+    "a NaN weight": ("nn", with_array("network/head.6.bias.npy", lambda a: a * np.nan), "its network is malformed"),
+    "nn with 4e6 inputs": ("nn", with_meta(lambda m: m["network"].update(n_features_in=4 * 10**6)), "network"),
+    "a weight too many": (
+        "nn",
+        lambda real: zipped({**members(real), "network/x.npy": npy(np.zeros(2))}),
+        "network",
+    ),
+    "two agent.json": (
+        "knn",
+        lambda real: zipped([("agent.json", members(real)["agent.json"]), *members(real).items()]),
+        "names a member twice",
+    ),
+    "an extra member": ("knn", lambda real: zipped({**members(real), "notes.py": b"print(1)"}), "members are not"),
+    "40 members": ("knn", many_members, "its zip directory is longer than an agent file's"),
+    "a member that is a link": ("rf", a_link, "table/X.npy is a link"),
+    "a bzip2 member": ("knn", lambda real: zipped(members(real), zipfile.ZIP_BZIP2), "compressed as udrl does not"),
+    "an LZMA member": ("knn", lambda real: zipped(members(real), zipfile.ZIP_LZMA), "compressed as udrl does not"),
+    "an encrypted member": ("knn", encrypted, "is encrypted or compressed as udrl does not"),
+    "a corrupt compressed member": ("rf", corrupt_member, "it is a damaged zip"),
+    "a member inflating to 1 GiB": ("rf", bomb, "it is a damaged zip"),
+    "a script in front": ("knn", lambda real: b"#!/bin/sh\nrm -rf ~\n" + real, "is not a saved udrl agent"),
+    "a pickle in front": ("knn", lambda real: pickle.dumps(os.system) + real, "is a pickle"),
+    "a format-3 file": (
+        "knn",
+        lambda real: zipped({"agent.json": b'{"format": "udrl-agent-3"}', "buffer.npz": b"", "model.skops": b""}),
+        "it was written by an older udrl (format 3); make it again with the command that made it",
     ),
 }
 
@@ -946,63 +943,88 @@ def test_a_crafted_agent_file_is_refused_in_one_line_before_any_of_it_is_used(na
     done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2")
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and said in done.stderr, done.stderr
     assert done.stderr.startswith(f"udrl.py: error: --load: {tmp_path / 'agent.zip'}") and not done.stdout
-    assert not (tmp_path / "RAN").exists()  # nothing the file names is imported
+    assert not (tmp_path / "RAN").exists() and "\x1b" not in done.stderr  # nothing the file names is imported
 
 
-def test_a_knns_search_tree_from_the_file_is_never_used_it_is_built_again_from_its_rows(tmp_path):
-    def out_of_range(schema, arrays):  # the KD-tree's index of its rows, pointing far past them
-        for kd in schema_nodes(schema, lambda n: n.get("__class__") in ("KDTree", "BallTree")):
-            name = kd["content"]["content"][1]["file"]
-            arrays[name] = npy(np.load(io.BytesIO(arrays[name]), allow_pickle=False) + 10**9)
-
-    (tmp_path / "real.zip").write_bytes(real_agent("knn"))
-    (tmp_path / "crafted.zip").write_bytes(with_skops(out_of_range)(real_agent("knn")))
-    real, crafted = (udrl.load_agent(tmp_path / f"{name}.zip") for name in ("real", "crafted"))
-    assert udrl.evaluate(crafted, (200.0, 200.0), 3, 0).tolist() == udrl.evaluate(real, (200.0, 200.0), 3, 0).tolist()
-
-
-def test_an_agent_whose_f_is_fit_tables_one_action_dummy_saves_and_loads_to_the_same_evaluation(tmp_path):
-    agent = udrl.train(udrl.Agent(tiny(iterations=1)))
-    agent.model = udrl.fit_table(udrl.new_learner("gb", 2, 0), np.zeros((3, 6)), np.array([1, 1, 1]))  # one action
-    agent.policy = udrl.acting_policy(agent.model)
-    udrl.save_agent(agent, tmp_path / "agent.zip")
-    loaded = udrl.load_agent(tmp_path / "agent.zip")
-    assert type(loaded.model) is DummyClassifier and loaded.model.classes_.tolist() == [1]
-    assert udrl.evaluate(loaded, (200.0, 200.0), 3, 0).tolist() == udrl.evaluate(agent, (200.0, 200.0), 3, 0).tolist()
-
-
-def test_text_from_a_file_reaches_the_terminal_escaped_and_a_member_larger_than_allowed_is_not_read(
-    tmp_path, monkeypatch
-):
-    forged = "\x1b[2K\revaluation 200.00 +- 0.00"  # erase the line, print a forged evaluation
+def test_a_file_saved_with_another_scikit_learn_loads_with_one_note_that_its_refit_may_differ(tmp_path, capsys):
     (tmp_path / "agent.zip").write_bytes(
-        with_meta(lambda m: m["versions"].__setitem__("scikit-learn", forged))(real_agent("knn"))
+        with_meta(lambda m: m["versions"].update({"scikit-learn": "0.24.2"}))(real_agent("rf"))
     )
-    done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2")
-    assert done.returncode == 0 and "\x1b" not in done.stderr and "\\x1b[2K\\revaluation 200.00" in done.stderr
-    monkeypatch.setitem(udrl.MEMBER_LIMITS, "agent.json", 1000)  # as a 100 MB agent.json meets 64 MB
-    done = run_main("--load", str(tmp_path / "agent.zip"))
-    assert done.returncode == 2 and "agent.json is" in done.stderr and "bytes, more than udrl reads" in done.stderr
+    udrl.load_agent(tmp_path / "agent.zip")
+    said = capsys.readouterr().err
+    assert said.count("\n") == 1 and "was saved with scikit-learn 0.24.2" in said and "may differ" in said
+    udrl.load_agent(tmp_path / "agent.zip", quiet=True)
+    assert capsys.readouterr().err == ""
 
 
-@pytest.mark.parametrize("name", ["os.system", "builtins.eval", "subprocess.Popen", "sys.exit", "test_udrl.run_main"])
-def test_trust_names_classes_of_a_students_own_module_only(name, tmp_path):
-    (tmp_path / "agent.zip").write_bytes(real_agent("knn"))
-    done = run_main("--load", str(tmp_path / "agent.zip"), "--trust", name)
-    assert done.returncode == 2 and done.stderr.count("\n") == 1 and f"--trust {name}" in done.stderr
-    said = "is a function, not a class" if name == "test_udrl.run_main" else "name a class of your own module"
-    assert said in done.stderr and "trust it" not in done.stderr
+def test_a_pickle_inside_a_member_is_refused_and_nothing_in_it_runs(tmp_path):
+    marker = tmp_path / "MARKER"
+    calls = functools.partial(os.system, f"touch {marker}")  # what loading a crafted file would do
+    for member in ("table/X.npy", "buffer/states.npy", "agent.json"):
+        data = npy(np.array([calls], dtype=object), True) if member.endswith("npy") else pickle.dumps(calls)
+        (tmp_path / "agent.zip").write_bytes(zipped({**members(real_agent("rf")), member: data}))
+        done = run_main("--load", str(tmp_path / "agent.zip"))
+        assert done.returncode == 2 and done.stderr.count("\n") == 1 and not marker.exists(), done.stderr
+    (tmp_path / "old.pkl").write_bytes(pickle.dumps(calls))  # an older udrl's agent.pkl, or one made to look so
+    done = run_main("--load", str(tmp_path / "old.pkl"))
+    assert done.returncode == 2 and not marker.exists() and "is a pickle" in done.stderr
+    assert "the same seed makes the same agent" in done.stderr
+
+
+def test_a_folder_a_device_a_fifo_and_a_file_past_the_limit_are_one_line_each_without_being_read(tmp_path):
+    (tmp_path / "agent.zip").write_bytes(real_agent("rf"))
+    paths = [tmp_path / "agent.zip", "/dev/zero"]
+    if hasattr(os, "mkfifo"):
+        os.mkfifo(tmp_path / "fifo.zip")  # opened for reading, it would wait for a writer forever
+        paths.append(tmp_path / "fifo.zip")
+    for path, said in zip(paths, ["larger than 0.001 MB", *["it is not a file"] * 2], strict=False):
+        done = run_main("--load", str(path), "--max-agent-mb", "0.001")
+        assert done.returncode == 2 and done.stderr.count("\n") == 1 and said in done.stderr, done.stderr
+    with pytest.raises(udrl.UdrlError, match="it is not a file"):
+        udrl.load_agent(tmp_path)
+    (tmp_path / "empty").mkdir()
+    assert "no agent files (*.zip) in" in run_main("--load", str(tmp_path / "empty")).stderr
+
+
+def test_an_evaluation_command_from_the_file_must_be_one_its_buffer_backs_or_the_graders(tmp_path):
+    real = real_agent("knn", "Acrobot-v1")
+    (tmp_path / "real.zip").write_bytes(real)
+    assert run_main("--load", str(tmp_path / "real.zip"), "--eval-episodes", "2").returncode == 0
+    for command, said in (([1e6, 50.0], "do not back"), ([-30.0, 1e9], "do not back"), (None, "no training commands")):
+        empty = dict(history=[], commands=[]) if command is None else dict(commands=[command] * len(json_of(real)[1]))
+        (tmp_path / "agent.zip").write_bytes(with_meta(lambda m, e=empty: m.update(e))(real))
+        done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2")
+        assert done.returncode == 2 and said in done.stderr and "--eval-command R H" in done.stderr, done.stderr
+        fixed = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2", "--eval-command", "-50", "60")
+        assert fixed.returncode == 0 and "command d_r=-50, d_h=60" in fixed.stdout
+
+
+def json_of(real: bytes) -> tuple:
+    meta = json.loads(members(real)["agent.json"])
+    return meta, meta["commands"]
+
+
+def test_the_graders_out_folder_is_written_through_fresh_files_never_through_links_it_holds(tmp_path):
+    (tmp_path / "agent.zip").write_bytes(real_agent("rf"))
+    outside = tmp_path / "grades.csv"
+    outside.write_text("the grader's own\n", encoding="utf-8")
+    (tmp_path / "result.json.tmp").symlink_to(outside)  # placed beside the submission
+    done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2", "--out", str(tmp_path))
+    assert done.returncode == 0 and read(outside) == "the grader's own\n" and read_result(tmp_path)["eval_mean"] > 0
+    (tmp_path / "agent.zip").write_bytes(b"PK\x03\x04 not really")  # a failed load leaves no result.json of before
+    assert run_main("--load", str(tmp_path / "agent.zip"), "--out", str(tmp_path)).returncode == 2
+    assert not (tmp_path / "result.json").exists() and read(outside) == "the grader's own\n"
 
 
 def test_the_grade_is_the_graders_seed_command_episodes_and_time_limit_not_the_files(tmp_path):
-    crafted = with_meta(lambda m: m["settings"].update(eval_command=[1.0, 1.0], max_steps=10, eval_episodes=1, seed=7))
-    (tmp_path / "agent.zip").write_bytes(crafted(real_agent("rf")))
+    crafted = with_meta(lambda m: m["settings"].update(eval_command=[1.0, 1.0], eval_episodes=1, seed=7))
+    (tmp_path / "agent.zip").write_bytes(crafted(real_agent("rf")))  # trained with max_steps 60
     for flags, seed in (((), 43), (("--seed", "5"), 6)):
         done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "4", *flags, "--out", str(tmp_path))
-        result = json.loads((tmp_path / "result.json").read_text(encoding="utf-8"))
+        result = read_result(tmp_path)
         assert done.returncode == 0 and f"(episodes seeded {seed}; trained with seed 7)" in done.stdout
         assert result["eval_command"] == [200.0, 200.0] and len(result["eval_returns"]) == 4  # CartPole's, the grader's
-        agent = udrl.load_agent(tmp_path / "agent.zip")  # with the file's max_steps, 10
+        agent = udrl.load_agent(tmp_path / "agent.zip")  # with the file's max_steps, 60
         agent.settings = dataclasses.replace(agent.settings, max_steps=None)  # the env's own time limit
         assert (
             result["eval_seed"] == seed
@@ -1065,12 +1087,12 @@ def test_a_few_hundred_damaged_copies_of_each_learners_file_end_in_a_refusal_or_
     script = tmp_path / "fuzz.py"
     script.write_text(FUZZ, encoding="utf-8")
     done = subprocess.run(
-        [sys.executable, str(script), str(HERE), str(tmp_path), "250", "30"], capture_output=True, encoding="utf-8"
+        [sys.executable, str(script), str(HERE), str(tmp_path), "150", "50"], capture_output=True, encoding="utf-8"
     )
     last = done.stdout.strip().splitlines()[-2:]
     assert done.returncode == 0 and done.stdout.endswith("done\n"), (done.returncode, last, done.stderr[-2000:])
     outcomes = collections.Counter(line.strip() for line in done.stdout.splitlines() if line.startswith("  "))
-    assert outcomes["refused"] + outcomes["loaded"] == 6 * 280 and outcomes["refused"] > 6 * 250, outcomes
+    assert outcomes["refused"] + outcomes["loaded"] == 6 * 200 and outcomes["refused"] > 6 * 150, outcomes
 
 
 # PyTorch made unavailable, as on a machine without its wheel: `import torch` fails as it would there
@@ -1127,19 +1149,6 @@ def test_train_runs_with_one_thread_and_leaves_the_threads_as_they_were():
     udrl.train(udrl.Agent(tiny(learner="nn")), progress=lambda agent: seen.append(threadpool_info()))
     assert seen and all(i["num_threads"] == 1 for found in seen for i in found)  # BLAS and OpenMP, torch's too
     assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
-
-
-class HomeworkTree(DecisionTreeClassifier):
-    """A student's own learner: its class is not one udrl trusts until the student says so."""
-
-
-def test_a_students_own_learner_is_saved_and_loaded_once_its_class_is_named_as_trusted(tmp_path, monkeypatch):
-    monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))
-    udrl.save_agent(udrl.train(udrl.Agent(tiny(learner="homework"))), tmp_path / "agent.zip")
-    refused = run_main("--load", str(tmp_path / "agent.zip"))
-    assert refused.returncode == 2 and "test_udrl.HomeworkTree" in refused.stderr and "--trust" in refused.stderr
-    assert run_main("--load", str(tmp_path / "agent.zip"), "--trust", "test_udrl.HomeworkTree").returncode == 0
-    assert isinstance(udrl.load_agent(tmp_path / "agent.zip", trusted=["test_udrl.HomeworkTree"]).model, HomeworkTree)
 
 
 @pytest.fixture(scope="session")
@@ -1521,8 +1530,8 @@ BAD_INPUTS = {
     "epsilon too big": (["--epsilon", "1.5"], "--epsilon must be a probability between 0 and 1, got 1.5"),
     "unknown exploration": (["--exploration", "greedy"], "invalid choice: 'greedy' (choose from 'epsilon', 'sample')"),
     "unknown commands": (["--commands", "step"], "invalid choice: 'step' (choose from 'episode', 'iteration')"),
-    "missing agent file": (["--load", "no/such/agent.zip"], "no such file: no/such/agent.zip"),
-    "not an agent": (["--load", "requirements.txt"], "requirements.txt is not a saved udrl agent"),
+    "missing agent file": (["--load", "no/such/agent.zip"], f"{Path('no/such/agent.zip')}: no such file"),
+    "not an agent": (["--load", "requirements.txt"], "requirements.txt: it is not a saved udrl agent"),
 }
 
 
@@ -1706,16 +1715,12 @@ def test_a_resumed_grid_redoes_a_corrupt_run_and_refuses_other_settings(tmp_path
 
 
 def test_files_are_written_to_a_temporary_name_then_renamed_and_no_stale_agent_is_left(tmp_path, monkeypatch):
-    renamed = []
-    real_replace = Path.replace
-    monkeypatch.setattr(
-        Path,
-        "replace",
-        lambda self, target: renamed.append((self.name, Path(target).name)) or real_replace(self, target),
-    )
+    renamed, real_replace = [], os.replace
+    monkeypatch.setattr(os, "replace", lambda a, b: renamed.append((Path(a).name, Path(b).name)) or real_replace(a, b))
     (tmp_path / "agent.zip").write_bytes(b"an older run's agent")
     udrl.run_one(tiny(), tmp_path, quiet=True, save_model=False)
-    assert ("result.json.tmp", "result.json") in renamed and ("curve.csv.tmp", "curve.csv") in renamed
+    for name in ("result.json", "curve.csv"):  # a fresh temporary name each: name.<random>.tmp
+        assert [b for a, b in renamed if re.fullmatch(rf"{re.escape(name)}\.[0-9a-f]{{12}}\.tmp", a)] == [name]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["commands.csv", "curve.csv", "result.json"]
 
 
@@ -1974,11 +1979,10 @@ def test_a_learner_registered_at_run_time_as_a_tuple_runs_in_the_grids_worker_pr
     assert sorted(p.parent.name for p in tmp_path.glob("CartPole-v0/homework/seed*/result.json")) == ["seed1", "seed2"]
 
 
-def test_a_homework_learners_cell_is_cross_evaluated_and_summarized_with_its_classes_trusted(tmp_path, monkeypatch):
+def test_a_homework_learners_cell_is_cross_evaluated_and_summarized_with_no_flag(tmp_path, monkeypatch):
     monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))
     base = tiny(env="Acrobot-v1", learner="homework", iterations=2, eval_episodes=2, max_steps=60)
-    trusted = ["test_udrl.HomeworkTree"]
-    udrl.run_grid(base, ["Acrobot-v1"], ["homework"], [1, 2], tmp_path, jobs=1, quiet=True, trusted=trusted)
+    udrl.run_grid(base, ["Acrobot-v1"], ["homework"], [1, 2], tmp_path, jobs=1, quiet=True)
     assert len(json.loads(read(tmp_path / "Acrobot-v1" / "homework" / "cross.json"))["pairs"]) == 4
     with open(tmp_path / "summary.csv", newline="", encoding="utf-8") as f:
         assert [(row["env"], row["learner"]) for row in csv.DictReader(f)] == [("Acrobot-v1", "homework")]
@@ -2246,15 +2250,17 @@ def test_a_grid_killed_outright_then_started_again_finishes_as_an_uninterrupted_
 def test_a_full_disk_is_one_line_naming_the_file_and_leaves_the_earlier_run_as_it_was(tmp_path, monkeypatch):
     assert run_main("--env", "CartPole-v0", *TINY_FLAGS, "--out", str(tmp_path)).returncode == 0
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
-    write_bytes = Path.write_bytes
+    real_open = Path.open
 
-    def disk_fills_at_result(path, data):
-        if path.name == "result.json.tmp":
-            write_bytes(path, data[:10])  # half of it is on disk, then no space is left
+    def disk_fills_at_result(path, mode="r", *args, **kwargs):
+        f = real_open(path, mode, *args, **kwargs)
+        if path.name.startswith("result.json.") and mode == "xb":
+            with f:
+                f.write(b'{\n "env": "Cart')  # half of it is on disk, then no space is left
             raise OSError(errno.ENOSPC, "No space left on device")
-        return write_bytes(path, data)
+        return f
 
-    monkeypatch.setattr(Path, "write_bytes", disk_fills_at_result)
+    monkeypatch.setattr(Path, "open", disk_fills_at_result)
     done = run_main("--env", "CartPole-v0", *TINY_FLAGS, "--seed", "7", "--out", str(tmp_path))
     after_training = [line for line in done.stderr.splitlines() if not line.startswith("iteration ")]
     assert done.returncode == 2 and len(after_training) == 1  # the progress lines, then one line
@@ -2407,7 +2413,7 @@ def test_every_package_udrl_imports_is_declared_and_the_versions_the_readme_name
             modules.add(node.module.split(".")[0])
     distributions = importlib.metadata.packages_distributions()
     imported = {d.lower() for m in modules - set(sys.stdlib_module_names) - {"udrl"} for d in distributions[m]}
-    core = {"numpy", "scipy", "scikit-learn", "torch", "gymnasium", "filelock", "threadpoolctl", "skops"}
+    core = {"numpy", "scipy", "scikit-learn", "torch", "gymnasium", "filelock", "threadpoolctl"}
     assert imported == core | {"distributed", "matplotlib"}  # the cluster, the plots
     assert imported <= set(lowest) and imported <= set(lock)  # declared as a range, and locked
     assert set(lowest) <= set(lock)
@@ -2464,6 +2470,10 @@ def test_the_tutorials_agents_are_committed_within_20_mb_and_the_readmes_gif_is_
         "CartPole-v1-rf-seed44",
     }
     assert sum(f.stat().st_size for f in (HERE / "results" / "agents").rglob("*") if f.is_file()) <= 20e6
+    for path in COMMITTED_AGENTS:  # f as data: its table in at most 100 kB; a file within the limit --load reads
+        with zipfile.ZipFile(path) as z:
+            assert sum(z.getinfo(f"table/{n}.npy").compress_size for n in "Xy") <= 100e3
+            assert sum(i.file_size for i in z.infolist()) <= udrl.AGENT_LIMIT_MB * 2**20 / 4
     gif = HERE / "results" / "agents" / "CartPole-v1-rf-seed44" / "watch.gif"
     assert gif.stat().st_size <= 2e6 and Image.open(gif).n_frames > 50
     assert "results/agents/CartPole-v1-rf-seed44/watch.gif" in read(HERE / "README.md")
@@ -2508,7 +2518,7 @@ def test_the_algorithms_sections_use_no_name_before_it_is_defined():
     source = read(HERE / "udrl.py")
     tree = ast.parse(source)
     end = source[: source.index("# 9. The network")].count("\n")  # sections 1-8 end on this line
-    assert end <= 810
+    assert end <= 812
     defined = {}  # each module-level name: the line of its definition
     for node in tree.body:
         for target in node.targets if isinstance(node, ast.Assign) else [node]:

@@ -61,7 +61,7 @@ import scipy.special
 import sklearn
 import sklearn.utils
 from filelock import FileLock, Timeout
-from sklearn.base import BaseEstimator, ClassifierMixin, is_classifier
+from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.dummy import DummyClassifier
 from sklearn.ensemble import (
     AdaBoostClassifier,
@@ -70,8 +70,8 @@ from sklearn.ensemble import (
     RandomForestClassifier,
 )
 from sklearn.inspection import permutation_importance
-from sklearn.neighbors import BallTree, KDTree, KNeighborsClassifier
-from sklearn.tree import DecisionTreeClassifier, DecisionTreeRegressor, ExtraTreeClassifier
+from sklearn.neighbors import KNeighborsClassifier
+from sklearn.tree import DecisionTreeClassifier
 from sklearn.utils.multiclass import check_classification_targets
 from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
 from threadpoolctl import threadpool_limits
@@ -176,7 +176,7 @@ class Settings:
             value = getattr(self, name)
             if value is not None and (not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1):
                 refuse(name, "a positive whole number", value)
-        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or self.seed < 0:
             refuse("seed", "a whole number, 0 or more", self.seed)
         if self.last_few > self.buffer_size:
             refuse("last_few", f"at most --buffer-size ({self.buffer_size}): commands come from it", self.last_few)
@@ -641,6 +641,7 @@ class Agent:
     history:  one dict per iteration (see CURVE_COLUMNS)
     episode_commands: the starting command (d_r, d_h) of every exploratory episode, in order
     buffer:   the replay buffer as training left it, for inspection (agent.buffer.best(5))
+    table:    the last refit's table and random_state (X, y, r): the agent file keeps it, and f is refit from it
     """
 
     settings: Settings
@@ -651,6 +652,7 @@ class Agent:
     seconds: dict = field(default_factory=dict)
     env_steps: int = 0
     buffer: ReplayBuffer | None = None
+    table: tuple | None = None
 
 
 CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "desired_horizon", "env_steps", "seconds"]
@@ -659,7 +661,7 @@ CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "de
 def train(agent: Agent, progress=None) -> Agent:
     """Algorithm 1: warm-up, then `iterations` times: refit f, sample commands, collect.
 
-    Fills in agent.model, agent.policy and agent.history as it goes, so an interrupted run
+    Fills in agent.model, agent.policy, agent.table and agent.history as it goes, so an interrupted run
     (Ctrl-C) holds all learnt so far. `progress(agent)` is called after each iteration.
 
     Each exploratory episode gets its own command (settings.commands == 'episode'), as in the
@@ -681,10 +683,8 @@ def train(agent: Agent, progress=None) -> Agent:
     s = resolved(agent.settings)
     agent.settings = dataclasses.replace(agent.settings, learner=s.learner)  # kept: None stays "the learner's"
     learner = LEARNERS[s.learner]
-    rng = np.random.default_rng(s.seed)
-    watch = Stopwatch()
+    rng, watch, start = np.random.default_rng(s.seed), Stopwatch(), time.perf_counter()
     agent.seconds = watch.seconds
-    start = time.perf_counter()
     envs = make_envs(s.env, s.episodes_per_iter, rng, s.max_steps)
     n_actions = envs[0].action_space.n
     agent.buffer = buffer = ReplayBuffer(s.buffer_size)
@@ -703,13 +703,14 @@ def train(agent: Agent, progress=None) -> Agent:
     with threadpool_limits(1), sklearn.config_context(skip_parameter_validation=s.learner in PAPER_LEARNERS):
         for iteration in range(1, s.iterations + 1):
             if not learner.incremental:
-                model = new_learner(s.learner, n_actions, int(rng.integers(2**31)))
+                model = new_learner(s.learner, n_actions, seed := int(rng.integers(2**31)))
             with watch("fit"):
                 if learner.incremental:
-                    model = minibatch_steps(model, buffer.episodes, s.nn_steps, s.nn_batch, s.scales, rng)
+                    model, table = minibatch_steps(model, buffer.episodes, s.nn_steps, s.nn_batch, s.scales, rng), None
                 else:
-                    model = fit_table(model, *training_table(buffer.episodes, s.scales, rng, s.segments))
-                agent.model, agent.policy = model, acting_policy(model, s.acting)
+                    table = (*training_table(buffer.episodes, s.scales, rng, s.segments), seed)
+                    model = fit_table(model, *table[:2])
+                agent.model, agent.policy, agent.table = model, acting_policy(model, s.acting), table
             d_r, d_h = sample_commands(buffer, s.last_few, len(envs), rng, shared=s.commands == "iteration")
             episodes, steps = collect_episodes(
                 envs, agent.policy, (d_r, d_h), s.epsilon, rng, scales=s.scales, sample=sample, watch=watch
@@ -1181,15 +1182,23 @@ def write_atomically(path: Path, data: str | bytes) -> None:
 
 
 def write_files(files: dict) -> None:
-    """Write each file (path -> text or bytes) under a temporary name, then rename them one by one,
-    in order. No reader sees half a file; a crash between two renames can leave some files new and
-    the rest old, so the last (a run's result.json) is what marks the set done.
+    """Write each file (path -> text or bytes) under a fresh temporary name beside it (created anew, so never through a
+    link already there), flushed to the disk, then rename them one by one, in order. No reader sees half a file, two
+    writers never share a temporary file; a crash between two renames can leave some files new and the rest old, so
+    the last (a run's result.json) is what marks the set done.
     Edge case: a full disk. Every temporary file is removed, the files they were to replace are
     left as they were, and the user gets one line that names the file (a UdrlError)."""
-    temporaries = {path: path.with_name(path.name + ".tmp") for path in files}
+    import os
+    import secrets
+
+    temporaries = {}
     try:
         for path, data in files.items():
-            temporaries[path].write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
+            temporaries[path] = path.with_name(f"{path.name}.{secrets.token_hex(6)}.tmp")
+            with temporaries[path].open("xb") as f:  # "x": created here, or an error (a link there too)
+                f.write(data.encode("utf-8") if isinstance(data, str) else data)
+                f.flush()
+                os.fsync(f.fileno())
     except OSError as e:
         for temporary in temporaries.values():
             temporary.unlink(missing_ok=True)
@@ -1197,7 +1206,7 @@ def write_files(files: dict) -> None:
             raise UdrlError(f"the disk is full: {path} could not be written ({e.strerror}); free some space") from None
         raise
     for path, temporary in temporaries.items():
-        temporary.replace(path)
+        os.replace(temporary, path)
 
 
 NAMES = {  # each environment's observation (the paper's symbols) and actions (Gymnasium's), "|" apart
@@ -1651,12 +1660,10 @@ def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> l
 # 14. Saving and loading
 # =========================================================================================
 
-AGENT_FORMAT = "udrl-agent-3"  # 3: a zip of data (JSON, arrays, skops, tensors), no pickle
+AGENT_FORMAT = "udrl-agent-4"  # 4: JSON and plain arrays, f refit when loaded (3 held a skops model: refused)
 AGENT_FILE = "agent.zip"
-# The types beyond skops' defaults (numpy, scikit-learn's estimators) that a saved scikit-learn f holds: trees' arrays,
-# KNN's search trees and metric, udrl's SAMME.R. Any other is refused unless trusted by name (`trusted`, --trust).
-TRUSTED_TYPES = "sklearn.tree._tree.Tree sklearn.neighbors._kd_tree.KDTree sklearn.neighbors._ball_tree.BallTree"
-TRUSTED_TYPES = [*TRUSTED_TYPES.split(), "sklearn.metrics._dist_metrics.EuclideanDistance64", "udrl.SAMMERAdaBoost"]
+AGENT_LIMIT_MB = 32  # what --load reads of one file, inflated, at most (--max-agent-mb); the largest committed: 6.0
+AGENT_MEMBERS = 32  # members of an agent file, at most (a network's: 19)
 
 
 def library_versions() -> dict:
@@ -1693,116 +1700,97 @@ def dispatch(result: dict) -> str | None:
     return None if m is None else f"{' '.join(m['numpy_simd'])} | {m['torch_cpu']} | {', '.join(m['blas'])}"
 
 
-def save_agent(agent: Agent, path: Path) -> None:
+def save_agent(agent: Agent, path: Path | str) -> None:
     """One file, a zip of data that runs no code when it is read (see agent_bytes)."""
-    write_atomically(path, agent_bytes(agent))
+    write_atomically(Path(path), agent_bytes(agent))
 
 
 def agent_bytes(agent: Agent) -> bytes:
-    """The agent as a zip: agent.json (format, library versions, settings, history, commands, times), buffer.npz (the
-    buffer's episodes as plain arrays) and the behaviour function: model.skops for a scikit-learn f (skops,
-    scikit-learn's recommended safe format), model.pt for the network (its weights and Adam's state, tensors only). What
-    acts (acting_policy) is rebuilt from the model when it is loaded."""
-    a, f, files = agent, agent.model, {}
+    """The agent as a zip of JSON and plain arrays (.npy), nothing that runs when read: agent.json (format, library
+    versions, settings, history, commands, times), the buffer's episodes (buffer/*.npy, best first, states in the
+    environment's own float32) and f as data. A refit learner's f is its last fit's table (table/X.npy, table/y.npy:
+    exactly as fit_table received them) and that fit's random_state: load_agent fits f again from them, the same f on
+    the same library versions. The network's f is its weights (network/*.npy; not Adam's state: a loaded network acts,
+    it is not trained further). An incremental learner of your own is saved without its f."""
+    a, f, arrays = agent, agent.model, {}
     meta = dict(format=AGENT_FORMAT, versions=library_versions(), settings=dataclasses.asdict(a.settings))
     meta.update(history=a.history, commands=a.episode_commands, seconds=a.seconds, env_steps=a.env_steps)
     if isinstance(f, TorchBehaviour):
         meta["network"] = dict(params=f.get_params(), classes=f.classes_.tolist(), n_features_in=f.n_features_in_)
-        weights = io.BytesIO()
-        imported_torch().save({"net": f.net_.state_dict(), "optimizer": f.optimizer_.state_dict()}, weights)
-        files["model.pt"] = weights.getvalue()
-    elif agent.model is not None:
-        import skops.io
-
-        files["model.skops"] = skops.io.dumps(agent.model)
-    if agent.buffer is not None:
-        episodes, arrays = agent.buffer.episodes, io.BytesIO()
-        empty = {"states": np.zeros((0, 0)), "actions": np.zeros(0, dtype=np.int64), "rewards": np.zeros(0)}
-        joined = {k: np.concatenate([getattr(e, k) for e in episodes]) if episodes else v for k, v in empty.items()}
-        np.savez(arrays, lengths=np.array([len(e) for e in episodes], dtype=np.int64), **joined)
-        files["buffer.npz"] = arrays.getvalue()
+        arrays.update({f"network/{key}.npy": value.numpy() for key, value in f.net_.state_dict().items()})
+    elif f is not None and a.table is not None:
+        meta["refit"] = dict(random_state=int(a.table[2]))
+        arrays.update({"table/X.npy": a.table[0], "table/y.npy": a.table[1]})
+    if a.buffer is not None and a.buffer.episodes:
+        episodes = a.buffer.episodes
+        joined = {k: np.concatenate([getattr(e, k) for e in episodes]) for k in ("states", "actions", "rewards")}
+        joined["actions"] = joined["actions"].astype(np.min_scalar_type(int(joined["actions"].max())))  # uint8
+        lengths = np.array([len(e) for e in episodes], dtype=np.int64)
+        arrays.update({f"buffer/{k}.npy": v for k, v in {"lengths": lengths, **joined}.items()})
     packed = io.BytesIO()
-    with zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+    with zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("agent.json", json.dumps(meta, default=lambda number: number.item()))  # numpy's scalars
-        for name, data in files.items():
-            z.writestr(name, data)
+        for name, array in arrays.items():
+            with z.open(name, "w") as member:
+                np.save(member, array, allow_pickle=False)
     return packed.getvalue()
 
 
-def load_agent(path: Path, quiet: bool = False, trusted=()) -> Agent:
-    """Read a file written by save_agent, as a file from anyone: nothing in it is imported or run, and it is checked
-    before any of it is used (see checked_meta, checked_model, buffer_from). UdrlError, one line, if it is missing, is
-    not one, is malformed or larger than udrl reads (MEMBER_LIMITS, FILE_LIMITS), or its behaviour function needs a type
-    that udrl does not trust: scikit-learn's and udrl's own (TRUSTED_TYPES) and the `trusted` class names (a student's
-    own learner class, e.g. "homework.MyTree"; see trusted_classes). An old agent.pkl (a pickle, which runs code as it
-    is read) is refused: a seed re-makes the same agent."""
-    trusted = trusted_classes(trusted)
-    try:
-        z = zipfile.ZipFile(path)
-    except FileNotFoundError:
-        raise UdrlError(f"--load: no such file: {path}") from None
-    except (zipfile.BadZipFile, OSError, EOFError, NotImplementedError, ValueError):  # not a zip, or a damaged one
-        with open(path, "rb") as f:
-            pickled = f.read(1) == b"\x80"
-        if pickled:
-            raise UdrlError(
-                f"--load: {path} is a pickle (an older udrl's agent.pkl), which can run any code when it is read; "
-                "make it again with the command that made it (the same seed makes the same agent)"
-            ) from None
-        raise UdrlError(
-            f"--load: {path} is not a saved udrl agent (expected an {AGENT_FILE} written by --out)"
-        ) from None
+def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> Agent:
+    """Read a file written by save_agent, as a file from anyone, and fit its f again. Nothing in it is imported or run:
+    all of it is checked first (agent_members, checked_meta, buffer_from), the environment is made without the file's
+    folder on sys.path (imports_not_from), then the learner registered under the file's name is fitted on its table
+    with its random_state (refit), or the network given its weights (network_from). UdrlError, one line, for a file
+    that is missing, not a regular file, not an agent file or a malformed one, larger than a real agent of its settings
+    or than `limit_mb` inflated, or whose learner is not registered here (register it first: see the README). Under
+    another scikit-learn version the refit f may differ from the one trained: a note says so, unless `quiet`."""
+    path = Path(path)
 
     def refused(problem: str) -> UdrlError:
-        return UdrlError(f"--load: {path}: {problem}; nothing in it was run")
+        return UdrlError(f"--load: {shown(path, 200)}: {problem}; nothing in it was run")
 
-    with z, warnings.catch_warnings(), imports_not_from(Path(path).parent):
-        warnings.simplefilter("ignore")  # a library's warning about the file's values: the refusal is the one line
-        files = checked_members(z, MEMBER_LIMITS, refused)
-        if ("model.skops" in files) == ("model.pt" in files):
-            raise refused("it holds no behaviour function (model.skops or model.pt), or two")
-        meta = checked_meta(files.get("agent.json"), "model.pt" in files, refused, path)
-        settings = meta["settings"]
-        try:  # the environment's own modules, installed ones (see imports_not_from)
-            with contextlib.closing(make_env(settings.env)) as env:
-                n_inputs, n_actions = gym.spaces.flatdim(env.observation_space) + 2, int(env.action_space.n)
+    files = agent_members(path, int(limit_mb * 2**20), refused)
+    meta = checked_meta(files.pop("agent.json", None), refused)
+    s = meta["settings"]
+    with warnings.catch_warnings(), imports_not_from(path.parent):
+        warnings.simplefilter("ignore")  # a library's warning about the file's values: a refusal is the one line
+        try:  # the environment's own modules, installed ones
+            with contextlib.closing(make_env(s.env)) as env:
+                n_state, n_actions = gym.spaces.flatdim(env.observation_space), int(env.action_space.n)
         except Exception as e:
-            raise refused(f"its environment {settings.env} cannot be made here ({type(e).__name__})") from None
-        agent = Agent(settings, history=meta["history"], episode_commands=[tuple(c) for c in meta["commands"]])
+            raise refused(f"its environment {s.env} cannot be made here ({type(e).__name__})") from None
+        steps = s.max_steps or gym.spec(s.env).max_episode_steps or DEFAULT_MAX_STEPS  # as training capped them
+        agent = Agent(s, history=meta["history"], episode_commands=[tuple(c) for c in meta["commands"]])
         agent.seconds, agent.env_steps = meta["seconds"], meta["env_steps"]
-        if "model.skops" in files:
-            agent.model = skops_model(files["model.skops"], trusted, refused)
-            agent.model = checked_model(agent.model, n_inputs, n_actions, tuple(trusted.values()), refused)
-        else:
-            agent.model = network_from(meta["network"], files["model.pt"], n_inputs, n_actions, refused)
-        expected = (type(LEARNERS[settings.learner].make()), DummyClassifier) if settings.learner in LEARNERS else ()
-        if type(agent.model) not in (expected or tuple(trusted.values())):
+        agent.buffer = buffer_from(files, s, n_state, n_actions, steps, refused)
+        if s.learner not in LEARNERS:
             raise refused(
-                f"its learner is labelled {settings.learner!r} but its model is a {type(agent.model).__name__}"
+                f"its learner {s.learner!r} is not registered here: register it under that name before loading "
+                f"(udrl.LEARNERS[{s.learner!r}] = (YourClassifier, 'about'), see the README)"
             )
-        if "buffer.npz" in files:
-            agent.buffer = buffer_from(files["buffer.npz"], settings, n_inputs - 2, n_actions, refused)
-        agent.policy = acting_policy(agent.model, settings.acting)
-    if meta["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
-        saved = shown(meta["versions"]["scikit-learn"])
-        print(f"note: {path} was saved with scikit-learn {saved}, this is {sklearn.__version__}", file=sys.stderr)
+        if LEARNERS[s.learner].incremental != ("network" in meta) or not {"network", "refit"} & set(meta):
+            raise refused(f"it holds no behaviour function that udrl can rebuild for its learner {s.learner!r}")
+        if "network" in meta:
+            agent.model = network_from(meta["network"], files, n_state + 2, n_actions, refused)
+        else:
+            episodes = len(agent.buffer.episodes) if agent.buffer else s.buffer_size
+            rows = episodes * (
+                1 if s.segments == "trailing" else steps * (steps + 1) // 2
+            )  # what a refit's table holds
+            shape = (n_state + 2, n_actions, rows)
+            agent.model, agent.table = refit(s.learner, files, meta["refit"]["random_state"], shape, refused)
+        agent.policy = acting_policy(agent.model, s.acting)
+    if "refit" in meta and meta["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
+        saved = meta["versions"]["scikit-learn"]
+        print(f"note: {path} was saved with scikit-learn {saved}, this is {sklearn.__version__}: its f is fitted "
+              "again here and may differ from the one trained", file=sys.stderr)  # fmt: skip
     return agent
-
-
-# What udrl reads of an agent file, at most: each member's size once inflated, and the settings'
-# counts (the command line sets no upper limit; a file from someone else gets these).
-MEMBER_LIMITS = {"agent.json": 64 << 20, "buffer.npz": 2 << 30, "model.skops": 2 << 30, "model.pt": 256 << 20}
-FILE_LIMITS = dict(iterations=10**5, episodes_per_iter=10**4, warm_up=10**5, buffer_size=10**5, last_few=10**5)
-FILE_LIMITS.update(nn_steps=10**5, nn_batch=10**5, max_steps=10**6, eval_episodes=10**4)
-NEVER_TRUSTED = {"builtins", "os", "posix", "nt", "subprocess", "sys", "shutil", "importlib", "runpy", "pickle"}
-NEVER_TRUSTED |= {"marshal", "ctypes", "socket", "multiprocessing", "threading", "signal", "code", "pty", "io"}
-NEVER_TRUSTED |= {"pathlib", "tempfile", "types", "functools", "operator", "inspect", "webbrowser", "codecs"}
 
 
 @contextlib.contextmanager
 def imports_not_from(folder: Path):
     """While a file is loaded, sys.path without the folder that holds it (nor the working directory, if it is that
-    folder): a student's jax.py or skops.py beside the submission cannot stand in for a module that loading imports."""
+    folder): a student's jax.py or notes.py beside the submission cannot stand in for a module that loading imports."""
     saved = sys.path[:]
     sys.path[:] = [p for p in saved if Path(p or ".").resolve() != folder.resolve()]
     try:
@@ -1817,64 +1805,98 @@ def shown(text, limit: int = 80) -> str:
     return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text[:limit]) + "..." * (len(text) > limit)
 
 
-def trusted_classes(names) -> dict:
-    """--trust: each name a class, "module.Class", imported from the module the grader names (a
-    student's learner). A function, or anything of builtins, os, subprocess and the like
-    (NEVER_TRUSTED), is refused: trusting it would let a file call it. Returns name -> class."""
-    import importlib
-
-    classes = {}
-    for name in names:
-        module, _, attribute = str(name).rpartition(".")
-        if not module or module.split(".")[0] in NEVER_TRUSTED or module.split(".")[0].startswith("_"):
-            raise UdrlError(f"--trust {shown(name)}: name a class of your own module (homework.MyTree), not this")
-        try:
-            found = getattr(importlib.import_module(module), attribute)
-        except (ImportError, AttributeError) as e:
-            raise UdrlError(f"--trust {shown(name)}: not found ({type(e).__name__}: {shown(e)})") from None
-        if not isinstance(found, type):
-            raise UdrlError(f"--trust {shown(name)} is a {type(found).__name__}, not a class: only classes are trusted")
-        classes[name] = found
-    return classes
+MEMBER_NAME = r"agent\.json|buffer/(lengths|states|actions|rewards)\.npy|table/[Xy]\.npy|network/[\w.]{1,64}\.npy"
 
 
-def checked_members(z: zipfile.ZipFile, limits: dict, refused) -> dict:
-    """The members of a zip (an agent.zip, or the zips inside it), each read once and no larger
-    than its limit (name -> bytes; a name not in `limits` is refused, as are two of one name)."""
+def agent_members(path: Path, limit: int, refused) -> dict:
+    """An agent file's members (name -> bytes), read as a file from anyone may be: a regular file (a directory, device,
+    FIFO or socket is not even read from), at most `limit` bytes, a zip from its first byte (no script or pickle in
+    front), its directory at most AGENT_MEMBERS entries (counted before zipfile parses it), each member a name that
+    save_agent writes and once, stored or deflated (zipfile inflates other methods without bound), not encrypted, at
+    most `limit` bytes inflated together, and each read once, never past the size its header declares."""
+    import os
+    import re
+    import stat
     import zlib
 
-    names, infos = z.namelist(), z.infolist()
-    if len(set(names)) < len(names) or not set(names) <= set(limits):
-        raise refused(f"its members are not udrl's ({shown(', '.join(names))})")
-    if sum(info.file_size for info in infos) > max(limits.values(), default=0):
-        raise refused(f"its members add up to more than udrl reads ({shown(', '.join(names))})")
-    files = {}
-    for info in z.infolist():
-        if info.file_size > limits[info.filename]:
-            raise refused(f"{shown(info.filename)} is {info.file_size} bytes, more than udrl reads")
-        try:
-            with z.open(info) as member:
-                files[info.filename] = member.read(limits[info.filename] + 1)
-        except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError, OSError, RuntimeError) as e:
-            raise refused(f"{shown(info.filename)} is corrupt ({type(e).__name__})") from None
+    try:  # non-blocking: a FIFO opens at once, and is then refused unread
+        handle = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+    except FileNotFoundError:
+        raise UdrlError(f"--load: {shown(path, 200)}: no such file") from None
+    except OSError as e:
+        raise UdrlError(f"--load: {shown(path, 200)}: it cannot be read ({e.strerror})") from None
+    if not stat.S_ISREG(os.fstat(handle).st_mode):
+        os.close(handle)
+        raise refused("it is not a file (a folder, a device, a FIFO or a socket)")
+    with open(handle, "rb") as f:
+        data = f.read(limit + 1)
+    if data[:1] == b"\x80":
+        raise refused("it is a pickle (an older udrl's agent.pkl), which can run any code when it is read; make it "
+                      "again with the command that made it (the same seed makes the same agent)")  # fmt: skip
+    if len(data) > limit:
+        raise refused(f"it is larger than {limit / 2**20:.2g} MB, more than a real agent holds (--max-agent-mb)")
+    end = data[-22:]  # the zip's end record, as save_agent writes it: no comment, no zip64
+    if not (data[:4] == b"PK\x03\x04" and end[:4] == b"PK\x05\x06" and data[-42:-38] != b"PK\x06\x07"):
+        raise refused(f"it is not a saved udrl agent (expected an {AGENT_FILE} written by --out)")
+    if int.from_bytes(end[10:12], "little") > AGENT_MEMBERS or int.from_bytes(end[12:16], "little") > 2**16:
+        raise refused("its zip directory is longer than an agent file's")
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            infos, names = z.infolist(), z.namelist()
+            if {"model.skops", "model.pt", "buffer.npz"} & set(names):
+                raise refused("it was written by an older udrl (format 3); make it again with the command that made "
+                              "it (the same seed makes the same agent)")  # fmt: skip
+            if len(infos) > AGENT_MEMBERS or len(set(names)) < len(names):
+                raise refused("its zip directory is longer than an agent file's, or names a member twice")
+            if not all(re.fullmatch(MEMBER_NAME, name) for name in names):
+                raise refused(f"its members are not udrl's ({shown(', '.join(names))})")
+            for info in infos:
+                if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or info.flag_bits & 1:
+                    raise refused(f"{info.filename} is encrypted or compressed as udrl does not (stored or deflated)")
+                if stat.S_IFMT(info.external_attr >> 16) not in (0, stat.S_IFREG):
+                    raise refused(f"{info.filename} is a link or a folder, not a file's data")
+            if sum(info.file_size for info in infos) > limit:
+                raise refused(f"its members add up to more than {limit / 2**20:.2g} MB inflated (--max-agent-mb)")
+            files = {}
+            for info in infos:
+                with z.open(info) as member:  # its CRC checked once its declared size is read
+                    files[info.filename] = member.read(info.file_size)
+    except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError, OSError, RuntimeError) as e:
+        raise refused(f"it is a damaged zip ({type(e).__name__})") from None
     return files
 
 
-def checked_meta(data: bytes | None, network: bool, refused, path) -> dict:
-    """agent.json, read and checked: the keys save_agent writes and only those, settings as a
-    run checks them and within FILE_LIMITS, an environment that Gymnasium has registered (no
-    "module:" prefix, which would import that module), and numbers where numbers belong."""
+def checked_meta(data: bytes | None, refused) -> dict:
+    """agent.json, read and checked: the keys save_agent writes and only those, numbers finite and of their kind (a bool
+    is no number; at most 15 digits), settings as a run checks them, an environment that Gymnasium has registered (no
+    "module:" prefix, which would import that module), versions that look like versions, one curve row per iteration
+    and episodes_per_iter commands per row, each finite with a horizon of 1 or more."""
+    import re
+
+    def no_constant(name):
+        raise ValueError(f"{name} is not a number udrl writes")
+
+    def number(text):  # ints of at most 15 digits; floats finite
+        value = int(text) if text.lstrip("-").isdigit() and len(text) <= 16 else float(text)
+        if isinstance(value, float) and (not math.isfinite(value) or text.lstrip("-").isdigit()):
+            raise ValueError(f"{text[:20]} is larger than udrl reads")
+        return value
+
     try:
-        meta = json.loads(data)
+        meta = json.loads(data, parse_constant=no_constant, parse_int=number, parse_float=number)
     except (TypeError, ValueError, RecursionError):
-        meta = None
+        raise refused(
+            "its agent.json is not JSON as save_agent writes it (no NaN, numbers of 15 digits at most)"
+        ) from None
     if not isinstance(meta, dict) or meta.get("format") != AGENT_FORMAT:
-        raise UdrlError(f"--load: {path} is not a saved udrl agent (expected an {AGENT_FILE} written by --out)")
-    keys = {"format", "versions", "settings", "history", "commands", "seconds", "env_steps", *["network"] * network}
+        raise refused(f"it is not a saved udrl agent of this version (expected an {AGENT_FILE} written by --out)")
+    keys = {"format", "versions", "settings", "history", "commands", "seconds", "env_steps"}
     fields = {f.name for f in dataclasses.fields(Settings)}
-    if set(meta) != keys or not isinstance(meta["settings"], dict) or set(meta["settings"]) != fields:
+    if not (keys <= set(meta) <= keys | {"refit", "network"} and isinstance(meta["settings"], dict)):
         raise refused("its agent.json does not hold what save_agent writes")
-    number = lambda v: isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)  # noqa: E731
+    if set(meta["settings"]) != fields:
+        raise refused("its agent.json does not hold what save_agent writes")
+    numeric = lambda v: type(v) in (int, float)  # noqa: E731 (a bool is not a number here)
     s = meta["settings"]
     name = s["learner"] if isinstance(s["learner"], str) else ""
     if not (len(name) <= 64 and name.replace("-", "_").replace(".", "_").isidentifier()):
@@ -1883,206 +1905,123 @@ def checked_meta(data: bytes | None, network: bool, refused, path) -> dict:
         raise refused(f"its environment {shown(s['env'])!r} is not one Gymnasium has registered (register yours first)")
     try:
         settings = Settings(**s).check()
-        if not all(map(number, (settings.epsilon, *settings.scales))) or max(settings.scales) > 1e3:
+        if not all(map(numeric, (settings.epsilon, *settings.scales))) or max(settings.scales) > 1e3:
             raise TypeError
     except (TypeError, ValueError, UdrlError) as e:
         raise refused(f"its settings are not a run's ({shown(e) or 'a value of the wrong type'})") from None
-    for name, most in FILE_LIMITS.items():
-        if (getattr(settings, name) or 0) > most:
-            raise refused(f"its {name} is {getattr(settings, name)}, more than udrl reads ({most})")
-    history, commands = meta["history"], meta["commands"]
-    rows = isinstance(history, list) and all(isinstance(r, dict) and list(r) == CURVE_COLUMNS for r in history)
-    ok = rows and all(number(v) for r in history for v in r.values()) and isinstance(meta["env_steps"], int)
-    ok = ok and isinstance(commands, list) and all(isinstance(c, list) and len(c) == 2 for c in commands)
-    ok = ok and all(map(number, (v for c in commands for v in c))) and isinstance(meta["seconds"], dict)
-    ok = ok and all(map(number, meta["seconds"].values())) and isinstance(meta["versions"], dict)
-    if not (ok and isinstance(meta["versions"].get("scikit-learn"), str)):
-        raise refused("its agent.json holds a value of the wrong kind")
+    history, commands, versions = meta["history"], meta["commands"], meta["versions"]
+    ok = isinstance(history, list) and all(isinstance(r, dict) and list(r) == CURVE_COLUMNS for r in history)
+    ok = ok and all(numeric(v) for r in history for v in r.values())
+    ok = ok and [r["iteration"] for r in history] == list(range(1, min(len(history), settings.iterations) + 1))
+    ok = ok and isinstance(commands, list) and len(commands) == len(history) * settings.episodes_per_iter
+    ok = ok and all(isinstance(c, list) and len(c) == 2 and all(map(numeric, c)) and c[1] >= 1 for c in commands)
+    ok = ok and isinstance(meta["seconds"], dict) and set(meta["seconds"]) <= {"fit", "act", "env"}
+    ok = ok and all(map(numeric, meta["seconds"].values())) and type(meta["env_steps"]) is int
+    ok = ok and isinstance(versions, dict) and isinstance(versions.get("scikit-learn"), str)
+    ok = ok and all(v is None or (isinstance(v, str) and re.fullmatch(r"[\w.+-]{1,40}", v)) for v in versions.values())
+    refit, network = meta.get("refit", {}), meta.get("network", {})
+    ok = ok and isinstance(refit, dict) and set(refit) <= {"random_state"}
+    ok = ok and (not refit or (type(refit["random_state"]) is int and 0 <= refit["random_state"] < 2**31))
+    if not (ok and isinstance(network, dict) and set(network) <= {"params", "classes", "n_features_in"}):
+        raise refused("its agent.json holds a value of the wrong kind or out of range")
     return {**meta, "settings": settings}
 
 
-def skops_model(data: bytes, trusted: dict, refused):
-    """model.skops, loaded by skops once its schema is checked: its size, depth and sharing
-    bounded (no cached node; an array file named at most twice), so that skops' own audit of
-    every type it names is quick. That audit refuses any type beyond TRUSTED_TYPES and `trusted`."""
-    import skops.io
-    from skops.io.exceptions import UntrustedTypesFoundException
-
+def array_from(files: dict, name: str, kinds: str, shape: tuple, refused, dtype) -> np.ndarray:
+    """Member `name`, a .npy, as an array of `dtype`, read once: its own dtype of numpy's `kinds` ("f": floats, "iu":
+    integers; never objects), `shape` (None: any length there), and the bytes after its header exactly that many."""
+    data, f = files.get(name), np.lib.format
     try:
-        with zipfile.ZipFile(io.BytesIO(data)) as inner:
-            limits = {name: 512 << 20 for name in inner.namelist() if name.endswith(".npy")} | {"schema.json": 64 << 20}
-            files = checked_members(inner, limits, refused)
-        schema, seen, named = [(json.loads(files["schema.json"]), 0)], 0, collections.Counter()
-    except (zipfile.BadZipFile, KeyError, ValueError, RecursionError):
-        raise refused("its model.skops is not a skops file") from None
-    while schema:  # every value of the schema, at its depth
-        (node, depth), seen = schema.pop(), seen + 1
-        cached = isinstance(node, dict) and node.get("__loader__") == "CachedNode"
-        if seen > 10**6 or depth > 64 or cached:
-            raise refused("its model.skops is larger, deeper or more shared than a model udrl saves")
-        named[node.get("file") if isinstance(node, dict) and isinstance(node.get("file"), str) else None] += 1
-        if isinstance(node, dict | list):
-            schema += [(child, depth + 1) for child in (node.values() if isinstance(node, dict) else node)]
-    if max((n for name, n in named.items() if name is not None), default=0) > 2:
-        raise refused("its model.skops names one array for several (a model udrl saves names each once or twice)")
-    try:  # skops checks every type the file names before it builds any object
-        return skops.io.loads(data, trusted=[*TRUSTED_TYPES, *trusted])
-    except UntrustedTypesFoundException:
-        untrusted = sorted(set(skops.io.get_untrusted_types(data=data)) - set(TRUSTED_TYPES) - set(trusted))
+        stream = io.BytesIO(data)
+        read = {(1, 0): f.read_array_header_1_0, (2, 0): f.read_array_header_2_0}[f.read_magic(stream)]
+        found, fortran, kind = read(stream)
+        ok = kind.kind in kinds and kind.itemsize <= 8 and len(found) == len(shape)
+        ok = ok and all(want in (None, n) for want, n in zip(shape, found, strict=True))
+        if not (ok and math.prod(found) * kind.itemsize == len(data) - stream.tell()):
+            raise ValueError
+        array = np.frombuffer(data, kind, offset=stream.tell()).reshape(found, order="F" if fortran else "C")
+    except Exception:  # numpy's own header parser fails in many ways on a crafted header
+        raise refused(f"its {name} is missing, or not an array of the shape and kind udrl writes there") from None
+    return array.astype(dtype, order="C")
+
+
+def buffer_from(files: dict, settings: Settings, n_state: int, n_actions: int, steps: int, refused) -> ReplayBuffer:
+    """The replay buffer again (None if the file has none), its episodes in their order (best first), checked: at most
+    buffer_size episodes of 1 to `steps` steps (the environment's limit), states of n_state finite numbers, actions
+    among the environment's, finite rewards of at most 1e9 in size."""
+    if not any(name.startswith("buffer/") for name in files):
+        return None
+    lengths = array_from(files, "buffer/lengths.npy", "iu", (None,), refused, np.int64)
+    if not (len(lengths) <= settings.buffer_size and np.all((1 <= lengths) & (lengths <= steps))):
+        raise refused("its buffer holds more episodes, or longer ones, than its settings allow")
+    total = sum(lengths.tolist())  # Python's integers: no sum wraps around
+    states = array_from(files, "buffer/states.npy", "f", (total, n_state), refused, np.float32)
+    actions = array_from(files, "buffer/actions.npy", "iu", (total,), refused, np.int64)
+    rewards = array_from(files, "buffer/rewards.npy", "f", (total,), refused, np.float64)
+    if not (
+        np.isfinite(states).all() and np.all((0 <= actions) & (actions < n_actions)) and np.all(abs(rewards) <= 1e9)
+    ):
+        raise refused("its buffer holds states, actions or rewards that the environment cannot give")
+    buffer, ends = ReplayBuffer(settings.buffer_size), np.cumsum(lengths)
+    for start, end in zip(ends - lengths, ends, strict=True):
+        buffer.episodes.append(Episode(states[start:end], actions[start:end], rewards[start:end]))  # sorted, best first
+    return buffer
+
+
+def refit(name: str, files: dict, random_state: int, shape: tuple, refused) -> tuple:
+    """f fitted again as train fitted it (fit_table, new_learner, one thread) from the file's table, checked: X of
+    shape[0] finite inputs per row, labels y among the shape[1] actions, at most shape[2] rows. Returns f and the table
+    (X, y, random_state)."""
+    n_inputs, n_actions, most = shape
+    X = array_from(files, "table/X.npy", "f", (None, n_inputs), refused, np.float64)
+    y = array_from(files, "table/y.npy", "iu", (len(X),), refused, np.int64)
+    if not (1 <= len(X) <= most and np.isfinite(X).all() and np.all((0 <= y) & (y < n_actions))):
         raise refused(
-            f"it holds types that udrl does not trust: {shown(', '.join(untrusted), 300)}. If you made it with "
-            "your own learner, name its class with --trust"
-        ) from None
-    except Exception as e:  # a malformed schema: skops' own errors, of many kinds
-        raise refused(f"its model.skops is malformed ({type(e).__name__})") from None
-
-
-def checked_tree(tree, n_features: int, n_classes: int, refused) -> None:
-    """A fitted tree's arrays (a scikit-learn estimator's tree_), which scikit-learn's compiled code follows without
-    bounds checks, make one binary tree over f's inputs: each split's two children exist and come after it (no loop, no
-    read out of bounds), every other node has one parent, the recorded depth is the real one (decision_path sizes its
-    buffer by it), the features split on are inputs, and the values fit the classes and are numbers."""
-    n, left, right = tree.node_count, tree.children_left, tree.children_right
-    split = left != -1
-    node, children = np.arange(n)[split], np.concatenate([left[split], right[split]])
-    ok = n >= 1 and np.array_equal(split, right != -1) and np.all(np.tile(node, 2) < children) and np.all(children < n)
-    ok = ok and np.all(np.bincount(children, minlength=n)[1:] == 1)
-    ok = ok and tree.max_depth == tree.compute_node_depths().max() - 1 and tree.n_features == n_features
-    ok = ok and np.all((0 <= tree.feature[split]) & (tree.feature[split] < n_features)) and tree.n_outputs == 1
-    ok = ok and tree.value.shape == (n, 1, n_classes) and np.isfinite(tree.threshold[split]).all()
-    if not (ok and np.isfinite(tree.value).all()):
-        raise refused("a tree in its model is malformed (its nodes do not make a tree over its inputs)")
-
-
-def checked_model(model, n_inputs: int, n_actions: int, trusted: tuple, refused):
-    """A behaviour function as skops loaded it, checked before anything uses it: classes among the environment's
-    actions, n_inputs inputs, every estimator inside it a tree (or a `trusted` class, or a gradient boosting's prior),
-    every tree sound (checked_tree); a gradient boosting's stages, loss and prior, and AdaBoost's weights, fit its
-    classes. A k-NN is fitted again on its own training rows, and a one-action DummyClassifier (fit_table's) on its
-    class: the same, deterministically, and nothing compiled reads their arrays from the file. Then it must act."""
+            f"its table is not one a refit makes ({len(X)} rows, at most {most}; actions 0 .. {n_actions - 1})"
+        )
     try:
-        classes = np.asarray(model.classes_)
-        ok = classes.ndim == 1 and classes.size and classes.dtype.kind in "iu" and np.all(np.diff(classes) > 0)
-        inputs = getattr(model, "n_features_in_", n_inputs)  # an older scikit-learn's DummyClassifier records none
-        if not (ok and 0 <= classes[0] and classes[-1] < n_actions and inputs == n_inputs):
-            raise refused(f"its model does not take {n_inputs} inputs to actions 0 .. {n_actions - 1}")
-        todo, seen = [(None, None, model)], set()  # (owner, attribute, value): all the model holds
-        while todo:
-            owner, name, value = todo.pop()
-            if id(value) in seen:
-                continue
-            seen.add(id(value))
-            if isinstance(value, TREE) or name == "tree_":
-                if not (name == "tree_" and isinstance(value, TREE)):
-                    raise refused("its model holds a tree where no fitted estimator keeps one")
-                checked_tree(value, n_inputs, len(classes) if is_classifier(owner) else 1, refused)
-            if isinstance(value, KDTree | BallTree) and not (owner is model and name == "_tree"):
-                raise refused("its model holds a search tree outside its k-NN")
-            inner = isinstance(value, BaseEstimator) and value is not model
-            prior = type(value) is DummyClassifier and name == "init_" and type(owner) is GradientBoostingClassifier
-            if (
-                inner
-                and not prior
-                and type(value) not in (DecisionTreeClassifier, ExtraTreeClassifier, DecisionTreeRegressor, *trusted)
-            ):
-                raise refused(f"its model holds a {type(value).__name__}, which no learner of udrl's holds")
-            items = value.values() if isinstance(value, dict) else value if isinstance(value, list | tuple) else ()
-            items = value.ravel() if isinstance(value, np.ndarray) and value.dtype == object else items
-            todo += [(None, None, item) for item in items]
-            todo += [(value, key, item) for key, item in getattr(value, "__dict__", {}).items()]
-        if isinstance(model, GradientBoostingClassifier):  # its compiled code adds stage k's tree to column k
-            K, init = (1 if len(classes) == 2 else len(classes)), model.init_
-            ok = model.estimators_.ndim == 2 and model.estimators_.shape[1] == model.n_trees_per_iteration_ == K
-            loss = "HalfBinomialLoss" if len(classes) == 2 else "HalfMultinomialLoss"
-            ok = ok and type(model._loss).__name__ == loss and model._loss.n_classes == len(classes)
-            prior = init == "zero" or (  # a DummyClassifier's class priors, as GradientBoostingClassifier fits it
-                init.strategy == vars(init).get("_strategy", "prior") == "prior"
-                and np.array_equal(init.classes_, np.arange(len(classes)))  # gb fits on the classes' indices
-                and np.asarray(init.class_prior_).shape == classes.shape
-                and init.n_classes_ == len(classes)
-            )
-            if not (ok and prior):
-                raise refused("its gradient boosting's stages, loss or prior do not fit its classes")
-        if isinstance(model, AdaBoostClassifier) and len(model.estimator_weights_) != len(model.estimators_):
-            raise refused("its AdaBoost's weights are not one per tree")
-        if type(model) is DummyClassifier:  # fit_table's f for a table of one action
-            if len(classes) != 1:
-                raise refused("its model is a DummyClassifier of more than one action, which no refit makes")
-            model = DummyClassifier(strategy="most_frequent").fit(np.zeros((1, n_inputs)), classes)
-        if isinstance(model, KNeighborsClassifier):
-            X, y = np.asarray(model._fit_X, dtype=np.float64), np.asarray(model._y)
-            ok = X.shape == (len(y), n_inputs) and y.dtype.kind in "iu" and np.all((0 <= y) & (y < len(classes)))
-            if not (ok and np.isfinite(X).all() and 1 <= model.n_neighbors <= min(len(y), 1000)):
-                raise refused("its k-NN's training rows or neighbours do not fit its inputs and classes")
-            model = KNeighborsClassifier(**model.get_params()).fit(X, classes[y])
-        model.set_params(**{k: None for k in model.get_params() if k.endswith("n_jobs")})  # not the file's threads
-        probe = np.zeros((1, n_inputs))
-        model.predict_proba(probe), acting_policy(model).predict_proba(probe)  # it acts, and so does its faster twin
-        return model
-    except UdrlError:
-        raise
-    except Exception as e:  # an attribute missing or of the wrong kind, a parameter no fit accepts: many kinds
-        raise refused(f"its model is malformed ({type(e).__name__})") from None
+        with threadpool_limits(1), sklearn.config_context(skip_parameter_validation=name in PAPER_LEARNERS):
+            return fit_table(new_learner(name, n_actions, random_state), X, y), (X, y, random_state)
+    except Exception as e:  # a learner of the grader's that refuses the table
+        raise refused(f"its learner {name!r} cannot be fitted on its table ({type(e).__name__}: {shown(e)})") from None
 
 
-TREE = type(DecisionTreeClassifier().fit([[0.0]], [0]).tree_)  # scikit-learn's Tree class, by its public API
-
-
-def network_from(network, data: bytes, n_inputs: int, n_actions: int, refused) -> TorchBehaviour:
-    """The fitted network again, from its parameters (agent.json's "network") and its tensors (model.pt, read with
-    weights_only: tensors and plain containers, no object built, no code run), checked: TorchBehaviour's parameters,
-    n_inputs inputs, actions as classes, and tensors of the shapes the network has."""
+def network_from(network: dict, files: dict, n_inputs: int, n_actions: int, refused) -> TorchBehaviour:
+    """The fitted network again, from its parameters (agent.json's "network") and its weights (network/*.npy), checked:
+    TorchBehaviour's parameters, n_inputs inputs, actions as classes, a finite array for every weight, of its shape."""
     torch = imported_torch()
     try:
         params, classes = network["params"], network["classes"]
         ok = set(params) <= set(TorchBehaviour().get_params()) and network["n_features_in"] == n_inputs
-        ok = ok and all(isinstance(v, int | float | None) and not isinstance(v, bool) for v in params.values())
-        ok = ok and isinstance(classes, list) and classes == sorted(set(classes))
-        if not (ok and set(classes) <= set(range(n_actions))):
-            raise ValueError
-        with zipfile.ZipFile(io.BytesIO(data)) as inner:  # torch's file is a zip: each of its arrays bounded too
-            checked_members(inner, dict.fromkeys(inner.namelist(), MEMBER_LIMITS["model.pt"]), refused)
-        state = torch.load(io.BytesIO(data), weights_only=True)
-        if set(state) != {"net", "optimizer"}:
+        ok = ok and all(type(v) in (int, float) or v is None for v in params.values())
+        ok = (
+            ok
+            and isinstance(classes, list)
+            and classes == sorted(set(classes))
+            and all(type(c) is int for c in classes)
+        )
+        if not (ok and classes and set(classes) <= set(range(n_actions))):
             raise ValueError
         model = TorchBehaviour(**params)
         model.classes_, model.n_features_in_ = np.array(classes), n_inputs
-        model.make_network()
-        model.net_.load_state_dict(state["net"])
-        model.optimizer_.load_state_dict(state["optimizer"])
-    except Exception as e:  # torch's refusal of a non-tensor, a wrong shape, a missing key: many kinds
-        raise refused(f"its network is malformed or holds more than tensors ({type(e).__name__})") from None
-    return model
-
-
-def buffer_from(data: bytes, settings: Settings, n_state: int, n_actions: int, refused) -> ReplayBuffer:
-    """The replay buffer again, from its episodes' arrays (buffer.npz, plain arrays: no object
-    arrays), in their order (best first), checked: episodes of 1 step or more, as many as the
-    buffer holds, states of n_state numbers and actions among the environment's."""
-    buffer, names = ReplayBuffer(settings.buffer_size), ("lengths", "states", "actions", "rewards")
-    try:
-        with zipfile.ZipFile(io.BytesIO(data)) as inner:
-            arrays = checked_members(inner, {f"{name}.npy": MEMBER_LIMITS["buffer.npz"] for name in names}, refused)
-        for array in arrays.values():  # the shape an array's header claims fits the bytes that follow it
-            stream, f = io.BytesIO(array), np.lib.format
-            read = f.read_array_header_1_0 if f.read_magic(stream) == (1, 0) else f.read_array_header_2_0
-            shape, _, dtype = read(stream)
-            if math.prod(shape) * dtype.itemsize > len(array):
-                raise ValueError
-        lengths, states, actions, rewards = (np.load(io.BytesIO(arrays[f"{n}.npy"]), allow_pickle=False) for n in names)
-        ends = np.cumsum(lengths)  # each array read once: an npz reads an array again at every lookup
-        ok = lengths.ndim == 1 and len(lengths) <= settings.buffer_size and lengths.dtype.kind in "iu"
-        total = int(ends[-1]) if len(ends) else 0
-        ok = ok and np.all(lengths > 0) and (states.shape == (total, n_state) or total == states.size == 0)
-        ok = ok and actions.shape == rewards.shape == (total,) and actions.dtype.kind in "iu"
-        ok = ok and np.all((0 <= actions) & (actions < n_actions)) and np.isfinite(states).all()
-        if not (ok and np.all(np.abs(rewards) <= 1e9)):  # also no NaN
+        with torch.random.fork_rng(
+            devices=[]
+        ):  # its weights are replaced: torch's random numbers are left as they were
+            model.make_network()
+        shapes = {f"network/{key}.npy": (key, tuple(v.shape)) for key, v in model.net_.state_dict().items()}
+        if set(shapes) != {name for name in files if name.startswith("network/")}:
             raise ValueError
-    except (zipfile.BadZipFile, KeyError, ValueError, TypeError, MemoryError):
-        raise refused("its buffer.npz is malformed") from None
-    for start, end in zip(ends - lengths, ends, strict=True):
-        buffer.episodes.append(Episode(states[start:end], actions[start:end], rewards[start:end]))  # sorted, best first
-    return buffer
+        weights = {
+            key: array_from(files, name, "f", shape, refused, np.float32) for name, (key, shape) in shapes.items()
+        }
+        if not all(np.isfinite(w).all() for w in weights.values()):
+            raise ValueError
+        model.net_.load_state_dict({key: torch.from_numpy(w) for key, w in weights.items()})
+    except UdrlError:
+        raise
+    except Exception as e:  # a missing key, a parameter of the wrong kind: many kinds
+        raise refused(f"its network is malformed ({type(e).__name__})") from None
+    return model
 
 
 # =========================================================================================
@@ -2209,25 +2148,72 @@ def run_one(
     return report_and_inspect(result, agent, out, explained, quiet, rules)
 
 
-def evaluate_saved(path: Path, args: argparse.Namespace) -> dict:
-    """--load, run_one's twin for a saved agent: evaluate it and report it; with args.out, write
-    the evaluation's result.json there (and with --explain the importances, with --rules the rules).
+def evaluate_saved(path: Path | str, grader: Settings, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> tuple:
+    """--load, run_one's twin for a saved agent: load it (load_agent) and evaluate it. Returns the agent and the result.
 
-    The grade is the grader's: the evaluation (and --rules) takes its episodes, its seed (the
-    episodes seeded --seed + 1), its command rule and command (--eval-rule, --eval-command; on
-    CartPole its fixed command) from the command line, and the environment's own time limit;
-    of the file, only what it learnt (f, its buffer and its training's commands)."""
-    agent = load_agent(path, args.quiet, args.trust)
-    trained_with = agent.settings.seed
-    own = {name: getattr(args, name) for name in ("seed", "eval_episodes", "eval_rule", "eval_command")}
+    The grade is the grader's: the evaluation takes the `grader` settings' episodes, seed (episodes seeded seed + 1),
+    command rule and command (on CartPole its fixed command; elsewhere see graded_command) and the environment's own
+    time limit; of the file, only what it learnt (f, its buffer and its training's commands)."""
+    agent = load_agent(path, quiet, limit_mb)
+    trained_with, g = agent.settings.seed, grader
+    own = dict(seed=g.seed, eval_episodes=g.eval_episodes, eval_rule=g.eval_rule, eval_command=g.eval_command)
     agent.settings = dataclasses.replace(agent.settings, max_steps=None, **own).check()
-    command = evaluation_command(agent)
-    returns = evaluate(agent, command, args.eval_episodes, evaluation_seed(agent.settings))
+    command = graded_command(agent, path)
+    returns = evaluate(agent, command, g.eval_episodes, evaluation_seed(agent.settings))
     result = dict(**evaluation_summary(agent.settings, command, returns), loaded_from=str(path))
-    result.update(trained_seed=trained_with, eval_seed=evaluation_seed(agent.settings))
-    if args.out is not None:
-        write_atomically(args.out / "result.json", json.dumps(result, indent=1) + "\n")
-    return report_and_inspect(result, agent, args.out, args.explain, args.quiet, args.rules)
+    return agent, result | dict(trained_seed=trained_with, eval_seed=evaluation_seed(agent.settings))
+
+
+def graded_command(agent: Agent, path) -> tuple[float, float]:
+    """The command a loaded agent is graded with: the grader's (--eval-command, or CartPole's fixed one), or the one
+    the rule chooses from the file's training commands if its own buffer makes it plausible (a horizon of 1 to the
+    environment's step limit, a return within the buffer's returns widened by their spread on either side)."""
+    s, episodes = agent.settings, agent.buffer.episodes if agent.buffer else []
+    if s.eval_command is not None or fixed_command(s.env):
+        return evaluation_command(agent)
+    give = "give the command to grade with: --eval-command R H"
+    if not (agent.episode_commands and episodes):
+        raise UdrlError(f"--load: {shown(path, 200)}: it holds no training commands or no buffer; {give}")
+    (d_r, d_h), returns = evaluation_command(agent), [e.total_return for e in episodes]
+    low, high, limit = min(returns), max(returns), gym.spec(s.env).max_episode_steps or DEFAULT_MAX_STEPS
+    if not (2 * low - high <= d_r <= 2 * high - low and 1 <= d_h <= limit):
+        found = f"its commands choose ({d_r:g}, {d_h:g}), which its buffer's returns ({low:g} to {high:g}) do not back"
+        raise UdrlError(f"--load: {shown(path, 200)}: {found}; {give}")
+    return d_r, d_h
+
+
+GRADE_COLUMNS = ["file", "env", "learner", "trained_seed", "eval_seed", "eval_command", "eval_mean", "eval_std"]
+
+
+def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, limit_mb: float = AGENT_LIMIT_MB) -> int:
+    """--load with several files or a folder: each agent evaluated as evaluate_saved does, one line per file as it is
+    done (environment, learner, evaluation; or its one-line refusal), then the table; with `out`, out/grades.csv (the
+    command each was graded with too). A refused file never stops the rest. Returns 2 if any was refused, else 0."""
+    rows = []
+    for path in paths:
+        row = dict.fromkeys([*GRADE_COLUMNS, "refused"], "") | dict(file=str(path))
+        try:
+            r = evaluate_saved(path, grader, quiet=True, limit_mb=limit_mb)[1]
+            row.update(
+                {k: r[k] for k in GRADE_COLUMNS[1:5]}, eval_command=" ".join(f"{v:g}" for v in r["eval_command"])
+            )
+            row.update(eval_mean=round(r["eval_mean"], 2), eval_std=round(r["eval_std"], 2))
+            said = f"{r['env']} {r['learner']}: {r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
+        except UdrlError as e:
+            row["refused"] = str(e)
+            said = "refused: " + str(e).removeprefix(f"--load: {shown(path, 200)}: ")
+        rows.append(row)
+        if not quiet:
+            print(f"{shown(path, 200)}: {said}", flush=True)
+    if not quiet:
+        lines = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
+        for r in rows:
+            graded = "refused" if r["refused"] else f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
+            lines.append(f"| {shown(r['file'], 200)} | {r['env']} | {r['learner']} | {graded} | {r['eval_command']} |")
+        print("\n".join(lines))
+    if out is not None:
+        write_files({out / "grades.csv": csv_text([*GRADE_COLUMNS, "refused"], (r.values() for r in rows))})
+    return 2 if any(r["refused"] for r in rows) else 0
 
 
 def report_and_inspect(result: dict, agent: Agent, out: Path | None, explained: bool, quiet: bool, rules=None) -> dict:
@@ -2294,11 +2280,13 @@ def cross_evaluate(agents: list[Agent]) -> list[dict]:
     return [pair for agent in agents for pair in cross_pairs(agent, commands)]
 
 
-def cross_pairs(agent: Agent | Path, commands: dict, trusted=()) -> list[dict]:
-    """One agent's pairs of the cross-evaluation, one per command (seed -> command). `agent` may
-    be its agent.zip (read with the `trusted` classes too): a grid runs it so, as a task."""
+def cross_pairs(agent: Agent | Path, commands: dict, learner: tuple | None = None) -> list[dict]:
+    """One agent's pairs of the cross-evaluation, one per command (seed -> command). `agent` may be its agent.zip: a
+    grid runs it so, as a task, with `learner` (name, registry entry) registered first (see grid_run)."""
+    if learner is not None:
+        LEARNERS[learner[0]] = learner[1]
     if isinstance(agent, Path):
-        agent = load_agent(agent, quiet=True, trusted=trusted)
+        agent = load_agent(agent, quiet=True)
     s = agent.settings
     play = lambda c: evaluate(agent, c, s.eval_episodes, evaluation_seed(s)).tolist()  # noqa: E731
     return [dict(agent_seed=s.seed, command_seed=k, command=list(c), returns=play(c)) for k, c in commands.items()]
@@ -2329,15 +2317,15 @@ def cross_file(out: Path, settings: Settings) -> Path:
     return out / settings.env / settings.learner / "cross.json"
 
 
-def grid_run(settings: Settings, out: Path, rules=None, learner=None, trusted=()) -> tuple[Settings, dict | None]:
+def grid_run(settings: Settings, out: Path, rules=None, learner=None) -> tuple[Settings, dict | None]:
     """One (env, learner, seed) of the grid, as a task in a worker process: one thread, quiet, its agent kept. A lock on
     the run's folder keeps two grids on one --out from running the same run twice; the one that finds it taken leaves it
     to the other (result None). With `rules` (depths), the agent is also distilled (rules.txt, rules.csv): a finished
     run without them is distilled from its agent.zip, or trained again (the same agent) without one. `learner` is its
-    registry entry: a worker knows a learner registered at run time (homework) only so; `trusted` goes to load_agent."""
+    registry entry: a worker knows a learner registered (or registered again) at run time, homework's, only so."""
     limit_threads()
     if learner is not None:
-        LEARNERS.setdefault(settings.learner, learner)
+        LEARNERS[settings.learner] = learner
     run = run_dir(out, settings)
     run.mkdir(parents=True, exist_ok=True)
     try:  # the system's lock (flock; on Windows, msvcrt): released when the process ends, however
@@ -2350,7 +2338,7 @@ def grid_run(settings: Settings, out: Path, rules=None, learner=None, trusted=()
         kept = stored_result(run / "result.json")
         if kept is not None and (run / AGENT_FILE).exists():  # finished before, or by another grid meanwhile
             if rules and not (run / "rules.csv").exists():
-                distill_and_report(load_agent(run / AGENT_FILE, quiet=True, trusted=trusted), rules, run, quiet=True)
+                distill_and_report(load_agent(run / AGENT_FILE, quiet=True), rules, run, quiet=True)
             return settings, kept
         return settings, run_one(settings, run, quiet=True, rules=rules)
 
@@ -2388,11 +2376,11 @@ def cross_evaluated(runs: list[Settings]) -> bool:
 
 
 def run_grid(
-    base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None, trusted=()
+    base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None
 ) -> None:
     """Every (env, learner, seed) in `jobs` worker processes, then the summaries; with
     `scheduler`, on that Dask cluster's workers (`out` a folder they all see); with `rules`, each
-    agent distilled too (see grid_run); `trusted`: a homework learner's classes (load_agent).
+    agent distilled too (see grid_run).
 
     Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has one (see cross_evaluated),
     its cross-evaluation runs (one task per agent, cross_pairs, its commands read from the runs' result.json) and is
@@ -2438,14 +2426,15 @@ def run_grid(
     def submit_runs():  # `jobs` runs at a time here (each a process's), all at once to a cluster
         while queue and (client or sum(s is not None for s in tasks.values()) < jobs):
             s = queue.pop(0)
-            tasks[executor.submit(grid_run, s, out, rules, LEARNERS[s.learner], trusted)] = s
+            tasks[executor.submit(grid_run, s, out, rules, LEARNERS[s.learner])] = s
 
     def cross_evaluate_when_ready(cell):
         runs = cells[cell]
         if left[cell] == 0 and cross_evaluated(runs) and not cross_file(out, runs[0]).exists():
             commands = {s.seed: read_json(run_dir(out, s) / "result.json")["eval_command"] for s in runs}
             agents = [run_dir(out, s) / AGENT_FILE for s in runs]
-            crossing[cell] = [executor.submit(cross_pairs, agent, commands, trusted) for agent in agents]
+            learner = (runs[0].learner, LEARNERS[runs[0].learner])
+            crossing[cell] = [executor.submit(cross_pairs, agent, commands, learner) for agent in agents]
             tasks.update(dict.fromkeys(crossing[cell]))
 
     try:
@@ -2765,13 +2754,17 @@ def build_parser() -> argparse.ArgumentParser:
         )
     out = "write curve.csv, commands.csv, result.json and agent.zip here"
     parser.add_argument("--out", type=Path, metavar="DIR", help=out)
-    load = "evaluate a saved agent.zip, anyone's: it is checked, nothing in it run; its evaluation takes --seed "
+    load = "evaluate saved agents, anyone's: an agent.zip, several, or a folder of them (then one line each, a table, "
+    load += (
+        "DIR/grades.csv with --out, exit status 2 if any was refused). Each is checked, nothing in it run, and its f "
+    )
+    load += "fitted again from its data by the learner registered under its name; its evaluation takes --seed "
     load += "(episodes seeded N + 1), --eval-episodes, --eval-rule and --eval-command from here, not from the file"
-    parser.add_argument("--load", type=Path, metavar="FILE", help=load)
-    trust = "with --load, or a grid's cross-evaluation: also trust these classes (only classes) in agent files "
-    trust += "(your own learner's, e.g. homework.MyTree); scikit-learn's and udrl's are trusted, "
-    trust += "a file needing any other refused"
-    parser.add_argument("--trust", nargs="+", default=(), metavar="TYPE", help=trust)
+    parser.add_argument("--load", type=Path, nargs="+", metavar="FILE", help=load)
+    most = f"with --load: the most a file may hold inflated, in MB (default: {AGENT_LIMIT_MB}; the committed agents "
+    parser.add_argument(
+        "--max-agent-mb", type=float, default=AGENT_LIMIT_MB, metavar="MB", help=most + "hold 6.0 at most)"
+    )
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
     explain = "with --out: per-state importance along one greedy episode (DIR/importance.csv, tree learners) and "
     explain += "permutation importance (DIR/permutation.csv, all learners), with the inputs ranked"
@@ -2818,11 +2811,25 @@ def main(argv: list[str] | None = None) -> int:
         if args.load is not None:
             kept = ("eval_command", "eval_episodes", "eval_rule", "seed", "load", "out", "explain", "quiet", "rules")
             defaults = vars(build_parser().parse_args([]))
-            given = [k for k, v in vars(args).items() if k not in (*kept, "trust") and v != defaults[k]]
+            given = [k for k, v in vars(args).items() if k not in (*kept, "max_agent_mb") and v != defaults[k]]
             given = ["--" + k.replace("_", "-") for k in given]
             if given:
                 raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
-            evaluate_saved(args.load, args)
+            own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule)
+            grader = Settings(**own, eval_command=args.eval_command).check()
+            if len(args.load) > 1 or args.load[0].is_dir():
+                if args.explain or args.rules:
+                    raise UdrlError("--explain and --rules inspect one agent: give --load one file")
+                found = [f for p in args.load for f in (sorted(p.rglob("*.zip")) if p.is_dir() else [p])]
+                if not found:
+                    raise UdrlError(f"--load: no agent files (*.zip) in {', '.join(map(str, args.load))}")
+                return grade(found, grader, args.out, args.quiet, args.max_agent_mb)
+            if args.out is not None:  # a result.json there is an older one: never left beside a refused file
+                (args.out / "result.json").unlink(missing_ok=True)
+            agent, result = evaluate_saved(args.load[0], grader, args.quiet, args.max_agent_mb)
+            if args.out is not None:
+                write_atomically(args.out / "result.json", json.dumps(result, indent=1) + "\n")
+            report_and_inspect(result, agent, args.out, args.explain, args.quiet, args.rules)
             return 0
         every = any(name.lower() == "all" for name in args.learner)
         if every and len(args.learner) > 1:
@@ -2842,9 +2849,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.explain:
             raise UdrlError("--explain explains one run: give one --env and one --learner, without --seeds")
         seeds = range(settings.seed, settings.seed + (args.seeds or 1))
-        run_grid(
-            settings, args.env, learners, seeds, args.out, args.jobs, args.quiet, args.scheduler, args.rules, args.trust
-        )
+        run_grid(settings, args.env, learners, seeds, args.out, args.jobs, args.quiet, args.scheduler, args.rules)
     except UdrlError as e:
         print(f"udrl.py: error: {e}", file=sys.stderr)
         return 2
@@ -2859,8 +2864,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # Run main() of the module `udrl`, not of `__main__`: a saved agent then names its classes
-    # udrl.SAMMERAdaBoost (a trusted type), and loads in any program that can import udrl.
-    import udrl
-
-    sys.exit(udrl.main())
+    sys.exit(main())
