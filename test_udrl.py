@@ -650,7 +650,7 @@ def test_a_students_own_learner_grades_with_no_flag_once_the_grader_registers_it
     monkeypatch.delitem(udrl.LEARNERS, "tree6")  # a grader who has not registered it
     refused = run_main("--load", str(tmp_path / "agent.zip"))
     assert refused.returncode == 2 and refused.stderr.count("\n") == 1
-    assert "its learner 'tree6' is not registered here: register it under that name" in refused.stderr
+    assert "its learner 'tree6' is not registered here: register it by that name" in refused.stderr
 
 
 def test_predict_only_learners_agents_complete_an_acrobot_grids_cross_evaluation(tmp_path, monkeypatch):
@@ -862,7 +862,7 @@ CRAFTED = {  # name: (the learner whose file it starts from, the attack, what th
         "its environment 'notes:CartPole-v0' is not one Gymnasium has registered",
     ),
     "an env whose module needs jax": ("knn", setting("env", "phys2d/CartPole-v0"), "cannot be made here"),
-    "a learner named with escapes": ("knn", setting("learner", "\x1b[2K\rrf"), "is not a learner's name"),
+    "a learner named with escapes": ("knn", setting("learner", "\x1b[2K\rrf"), "\\x1b[2K\\rrf' is not registered here"),
     "a learner unknown here": ("knn", setting("learner", "mystery"), "its learner 'mystery' is not registered here"),
     "a knn labelled nn": ("knn", setting("learner", "nn"), "no behaviour function that udrl can rebuild"),
     "a return scale of 1e308": ("knn", setting("return_scale", 1e308), "its settings are not a run's"),

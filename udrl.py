@@ -1706,12 +1706,12 @@ def save_agent(agent: Agent, path: Path | str) -> None:
 
 
 def agent_bytes(agent: Agent) -> bytes:
-    """The agent as a zip of JSON and plain arrays (.npy), nothing that runs when read: agent.json (format, library
-    versions, settings, history, commands, times), the buffer's episodes (buffer/*.npy, best first, states in the
-    environment's own float32) and f as data. A refit learner's f is its last fit's table (table/X.npy, table/y.npy:
-    exactly as fit_table received them) and that fit's random_state: load_agent fits f again from them, the same f on
-    the same library versions. The network's f is its weights (network/*.npy; not Adam's state: a loaded network acts,
-    it is not trained further). An incremental learner of your own is saved without its f."""
+    """The agent as a zip of JSON and .npy arrays, nothing that runs when read: agent.json (format, library versions,
+    settings, history, commands, times), the buffer's episodes (buffer/*.npy, best first, states in float32) and f as
+    data. A refit learner's f is its last table (table/X.npy, table/y.npy, as fit_table received them) and that fit's
+    random_state, from which load_agent fits f again: the same f on the same library versions. The network's f is its
+    weights (network/*.npy; not Adam's state: a loaded network acts, it is not trained further). An incremental
+    learner of your own is saved without its f."""
     a, f, arrays = agent, agent.model, {}
     meta = dict(format=AGENT_FORMAT, versions=library_versions(), settings=dataclasses.asdict(a.settings))
     meta.update(history=a.history, commands=a.episode_commands, seconds=a.seconds, env_steps=a.env_steps)
@@ -1721,12 +1721,11 @@ def agent_bytes(agent: Agent) -> bytes:
     elif f is not None and a.table is not None:
         meta["refit"] = dict(random_state=int(a.table[2]))
         arrays.update({"table/X.npy": a.table[0], "table/y.npy": a.table[1]})
-    if a.buffer is not None and a.buffer.episodes:
-        episodes = a.buffer.episodes
+    if a.buffer is not None and (episodes := a.buffer.episodes):
         joined = {k: np.concatenate([getattr(e, k) for e in episodes]) for k in ("states", "actions", "rewards")}
         joined["actions"] = joined["actions"].astype(np.min_scalar_type(int(joined["actions"].max())))  # uint8
-        lengths = np.array([len(e) for e in episodes], dtype=np.int64)
-        arrays.update({f"buffer/{k}.npy": v for k, v in {"lengths": lengths, **joined}.items()})
+        joined["lengths"] = np.array([len(e) for e in episodes], dtype=np.int64)
+        arrays.update({f"buffer/{k}.npy": joined[k] for k in ("lengths", "states", "actions", "rewards")})
     packed = io.BytesIO()
     with zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("agent.json", json.dumps(meta, default=lambda number: number.item()))  # numpy's scalars
@@ -1738,12 +1737,12 @@ def agent_bytes(agent: Agent) -> bytes:
 
 def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> Agent:
     """Read a file written by save_agent, as a file from anyone, and fit its f again. Nothing in it is imported or run:
-    all of it is checked first (agent_members, checked_meta, buffer_from), the environment is made without the file's
-    folder on sys.path (imports_not_from), then the learner registered under the file's name is fitted on its table
-    with its random_state (refit), or the network given its weights (network_from). UdrlError, one line, for a file
-    that is missing, not a regular file, not an agent file or a malformed one, larger than a real agent of its settings
-    or than `limit_mb` inflated, or whose learner is not registered here (register it first: see the README). Under
-    another scikit-learn version the refit f may differ from the one trained: a note says so, unless `quiet`."""
+    it is checked first (agent_members, checked_meta, buffer_from), its environment made without the file's folder on
+    sys.path (imports_not_from); then the learner registered under its name is fitted on its table with its
+    random_state (refit), or the network given its weights (network_from). UdrlError, one line, for a file that is
+    missing, not a file, not an agent or a malformed one, larger than a real agent of its settings or than `limit_mb`
+    inflated, or whose learner is not registered here. Under another scikit-learn the refit f may differ: a note says
+    so, unless `quiet`."""
     path = Path(path)
 
     def refused(problem: str) -> UdrlError:
@@ -1751,7 +1750,7 @@ def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LI
 
     files = agent_members(path, int(limit_mb * 2**20), refused)
     meta = checked_meta(files.pop("agent.json", None), refused)
-    s = meta["settings"]
+    s, fit = meta["settings"], meta.get("refit")
     with warnings.catch_warnings(), imports_not_from(path.parent):
         warnings.simplefilter("ignore")  # a library's warning about the file's values: a refusal is the one line
         try:  # the environment's own modules, installed ones
@@ -1764,26 +1763,20 @@ def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LI
         agent.seconds, agent.env_steps = meta["seconds"], meta["env_steps"]
         agent.buffer = buffer_from(files, s, n_state, n_actions, steps, refused)
         if s.learner not in LEARNERS:
-            raise refused(
-                f"its learner {s.learner!r} is not registered here: register it under that name before loading "
-                f"(udrl.LEARNERS[{s.learner!r}] = (YourClassifier, 'about'), see the README)"
-            )
-        if LEARNERS[s.learner].incremental != ("network" in meta) or not {"network", "refit"} & set(meta):
+            fix = f"udrl.LEARNERS[{shown(s.learner)!r}] = (YourClassifier, 'about'), as the README shows"
+            raise refused(f"its learner {shown(s.learner)!r} is not registered here: register it by that name ({fix})")
+        if LEARNERS[s.learner].incremental != ("network" in meta) or ("network" in meta) == (fit is not None):
             raise refused(f"it holds no behaviour function that udrl can rebuild for its learner {s.learner!r}")
-        if "network" in meta:
+        if fit is None:
             agent.model = network_from(meta["network"], files, n_state + 2, n_actions, refused)
-        else:
-            episodes = len(agent.buffer.episodes) if agent.buffer else s.buffer_size
-            rows = episodes * (
-                1 if s.segments == "trailing" else steps * (steps + 1) // 2
-            )  # what a refit's table holds
-            shape = (n_state + 2, n_actions, rows)
-            agent.model, agent.table = refit(s.learner, files, meta["refit"]["random_state"], shape, refused)
+        else:  # a refit's table holds a row per buffered episode (segments 'all': one per segment)
+            rows = (len(agent.buffer.episodes) if agent.buffer else s.buffer_size) * (steps * (steps + 1) // 2)
+            shape = (n_state + 2, n_actions, rows if s.segments == "all" else rows // (steps * (steps + 1) // 2))
+            agent.model, agent.table = refit(s.learner, files, fit["random_state"], shape, refused)
         agent.policy = acting_policy(agent.model, s.acting)
-    if "refit" in meta and meta["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
-        saved = meta["versions"]["scikit-learn"]
-        print(f"note: {path} was saved with scikit-learn {saved}, this is {sklearn.__version__}: its f is fitted "
-              "again here and may differ from the one trained", file=sys.stderr)  # fmt: skip
+    if fit and meta["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
+        saved = f"{path} was saved with scikit-learn {meta['versions']['scikit-learn']}, this is {sklearn.__version__}"
+        print(f"note: {saved}: its f is fitted again here and may differ from the one trained", file=sys.stderr)
     return agent
 
 
@@ -1806,14 +1799,15 @@ def shown(text, limit: int = 80) -> str:
 
 
 MEMBER_NAME = r"agent\.json|buffer/(lengths|states|actions|rewards)\.npy|table/[Xy]\.npy|network/[\w.]{1,64}\.npy"
+REMAKE = "make it again with the command that made it (the same seed makes the same agent)"
 
 
 def agent_members(path: Path, limit: int, refused) -> dict:
-    """An agent file's members (name -> bytes), read as a file from anyone may be: a regular file (a directory, device,
-    FIFO or socket is not even read from), at most `limit` bytes, a zip from its first byte (no script or pickle in
-    front), its directory at most AGENT_MEMBERS entries (counted before zipfile parses it), each member a name that
-    save_agent writes and once, stored or deflated (zipfile inflates other methods without bound), not encrypted, at
-    most `limit` bytes inflated together, and each read once, never past the size its header declares."""
+    """An agent file's members (name -> bytes), read as a file from anyone may be: a regular file (a folder, device,
+    FIFO or socket is not read from), at most `limit` bytes, a zip from its first byte (no script or pickle in front),
+    its directory at most AGENT_MEMBERS entries (counted before zipfile parses it), each member a name save_agent
+    writes, once, stored or deflated (zipfile inflates other methods without bound), not encrypted, not a link, at most
+    `limit` bytes inflated together, and each read once and no further than its declared size (then its CRC checked)."""
     import os
     import re
     import stat
@@ -1821,21 +1815,19 @@ def agent_members(path: Path, limit: int, refused) -> dict:
 
     try:  # non-blocking: a FIFO opens at once, and is then refused unread
         handle = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
-    except FileNotFoundError:
-        raise UdrlError(f"--load: {shown(path, 200)}: no such file") from None
     except OSError as e:
-        raise UdrlError(f"--load: {shown(path, 200)}: it cannot be read ({e.strerror})") from None
+        problem = "no such file" if e.errno == errno.ENOENT else f"it cannot be read ({e.strerror})"
+        raise UdrlError(f"--load: {shown(path, 200)}: {problem}") from None
     if not stat.S_ISREG(os.fstat(handle).st_mode):
         os.close(handle)
         raise refused("it is not a file (a folder, a device, a FIFO or a socket)")
     with open(handle, "rb") as f:
         data = f.read(limit + 1)
+    end, most = data[-22:], f"{limit / 2**20:.2g} MB"  # end: the zip's end record (save_agent's: no comment, no zip64)
     if data[:1] == b"\x80":
-        raise refused("it is a pickle (an older udrl's agent.pkl), which can run any code when it is read; make it "
-                      "again with the command that made it (the same seed makes the same agent)")  # fmt: skip
+        raise refused(f"it is a pickle (an older udrl's agent.pkl), which can run any code when it is read; {REMAKE}")
     if len(data) > limit:
-        raise refused(f"it is larger than {limit / 2**20:.2g} MB, more than a real agent holds (--max-agent-mb)")
-    end = data[-22:]  # the zip's end record, as save_agent writes it: no comment, no zip64
+        raise refused(f"it is larger than {most}, more than a real agent holds (--max-agent-mb)")
     if not (data[:4] == b"PK\x03\x04" and end[:4] == b"PK\x05\x06" and data[-42:-38] != b"PK\x06\x07"):
         raise refused(f"it is not a saved udrl agent (expected an {AGENT_FILE} written by --out)")
     if int.from_bytes(end[10:12], "little") > AGENT_MEMBERS or int.from_bytes(end[12:16], "little") > 2**16:
@@ -1844,8 +1836,7 @@ def agent_members(path: Path, limit: int, refused) -> dict:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
             infos, names = z.infolist(), z.namelist()
             if {"model.skops", "model.pt", "buffer.npz"} & set(names):
-                raise refused("it was written by an older udrl (format 3); make it again with the command that made "
-                              "it (the same seed makes the same agent)")  # fmt: skip
+                raise refused(f"it was written by an older udrl (format 3); {REMAKE}")
             if len(infos) > AGENT_MEMBERS or len(set(names)) < len(names):
                 raise refused("its zip directory is longer than an agent file's, or names a member twice")
             if not all(re.fullmatch(MEMBER_NAME, name) for name in names):
@@ -1856,57 +1847,50 @@ def agent_members(path: Path, limit: int, refused) -> dict:
                 if stat.S_IFMT(info.external_attr >> 16) not in (0, stat.S_IFREG):
                     raise refused(f"{info.filename} is a link or a folder, not a file's data")
             if sum(info.file_size for info in infos) > limit:
-                raise refused(f"its members add up to more than {limit / 2**20:.2g} MB inflated (--max-agent-mb)")
-            files = {}
-            for info in infos:
-                with z.open(info) as member:  # its CRC checked once its declared size is read
-                    files[info.filename] = member.read(info.file_size)
+                raise refused(f"its members add up to more than {most} inflated (--max-agent-mb)")
+            return {info.filename: z.open(info).read(info.file_size) for info in infos}
     except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError, OSError, RuntimeError) as e:
         raise refused(f"it is a damaged zip ({type(e).__name__})") from None
-    return files
+
+
+def json_number(text: str):
+    """A number in agent.json: an int of 15 digits at most, or a finite float (json's parse_int, parse_float)."""
+    value = int(text) if text.lstrip("-").isdigit() and len(text) <= 16 else float(text)
+    if isinstance(value, float) and (not math.isfinite(value) or text.lstrip("-").isdigit()):
+        raise ValueError("a number larger than udrl reads")
+    return value
 
 
 def checked_meta(data: bytes | None, refused) -> dict:
     """agent.json, read and checked: the keys save_agent writes and only those, numbers finite and of their kind (a bool
-    is no number; at most 15 digits), settings as a run checks them, an environment that Gymnasium has registered (no
-    "module:" prefix, which would import that module), versions that look like versions, one curve row per iteration
-    and episodes_per_iter commands per row, each finite with a horizon of 1 or more."""
+    is no number; see json_number; NaN refused), settings as a run checks them, an environment that Gymnasium has
+    registered (no "module:" prefix, which would import that module), versions that look like versions, one curve row
+    per iteration and episodes_per_iter commands per row, each finite with a horizon of 1 or more."""
     import re
 
     def no_constant(name):
         raise ValueError(f"{name} is not a number udrl writes")
 
-    def number(text):  # ints of at most 15 digits; floats finite
-        value = int(text) if text.lstrip("-").isdigit() and len(text) <= 16 else float(text)
-        if isinstance(value, float) and (not math.isfinite(value) or text.lstrip("-").isdigit()):
-            raise ValueError(f"{text[:20]} is larger than udrl reads")
-        return value
-
     try:
-        meta = json.loads(data, parse_constant=no_constant, parse_int=number, parse_float=number)
+        meta = json.loads(data, parse_constant=no_constant, parse_int=json_number, parse_float=json_number)
     except (TypeError, ValueError, RecursionError):
-        raise refused(
-            "its agent.json is not JSON as save_agent writes it (no NaN, numbers of 15 digits at most)"
-        ) from None
+        raise refused("its agent.json is not JSON as save_agent writes it (no NaN; 15 digits at most)") from None
     if not isinstance(meta, dict) or meta.get("format") != AGENT_FORMAT:
         raise refused(f"it is not a saved udrl agent of this version (expected an {AGENT_FILE} written by --out)")
-    keys = {"format", "versions", "settings", "history", "commands", "seconds", "env_steps"}
-    fields = {f.name for f in dataclasses.fields(Settings)}
-    if not (keys <= set(meta) <= keys | {"refit", "network"} and isinstance(meta["settings"], dict)):
-        raise refused("its agent.json does not hold what save_agent writes")
-    if set(meta["settings"]) != fields:
+    keys, s = {"format", "versions", "settings", "history", "commands", "seconds", "env_steps"}, meta.get("settings")
+    if not (
+        keys <= set(meta) <= keys | {"refit", "network"} and isinstance(s, dict) and s.keys() == vars(Settings()).keys()
+    ):
         raise refused("its agent.json does not hold what save_agent writes")
     numeric = lambda v: type(v) in (int, float)  # noqa: E731 (a bool is not a number here)
-    s = meta["settings"]
-    name = s["learner"] if isinstance(s["learner"], str) else ""
-    if not (len(name) <= 64 and name.replace("-", "_").replace(".", "_").isidentifier()):
-        raise refused(f"its learner {shown(s['learner'])!r} is not a learner's name (letters, digits, _ . -)")
     if not (isinstance(s["env"], str) and s["env"] in gym.registry and ":" not in s["env"]):
         raise refused(f"its environment {shown(s['env'])!r} is not one Gymnasium has registered (register yours first)")
     try:
         settings = Settings(**s).check()
-        if not all(map(numeric, (settings.epsilon, *settings.scales))) or max(settings.scales) > 1e3:
+        if not (isinstance(settings.learner, str) and all(map(numeric, (settings.epsilon, *settings.scales)))):
             raise TypeError
+        if max(settings.scales) > 1e3:
+            raise ValueError("a command scale above 1000")
     except (TypeError, ValueError, UdrlError) as e:
         raise refused(f"its settings are not a run's ({shown(e) or 'a value of the wrong type'})") from None
     history, commands, versions = meta["history"], meta["commands"], meta["versions"]
@@ -1920,9 +1904,9 @@ def checked_meta(data: bytes | None, refused) -> dict:
     ok = ok and isinstance(versions, dict) and isinstance(versions.get("scikit-learn"), str)
     ok = ok and all(v is None or (isinstance(v, str) and re.fullmatch(r"[\w.+-]{1,40}", v)) for v in versions.values())
     refit, network = meta.get("refit", {}), meta.get("network", {})
-    ok = ok and isinstance(refit, dict) and set(refit) <= {"random_state"}
+    ok = ok and isinstance(refit, dict) and set(refit) <= {"random_state"} and isinstance(network, dict)
     ok = ok and (not refit or (type(refit["random_state"]) is int and 0 <= refit["random_state"] < 2**31))
-    if not (ok and isinstance(network, dict) and set(network) <= {"params", "classes", "n_features_in"}):
+    if not (ok and set(network) <= {"params", "classes", "n_features_in"}):
         raise refused("its agent.json holds a value of the wrong kind or out of range")
     return {**meta, "settings": settings}
 
@@ -1958,9 +1942,7 @@ def buffer_from(files: dict, settings: Settings, n_state: int, n_actions: int, s
     states = array_from(files, "buffer/states.npy", "f", (total, n_state), refused, np.float32)
     actions = array_from(files, "buffer/actions.npy", "iu", (total,), refused, np.int64)
     rewards = array_from(files, "buffer/rewards.npy", "f", (total,), refused, np.float64)
-    if not (
-        np.isfinite(states).all() and np.all((0 <= actions) & (actions < n_actions)) and np.all(abs(rewards) <= 1e9)
-    ):
+    if not (np.isfinite(states).all() and np.all((0 <= actions) & (actions < n_actions) & (abs(rewards) <= 1e9))):
         raise refused("its buffer holds states, actions or rewards that the environment cannot give")
     buffer, ends = ReplayBuffer(settings.buffer_size), np.cumsum(lengths)
     for start, end in zip(ends - lengths, ends, strict=True):
@@ -1976,9 +1958,7 @@ def refit(name: str, files: dict, random_state: int, shape: tuple, refused) -> t
     X = array_from(files, "table/X.npy", "f", (None, n_inputs), refused, np.float64)
     y = array_from(files, "table/y.npy", "iu", (len(X),), refused, np.int64)
     if not (1 <= len(X) <= most and np.isfinite(X).all() and np.all((0 <= y) & (y < n_actions))):
-        raise refused(
-            f"its table is not one a refit makes ({len(X)} rows, at most {most}; actions 0 .. {n_actions - 1})"
-        )
+        raise refused(f"its table is not one a refit makes ({len(X)} rows, at most {most}; actions below {n_actions})")
     try:
         with threadpool_limits(1), sklearn.config_context(skip_parameter_validation=name in PAPER_LEARNERS):
             return fit_table(new_learner(name, n_actions, random_state), X, y), (X, y, random_state)
@@ -1993,27 +1973,18 @@ def network_from(network: dict, files: dict, n_inputs: int, n_actions: int, refu
     try:
         params, classes = network["params"], network["classes"]
         ok = set(params) <= set(TorchBehaviour().get_params()) and network["n_features_in"] == n_inputs
-        ok = ok and all(type(v) in (int, float) or v is None for v in params.values())
-        ok = (
-            ok
-            and isinstance(classes, list)
-            and classes == sorted(set(classes))
-            and all(type(c) is int for c in classes)
-        )
+        ok = ok and all(type(v) in (int, float) or v is None for v in params.values()) and isinstance(classes, list)
+        ok = ok and all(type(c) is int for c in classes) and classes == sorted(set(classes))
         if not (ok and classes and set(classes) <= set(range(n_actions))):
             raise ValueError
         model = TorchBehaviour(**params)
         model.classes_, model.n_features_in_ = np.array(classes), n_inputs
-        with torch.random.fork_rng(
-            devices=[]
-        ):  # its weights are replaced: torch's random numbers are left as they were
+        with torch.random.fork_rng(devices=[]):  # its weights are replaced: torch's random numbers stay as they were
             model.make_network()
         shapes = {f"network/{key}.npy": (key, tuple(v.shape)) for key, v in model.net_.state_dict().items()}
         if set(shapes) != {name for name in files if name.startswith("network/")}:
             raise ValueError
-        weights = {
-            key: array_from(files, name, "f", shape, refused, np.float32) for name, (key, shape) in shapes.items()
-        }
+        weights = {key: array_from(files, name, "f", size, refused, np.float32) for name, (key, size) in shapes.items()}
         if not all(np.isfinite(w).all() for w in weights.values()):
             raise ValueError
         model.net_.load_state_dict({key: torch.from_numpy(w) for key, w in weights.items()})
