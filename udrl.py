@@ -1763,8 +1763,8 @@ def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LI
         agent.seconds, agent.env_steps = meta["seconds"], meta["env_steps"]
         agent.buffer = buffer_from(files, s, n_state, n_actions, steps, refused)
         if s.learner not in LEARNERS:
-            fix = f"udrl.LEARNERS[{shown(s.learner)!r}] = (YourClassifier, 'about'), as the README shows"
-            raise refused(f"its learner {shown(s.learner)!r} is not registered here: register it by that name ({fix})")
+            fix = f"udrl.LEARNERS['{shown(s.learner)}'] = (YourClassifier, 'about'), as the README shows"
+            raise refused(f"its learner '{shown(s.learner)}' is not registered here: register it by that name ({fix})")
         if LEARNERS[s.learner].incremental != ("network" in meta) or ("network" in meta) == (fit is not None):
             raise refused(f"it holds no behaviour function that udrl can rebuild for its learner {s.learner!r}")
         if fit is None:
