@@ -849,6 +849,11 @@ CRAFTED = {  # name: (the learner whose file it starts from, the attack, what th
     "agent.json without seconds": ("knn", with_meta(lambda meta: meta.pop("seconds") and None), "does not hold"),
     "a setting too many": ("knn", setting("unexpected", 1), "does not hold what save_agent writes"),
     "a curve row of strings": ("knn", with_meta(lambda m: m["history"][0].update(return_mean="a")), "wrong kind"),
+    "an agent.json of 5 MB": (
+        "knn",
+        with_meta(lambda m: m["commands"].extend([[1.5, 2.5]] * 420_000)),
+        "agent.json to an eighth (--max-agent-mb)",
+    ),
     "a command too few": ("knn", with_meta(lambda m: m["commands"].pop() and None), "wrong kind or out of range"),
     "a version forging a report": (
         "knn",

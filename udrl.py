@@ -1846,8 +1846,10 @@ def agent_members(path: Path, limit: int, refused) -> dict:
                     raise refused(f"{info.filename} is encrypted or compressed as udrl does not (stored or deflated)")
                 if stat.S_IFMT(info.external_attr >> 16) not in (0, stat.S_IFREG):
                     raise refused(f"{info.filename} is a link or a folder, not a file's data")
-            if sum(info.file_size for info in infos) > limit:
-                raise refused(f"its members add up to more than {most} inflated (--max-agent-mb)")
+            if sum(info.file_size for info in infos) > limit or z.getinfo("agent.json").file_size > limit // 8:
+                raise refused(
+                    f"its members add up to more than {most} inflated, agent.json to an eighth (--max-agent-mb)"
+                )
             return {info.filename: z.open(info).read(info.file_size) for info in infos}
     except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError, OSError, RuntimeError) as e:
         raise refused(f"it is a damaged zip ({type(e).__name__})") from None
