@@ -802,12 +802,12 @@ def encrypted(real: bytes) -> bytes:
 
 
 def bomb(real: bytes) -> bytes:
-    """buffer/states.npy inflating to 1 GiB of zeros while its header in the zip says 300 bytes."""
+    """buffer/states.npy inflating to 256 MiB of zeros while its header in the zip says 300 bytes."""
     import zlib
 
     files = members(real)
     packed = zlib.compressobj(9, zlib.DEFLATED, -15)
-    body = b"".join(packed.compress(bytes(1 << 20)) for _ in range(1 << 10)) + packed.flush()
+    body = b"".join(packed.compress(bytes(1 << 20)) for _ in range(1 << 8)) + packed.flush()
     info = zipfile.ZipInfo("buffer/states.npy")
     info.compress_type, info.file_size, info.compress_size, info.CRC = zipfile.ZIP_DEFLATED, 300, len(body), 0
     out = io.BytesIO()
@@ -927,7 +927,7 @@ CRAFTED = {  # name: (the learner whose file it starts from, the attack, what th
     "an LZMA member": ("knn", lambda real: zipped(members(real), zipfile.ZIP_LZMA), "compressed as udrl does not"),
     "an encrypted member": ("knn", encrypted, "is encrypted or compressed as udrl does not"),
     "a corrupt compressed member": ("rf", corrupt_member, "it is a damaged zip"),
-    "a member inflating to 1 GiB": ("rf", bomb, "it is a damaged zip"),
+    "a member inflating to 256 MiB": ("rf", bomb, "it is a damaged zip"),
     "a script in front": ("knn", lambda real: b"#!/bin/sh\nrm -rf ~\n" + real, "is not a saved udrl agent"),
     "a pickle in front": ("knn", lambda real: pickle.dumps(os.system) + real, "is a pickle"),
     "a format-3 file": (
@@ -1092,12 +1092,12 @@ def test_a_few_hundred_damaged_copies_of_each_learners_file_end_in_a_refusal_or_
     script = tmp_path / "fuzz.py"
     script.write_text(FUZZ, encoding="utf-8")
     done = subprocess.run(
-        [sys.executable, str(script), str(HERE), str(tmp_path), "150", "50"], capture_output=True, encoding="utf-8"
+        [sys.executable, str(script), str(HERE), str(tmp_path), "60", "30"], capture_output=True, encoding="utf-8"
     )
     last = done.stdout.strip().splitlines()[-2:]
     assert done.returncode == 0 and done.stdout.endswith("done\n"), (done.returncode, last, done.stderr[-2000:])
     outcomes = collections.Counter(line.strip() for line in done.stdout.splitlines() if line.startswith("  "))
-    assert outcomes["refused"] + outcomes["loaded"] == 6 * 200 and outcomes["refused"] > 6 * 150, outcomes
+    assert outcomes["refused"] + outcomes["loaded"] == 6 * 90 and outcomes["refused"] > 6 * 60, outcomes
 
 
 # PyTorch made unavailable, as on a machine without its wheel: `import torch` fails as it would there

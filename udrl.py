@@ -557,6 +557,10 @@ class Registry(dict):
     def __setitem__(self, name: str, learner) -> None:
         super().__setitem__(name, Learner(*learner))
 
+    def update(self, *others, **learners) -> None:  # each one as LEARNERS[name] = learner
+        for name, learner in dict(*others, **learners).items():
+            self[name] = learner
+
 
 # The paper's learners that scikit-learn has, with its defaults, as in the paper (100 trees,
 # k = 5). The other two, the network (nn) and SAMME.R AdaBoost (removed from scikit-learn), are
@@ -617,13 +621,10 @@ FASTER_POLICIES = {}
 
 
 def acting_policy(model, acting: str = "fast"):
-    """What acts for the fitted `model`: with acting='fast', the faster equivalent registered
-    for its class (or a parent class) in FASTER_POLICIES, if any; else the model itself."""
-    if acting == "fast":
-        for cls in type(model).__mro__:
-            if cls in FASTER_POLICIES:
-                return FASTER_POLICIES[cls](model)
-    return model
+    """What acts for the fitted `model`: with acting='fast', the faster equivalent registered for its very class in
+    FASTER_POLICIES, if any (not for a subclass, which may compute otherwise); else the model itself."""
+    faster = FASTER_POLICIES.get(type(model)) if acting == "fast" else None
+    return model if faster is None else faster(model)
 
 
 # =========================================================================================
