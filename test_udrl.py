@@ -556,7 +556,8 @@ def test_cross_evaluation_plays_every_agent_with_every_command_and_repeats_each_
     agents = [
         udrl.train(udrl.Agent(tiny(env="Acrobot-v1", seed=seed, eval_episodes=3, max_steps=100))) for seed in (5, 6)
     ]
-    pairs = udrl.cross_evaluate(agents)
+    commands = {agent.settings.seed: udrl.evaluation_command(agent) for agent in agents}
+    pairs = [pair for agent in agents for pair in udrl.cross_pairs(agent, commands)]
     assert [(p["agent_seed"], p["command_seed"]) for p in pairs] == [(5, 5), (5, 6), (6, 5), (6, 6)]
     for agent in agents:
         own = next(p for p in pairs if p["agent_seed"] == p["command_seed"] == agent.settings.seed)
@@ -1585,7 +1586,6 @@ CLI_MISTAKES = {
     "out under a file": (["--out", "requirements.txt/run"], "--out requirements.txt/run: cannot write there"),
     "ALE without its package": (["--env", "ALE/Pong-v5"], "ALE/Pong-v5: no environments are registered under"),
     "all in any case": (["--learner", "ALL", "--env", "NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
-    "corrupt summary": (["--summarize", "BROKEN"], "is corrupt (not JSON); resume the grid to run it again"),
     "scheduler for one run": (["--scheduler", "tcp://127.0.0.1:9"], "--scheduler sends a grid's runs: give --seeds N"),
     "rules depth 0": (["--rules", "0"], "--rules: expected depths of 1 or more, separated by commas"),
     "rules not a number": (["--rules", "x"], "--rules: expected depths of 1 or more, separated by commas"),
@@ -1594,14 +1594,8 @@ CLI_MISTAKES = {
 
 
 @pytest.mark.parametrize("case", list(CLI_MISTAKES))
-def test_every_refusal_of_the_command_line_is_one_line_with_exit_status_2(case, tmp_path):
+def test_every_refusal_of_the_command_line_is_one_line_with_exit_status_2(case):
     flags, message = CLI_MISTAKES[case]
-    if "BROKEN" in flags:
-        (tmp_path / "CartPole-v0/rf/seed1").mkdir(parents=True)
-        (tmp_path / "CartPole-v0/rf/seed1/result.json").write_text(
-            '{"env": "CartPole-v0", "lea', encoding="utf-8"
-        )  # cut short
-        flags = [str(tmp_path) if f == "BROKEN" else f for f in flags]
     done = run_main(*flags)
     assert done.returncode == 2
     assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr
@@ -1708,7 +1702,7 @@ def test_a_resumed_grid_redoes_a_corrupt_run_and_refuses_other_settings(tmp_path
     broken = tmp_path / "CartPole-v0/knn/seed2/result.json"
     broken.write_text(broken.read_text(encoding="utf-8")[:40], encoding="utf-8")
     udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=False)
-    assert f"note: {broken} is corrupt (not JSON): its run is done again" in capsys.readouterr().err
+    assert f"note: {broken} is corrupt (not JSON): taken as missing (a grid runs it again)" in capsys.readouterr().err
     assert json.loads(broken.read_text(encoding="utf-8"))["seed"] == 2
     with pytest.raises(udrl.UdrlError, match="made with --iterations 2, this grid has 3"):
         udrl.run_grid(tiny(iterations=3), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
@@ -2060,6 +2054,20 @@ def fake_run(out, env, learner, seed, returns, command=(200.0, 200.0), machine=N
         result["machine"] = machine
     (run / "result.json").write_text(json.dumps(result), encoding="utf-8")
     (run / "curve.csv").write_text("iteration,return_mean\n1,10.0\n2,20.0\n", encoding="utf-8")
+
+
+def test_summarize_leaves_out_a_run_without_its_curve_or_with_a_corrupt_result_in_one_line_each(tmp_path):
+    for seed in (1, 2, 3):
+        fake_run(tmp_path, "CartPole-v0", "knn", seed, [10.0 * seed])
+    (tmp_path / "CartPole-v0/knn/seed2/curve.csv").unlink()
+    corrupt = tmp_path / "CartPole-v0/knn/seed3/result.json"
+    corrupt.write_text('{"env": "CartPole-v0", "lea', encoding="utf-8")  # cut short
+    done = run_main("--summarize", str(tmp_path))
+    assert done.returncode == 0 and done.stderr.count("\n") == 2
+    assert f"note: {tmp_path / 'CartPole-v0/knn/seed2'} has no curve.csv: left out of the summaries" in done.stderr
+    assert f"note: {corrupt} is corrupt (not JSON): taken as missing" in done.stderr
+    with open(tmp_path / "summary.csv", newline="", encoding="utf-8") as f:
+        assert [row["seeds"] for row in csv.DictReader(f)] == ["1"]
 
 
 def test_a_run_records_its_machine_and_summaries_warn_in_one_line_when_machines_dispatch_differently(tmp_path, capsys):

@@ -2259,54 +2259,6 @@ def report(result: dict) -> str:
 # 16. The comparison: the paper's grid of environments x learners x seeds
 # =========================================================================================
 
-# The paper's Table 4, mean +- std of 100 greedy episodes, in PAPER_LEARNERS' order (its LunarLander is v2,
-# removed from Gymnasium 1.x; v3 is the same task with bug fixes).
-PAPER_TABLE4 = {  # first as printed: the means, then the stds
-    "CartPole-v0": ((199.93, 188.25, 181.56, 168.61, 199.27, 85.11), (0.255, 13.82, 31.63, 31.02, 4.06, 50.3)),
-    "Acrobot-v1": ((-75.0, -100.05, -100.0, -109.0, -100.0, -160.5), (15.36, 62.8, 93.72, 63.7, 34.71, 36.66)),
-    "LunarLander-v3": (
-        (-157.04, -54.74, -127.79, -108.26, -76.96, -128.47),
-        (71.26, 96.22, 49.19, 80.71, 89.69, 47.49),
-    ),
-}
-PAPER_TABLE4 = {env: dict(zip(PAPER_LEARNERS, zip(*t, strict=True), strict=True)) for env, t in PAPER_TABLE4.items()}
-
-
-def cross_evaluate(agents: list[Agent]) -> list[dict]:
-    """The authors' inference for Acrobot and LunarLander: every seed's agent with every seed's
-    evaluation command (5 x 5 pairs), eval_episodes greedy episodes each, seeded as the agent's
-    own evaluation: the pairs (agent k, command k) repeat the runs' evaluations exactly."""
-    commands = {a.settings.seed: evaluation_command(a) for a in agents}
-    return [pair for agent in agents for pair in cross_pairs(agent, commands)]
-
-
-def cross_pairs(agent: Agent | Path, commands: dict, learner: tuple | None = None) -> list[dict]:
-    """One agent's pairs of the cross-evaluation, one per command (seed -> command). `agent` may be its agent.zip: a
-    grid runs it so, as a task, with `learner` (name, registry entry) registered first (see grid_run)."""
-    if learner is not None:
-        LEARNERS[learner[0]] = learner[1]
-    if isinstance(agent, Path):
-        agent = load_agent(agent, quiet=True)
-    s = agent.settings
-    play = lambda c: evaluate(agent, c, s.eval_episodes, evaluation_seed(s)).tolist()  # noqa: E731
-    return [dict(agent_seed=s.seed, command_seed=k, command=list(c), returns=play(c)) for k, c in commands.items()]
-
-
-def authors_score(returns) -> float:
-    """The composite score by which the authors' script picks one (agent, command) pair:
-    0.5 (median + s) + 0.1 (mean + s) + 1 / (1 + 0.3 std) + 1 / (1 + 0.1 (max - min)), with s = 1000 where the median is
-    negative. Taken as written: a pair whose median is negative outranks every pair whose median is positive."""
-    r = np.asarray(returns, dtype=np.float64)
-    median = np.median(r)
-    s = 1000.0 if median < 0 else 0.0
-    return 0.5 * (median + s) + 0.1 * (r.mean() + s) + 1 / (1 + 0.3 * r.std()) + 1 / (1 + 0.1 * (r.max() - r.min()))
-
-
-def authors_selection(pairs: list[dict]) -> dict:
-    """The pair the authors' script reports (its median +- std is Table 4's entry, its command
-    Table 3's): a best-of-25 selection, which favours the reporter."""
-    return max(pairs, key=lambda pair: authors_score(pair["returns"]))
-
 
 def run_dir(out: Path, settings: Settings) -> Path:
     return out / settings.env / settings.learner / f"seed{settings.seed}"
@@ -2344,15 +2296,15 @@ def grid_run(settings: Settings, out: Path, rules=None, learner=None) -> tuple[S
 
 
 def stored_result(path: Path, quiet: bool = True) -> dict | None:
-    """A run's result.json, None if there is none; a corrupt one is named in one line and is
-    taken as missing, so that a resumed grid runs it again."""
+    """A run's result.json, None if there is none. The one policy for a corrupt one (not JSON): it is taken as
+    missing, named in one line unless `quiet`: a resumed grid runs it again, the summaries leave it out."""
     try:
         return read_json(path)
     except FileNotFoundError:
         return None
     except (ValueError, UnicodeDecodeError):
         if not quiet:
-            print(f"note: {path} is corrupt (not JSON): its run is done again", file=sys.stderr)
+            print(f"note: {path} is corrupt (not JSON): taken as missing (a grid runs it again)", file=sys.stderr)
         return None
 
 
@@ -2375,29 +2327,26 @@ def cross_evaluated(runs: list[Settings]) -> bool:
     return len(runs) > 1 and runs[0].eval_command is None and not fixed_command(runs[0].env)
 
 
-def run_grid(
-    base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None
-) -> None:
-    """Every (env, learner, seed) in `jobs` worker processes, then the summaries; with
-    `scheduler`, on that Dask cluster's workers (`out` a folder they all see); with `rules`, each
-    agent distilled too (see grid_run).
+def cross_pairs(agent: Agent | Path, commands: dict, learner: tuple | None = None) -> list[dict]:
+    """The authors' inference for Acrobot and LunarLander, one agent's share: the agent with every seed's evaluation
+    command (`commands`: seed -> command; 5 x 5 pairs a cell), eval_episodes greedy episodes each, seeded as its own
+    evaluation, so its pair with its own command repeats its run's evaluation exactly. `agent` may be its agent.zip:
+    a grid runs it so, as a task, with `learner` (name, registry entry) registered first (see grid_run)."""
+    if learner is not None:
+        LEARNERS[learner[0]] = learner[1]
+    if isinstance(agent, Path):
+        agent = load_agent(agent, quiet=True)
+    s = agent.settings
+    play = lambda c: evaluate(agent, c, s.eval_episodes, evaluation_seed(s)).tolist()  # noqa: E731
+    return [dict(agent_seed=s.seed, command_seed=k, command=list(c), returns=play(c)) for k, c in commands.items()]
 
-    Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has one (see cross_evaluated),
-    its cross-evaluation runs (one task per agent, cross_pairs, its commands read from the runs' result.json) and is
-    written: from then on the cell needs its agents no more, and its files hold all that the summaries read. Runs and
-    cross-evaluations go to one executor: the cluster's (Client.get_executor; Dask gives a lost worker's task to
-    another) or a pool of `jobs` processes here, started afresh as on Windows and macOS (spawn).
 
-    Resumable: a run whose result.json exists is kept and skipped, so an interrupted grid continues where it
-    stopped; a run cut off half-way starts over. A kept run whose agent.zip is gone (a fresh clone: agents are
-    not committed) is trained again, deterministically the same, if its cell awaits its cross-evaluation."""
-    import concurrent.futures
-    import multiprocessing
-
-    cells = {(env, learner): [] for env in envs for learner in learners}  # each cell's runs, one per seed
-    for (env, learner), runs in cells.items():
-        runs += [named_as_registered(dataclasses.replace(base, env=env, learner=learner, seed=k)) for k in seeds]
-    todo, to_distil = [], 0  # to_distil: trained runs that only lack their rules
+def runs_to_do(cells: dict, out: Path, rules, quiet: bool) -> tuple[list[Settings], int]:
+    """The runs of `cells` (env, learner -> its runs) that a grid does, and how many of them only lack their rules:
+    a run without a result.json (or with a corrupt one: stored_result), a kept run whose agent.zip is gone while its
+    cell awaits its cross-evaluation, and with `rules` a kept run without rules.csv. A kept run made with other
+    settings is refused (check_same_settings)."""
+    todo, to_distil = [], 0
     for runs in cells.values():
         awaits_cross = cross_evaluated(runs) and not cross_file(out, runs[0]).exists()
         for s in runs:
@@ -2409,22 +2358,53 @@ def run_grid(
             elif rules and not (run_dir(out, s) / "rules.csv").exists():
                 todo.append(s)
                 to_distil += 1
-    left = collections.Counter((s.env, s.learner) for s in todo)
-    total, client, where = sum(map(len, cells.values())), None, f"{jobs} at a time"
+    return todo, to_distil
+
+
+def grid_executor(jobs: int, scheduler: str | None) -> tuple:
+    """Where a grid's tasks run: (executor, Dask client or None, where, for a person to read). With `scheduler`, the
+    cluster's (Client.get_executor; Dask gives a lost worker's task to another); else a pool of `jobs` processes here,
+    started afresh as on Windows and macOS (spawn), or for one job this process (InProcess)."""
+    import concurrent.futures
+    import multiprocessing
+
     if scheduler is None:
         spawn = multiprocessing.get_context("spawn")
         executor = InProcess() if jobs == 1 else concurrent.futures.ProcessPoolExecutor(jobs, mp_context=spawn)
-    else:
-        client = dask_client(scheduler)
-        executor = client.get_executor(pure=False)
-        where = f"on the cluster at {scheduler} ({len(client.nthreads())} workers)"
+        return executor, None, f"{jobs} at a time"
+    client = dask_client(scheduler)
+    return client.get_executor(pure=False), client, f"on the cluster at {scheduler} ({len(client.nthreads())} workers)"
+
+
+def run_grid(
+    base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None
+) -> None:
+    """Every (env, learner, seed), as tasks of one executor (grid_executor: `jobs` worker processes, or with `scheduler`
+    that Dask cluster's workers, `out` a folder they all see), then the summaries; with `rules`, each agent distilled
+    too (see grid_run). Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has one
+    (see cross_evaluated), its cross-evaluation runs (one task per agent, cross_pairs, its commands read from the runs'
+    result.json) and is written: from then on the cell needs its agents no more, and its files hold all that the
+    summaries read. Resumable (see runs_to_do): a run whose result.json exists is kept and skipped, so an interrupted
+    grid continues where it stopped; a run cut off half-way starts over. A kept run whose agent.zip is gone (a fresh
+    clone: agents are not committed) is trained again, deterministically the same, if its cell awaits its
+    cross-evaluation."""
+    import concurrent.futures
+
+    cells = {(env, learner): [] for env in envs for learner in learners}  # each cell's runs, one per seed
+    for (env, learner), runs in cells.items():
+        runs += [named_as_registered(dataclasses.replace(base, env=env, learner=learner, seed=k)) for k in seeds]
+    todo, to_distil = runs_to_do(cells, out, rules, quiet)
+    left = collections.Counter((s.env, s.learner) for s in todo)  # each cell's runs still to finish
+    total = sum(map(len, cells.values()))
+    executor, client, where = grid_executor(jobs, scheduler)
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
     kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
     say(f"grid: {total} runs, {kept} already on disk, {len(todo) - to_distil} to go{distil}, {where}")
     tasks, crossing, start, queue = {}, {}, time.perf_counter(), list(todo)  # tasks: task -> its run, or None
+    running = lambda: sum(s is not None for s in tasks.values())  # noqa: E731 (the runs submitted, not yet done)
 
     def submit_runs():  # `jobs` runs at a time here (each a process's), all at once to a cluster
-        while queue and (client or sum(s is not None for s in tasks.values()) < jobs):
+        while queue and (client or running() < jobs):
             s = queue.pop(0)
             tasks[executor.submit(grid_run, s, out, rules, LEARNERS[s.learner])] = s
 
@@ -2451,7 +2431,7 @@ def run_grid(
                     say(f"skipped {run_dir(out, settings)}: another grid is running it")
                     continue
                 left[settings.env, settings.learner] -= 1
-                done = len(todo) - len(queue) - sum(s is not None for s in tasks.values())
+                done = len(todo) - len(queue) - running()
                 eta = format_seconds((time.perf_counter() - start) / done * (len(todo) - done))
                 last = f"{result['env']} {result['learner']} seed {result['seed']} -> {result['eval_mean']:.2f}"
                 took = format_seconds(result["total_seconds"])
@@ -2500,12 +2480,11 @@ CLUSTER_TIMEOUT = 60  # seconds: how long a grid waits for a cluster to show tha
 
 
 def dask_client(address: str):
-    """A client of the Dask cluster whose scheduler is at `address` (see the README), checked.
-
-    udrl.py is sent to the scheduler and to every worker (Client.upload_file; a worker that joins later gets it too), so
-    no one has to start them in a checkout. Then the cluster must show, within CLUSTER_TIMEOUT seconds, that it can run
-    udrl: at least one worker, and the scheduler and each worker importing udrl with this machine's library versions.
-    Any other outcome is one UdrlError that names the problem, never a silent wait."""
+    """A client of the Dask cluster whose scheduler is at `address` (see the README), checked. udrl.py is sent to the
+    scheduler and to every worker (Client.upload_file; a worker that joins later gets it too), so no one has to start
+    them in a checkout. Then the cluster must show, within CLUSTER_TIMEOUT seconds, that it can run udrl: at least one
+    worker, and the scheduler and each worker importing udrl with this machine's library versions. Any other outcome is
+    one UdrlError that names the problem, never a silent wait."""
     try:
         from distributed import Client
     except ImportError:
@@ -2543,6 +2522,40 @@ def dask_client(address: str):
     return client
 
 
+# The summaries, from the runs on disk: the paper's numbers, the authors' statistic, the tables and curves.
+
+# The paper's Table 4, mean +- std of 100 greedy episodes, in PAPER_LEARNERS' order (its LunarLander is v2,
+# removed from Gymnasium 1.x; v3 is the same task with bug fixes).
+TABLE4_AS_PRINTED = {  # the means, then the stds
+    "CartPole-v0": ((199.93, 188.25, 181.56, 168.61, 199.27, 85.11), (0.255, 13.82, 31.63, 31.02, 4.06, 50.3)),
+    "Acrobot-v1": ((-75.0, -100.05, -100.0, -109.0, -100.0, -160.5), (15.36, 62.8, 93.72, 63.7, 34.71, 36.66)),
+    "LunarLander-v3": (
+        (-157.04, -54.74, -127.79, -108.26, -76.96, -128.47),
+        (71.26, 96.22, 49.19, 80.71, 89.69, 47.49),
+    ),
+}
+PAPER_TABLE4 = {  # env -> learner -> (mean, std)
+    env: dict(zip(PAPER_LEARNERS, zip(means, stds, strict=True), strict=True))
+    for env, (means, stds) in TABLE4_AS_PRINTED.items()
+}
+
+
+def authors_score(returns) -> float:
+    """The composite score by which the authors' script picks one (agent, command) pair:
+    0.5 (median + s) + 0.1 (mean + s) + 1 / (1 + 0.3 std) + 1 / (1 + 0.1 (max - min)), with s = 1000 where the median is
+    negative. Taken as written: a pair whose median is negative outranks every pair whose median is positive."""
+    r = np.asarray(returns, dtype=np.float64)
+    median = np.median(r)
+    s = 1000.0 if median < 0 else 0.0
+    return 0.5 * (median + s) + 0.1 * (r.mean() + s) + 1 / (1 + 0.3 * r.std()) + 1 / (1 + 0.1 * (r.max() - r.min()))
+
+
+def authors_selection(pairs: list[dict]) -> dict:
+    """The pair the authors' script reports (its median +- std is Table 4's entry, its command
+    Table 3's): a best-of-25 selection, which favours the reporter."""
+    return max(pairs, key=lambda pair: authors_score(pair["returns"]))
+
+
 def summarize(out: Path, quiet: bool = False) -> None:
     """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/, cross.json):
 
@@ -2552,7 +2565,7 @@ def summarize(out: Path, quiet: bool = False) -> None:
     <env>.csv     per iteration, each learner's training return, mean and std over seeds
     <env>.png     those training curves (the paper's Figure 3)
     """
-    runs = stored_runs(out)
+    runs = stored_runs(out, quiet)
     machines = collections.Counter(dispatch(r) for found in runs.values() for r, _ in found)
     machines.pop(None, None)  # runs made before machines were recorded
     if len(machines) > 1 and not quiet:
@@ -2580,14 +2593,17 @@ def summarize(out: Path, quiet: bool = False) -> None:
         plot_curves(env, curves, out / f"{env}.png")
 
 
-def stored_runs(out: Path) -> dict:
-    """The runs on disk under out: (env, learner) -> [(result.json, curve.csv's rows)], one per seed."""
+def stored_runs(out: Path, quiet: bool = False) -> dict:
+    """The runs on disk under out: (env, learner) -> [(result.json, curve.csv's rows)], one per seed. A run whose
+    result.json is corrupt (stored_result) or whose curve.csv is missing is left out, in one line unless `quiet`."""
     runs = collections.defaultdict(list)
     for path in sorted(out.glob("*/*/seed*/result.json")):
-        try:
-            result = read_json(path)
-        except (ValueError, UnicodeDecodeError):
-            raise UdrlError(f"--summarize: {path} is corrupt (not JSON); resume the grid to run it again") from None
+        if (result := stored_result(path, quiet)) is None:
+            continue
+        if not (path.parent / "curve.csv").exists():
+            if not quiet:
+                print(f"note: {path.parent} has no curve.csv: left out of the summaries", file=sys.stderr)
+            continue
         with open(path.parent / "curve.csv", newline="", encoding="utf-8") as f:
             runs[result["env"], result["learner"]].append((result, list(csv.DictReader(f))))
     if not runs:
@@ -2610,10 +2626,9 @@ def summary_row(out: Path, env: str, learner: str, found: list) -> dict:
 
 
 def authors_statistic(results: list[dict], pairs: list[dict] | None) -> dict:
-    """The statistic behind the paper's Table 4, computed as the authors' scripts do.
-
-    With a cross-evaluation (Acrobot, LunarLander): the median +- std of the pair authors_selection picks of all
-    (agent, command) pairs (best of 25). Otherwise (CartPole): the median of the seeds' mean evaluations."""
+    """The statistic behind the paper's Table 4, computed as the authors' scripts do. With a cross-evaluation (Acrobot,
+    LunarLander): the median +- std of the pair authors_selection picks of all (agent, command) pairs (best of 25).
+    Otherwise (CartPole): the median of the seeds' mean evaluations."""
     if pairs:
         best = authors_selection(pairs)
         r, c = np.asarray(best["returns"]), best["command"]
