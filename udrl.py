@@ -828,10 +828,9 @@ def imported_torch():
 
 
 def checked_table(model, X, y, reset: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """A training table checked as scikit-learn's own classifiers check theirs: X numbers, 2-d, finite, dense and not
-    empty, y class labels, one per row. `reset` (a fresh fit) records X's number of features (n_features_in_); otherwise
-    X must have it. A mistake is a ValueError that says what is wrong. (scikit-learn 1.6's validate_data does this;
-    written out here, it also runs on the older releases that udrl supports.)"""
+    """A training table checked as scikit-learn's classifiers check theirs (its 1.6 validate_data, written out for the
+    older releases udrl supports): X numbers, 2-d, finite, dense and not empty, y class labels, one per row; a mistake
+    is a ValueError that says what. `reset` (a fresh fit) records X's n_features_in_; otherwise X must have it."""
     X, y = check_X_y(X, y)
     check_classification_targets(y)
     if reset:
@@ -850,26 +849,22 @@ def checked_inputs(model, X) -> np.ndarray:
 
 
 class TorchBehaviour(ClassifierMixin, BaseEstimator):
-    """The `nn` behaviour function, a scikit-learn classifier (fit, partial_fit, predict_proba).
+    """The `nn` behaviour function, a scikit-learn classifier (fit, partial_fit, predict_proba). Not refit from
+    scratch: each `partial_fit(X, y)` (what UDRL's loop calls: minibatch_steps) takes ONE Adam step (lr 1e-3,
+    cross-entropy on the logits; the authors' code softmaxes twice) on the minibatch, so the weights carry over.
 
-    Not refit from scratch: each `partial_fit(X, y)` takes ONE Adam step (lr 1e-3, cross-entropy
-    on the logits; the authors' code softmaxes twice) on the minibatch, so the weights carry over.
-
-    Its classes are learnt from y, as a scikit-learn classifier's are (or from partial_fit's `classes` on
-    the first call), unless `n_actions` is given, as UDRL gives it: then classes_ is every action 0 ..
-    n_actions - 1, seen in y or not, one output each. The last two inputs are the command (d_r, d_h).
-    `fit` (for scikit-learn's tools; UDRL's loop calls partial_fit, see minibatch_steps) starts a fresh
-    network and makes `max_iter` passes over X in minibatches of `batch_size`."""
+    Its classes are learnt from y (or partial_fit's first `classes`), unless `n_actions` is given, as UDRL gives it:
+    then classes_ is every action 0 .. n_actions - 1, seen in y or not, one output each. The last two inputs are the
+    command (d_r, d_h). `fit`, for scikit-learn's tools, starts a fresh network and makes `max_iter` passes over X in
+    minibatches of `batch_size`."""
 
     def __init__(self, n_actions=None, lr=1e-3, max_iter=100, batch_size=256, random_state=0):
         self.n_actions, self.lr, self.max_iter = n_actions, lr, max_iter
         self.batch_size, self.random_state = batch_size, random_state
 
     def partial_fit(self, X, y, classes=None) -> TorchBehaviour:
-        """One Adam step on the minibatch X, y (the first call makes the network).
-
-        Edge case, for speed: scikit-learn's checks of a table cost a third of a step. A table that cannot fail them, as
-        udrl makes it (a finite 2-d float64 array with n_features_in_ columns, one whole-number label per row), skips
+        """One Adam step on the minibatch X, y (the first call makes the network). Edge case, for speed: scikit-learn's
+        checks of a table cost a third of a step. A table that cannot fail them, as udrl makes it (plain_table), skips
         them after the first call; any other goes through them (checked_table) and gets their messages."""
         first = not hasattr(self, "net_")
         if first or not self.plain_table(X, y):
@@ -889,17 +884,17 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         return self.adam_step(X, y)
 
     def plain_table(self, X, y) -> bool:
-        """Is X, y a table that scikit-learn's checks would pass as it is (see partial_fit)?"""
+        """Is X, y a table that scikit-learn's checks would pass as it is: a finite 2-d float64 array with
+        n_features_in_ columns, not empty, and one whole-number label per row (see partial_fit)?"""
         arrays = type(X) is np.ndarray and type(y) is np.ndarray and X.dtype == np.float64 and y.dtype.kind in "iu"
         shapes = arrays and X.ndim == 2 and X.shape[1] == self.n_features_in_ and y.shape == (len(X),) and len(X) > 0
         return shapes and bool(np.isfinite(X).all())
 
     def make_network(self) -> None:
         """The authors' network and its Adam, for n_features_in_ inputs and one output per class: a sigmoid embedding of
-        the state times a sigmoid embedding of the command (the last two inputs; the multiplicative interaction of
-        Srivastava et al. 2019), then three 64-unit ReLU layers and one logit per action. With two inputs or fewer (no
-        UDRL table) the state's embedding goes on alone. Its weights are drawn from torch's random numbers as they
-        stand: partial_fit seeds them with random_state first, then puts them back."""
+        the state times one of the command (the last two inputs; Srivastava et al. 2019's multiplicative interaction),
+        then three 64-unit ReLU layers and one logit per action; with two inputs or fewer (no UDRL table) the state's
+        alone. Its weights are drawn from torch's random numbers as they stand (partial_fit seeds them first)."""
         torch = imported_torch()
         nn = torch.nn
         n_command = 2 if self.n_features_in_ > 2 else 0
@@ -962,9 +957,12 @@ def network() -> TorchBehaviour:
     return TorchBehaviour()
 
 
-about = "neural network (PyTorch), weights carried over between iterations"
-defaults = {"warm_up": 260, "exploration": "sample"}  # the authors' code: see Settings, resolved
-LEARNERS["nn"] = Learner(network, about, incremental=True, defaults=defaults)
+LEARNERS["nn"] = Learner(
+    network,
+    "neural network (PyTorch), weights carried over between iterations",
+    incremental=True,
+    defaults={"warm_up": 260, "exploration": "sample"},  # the authors' code: see Settings, resolved
+)
 # what acts: its classes and its probabilities, without predict_proba's checks
 FASTER_POLICIES[TorchBehaviour] = lambda f: SimpleNamespace(classes_=f.classes_, predict_proba=f.probabilities)
 
@@ -975,17 +973,14 @@ FASTER_POLICIES[TorchBehaviour] = lambda f: SimpleNamespace(classes_=f.classes_,
 
 
 class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
-    """AdaBoost as the paper ran it: SAMME.R (Zhu et al. 2009, Algorithm 4) on decision stumps.
-
-    Why it is here: the authors' scikit-learn (1.5.2) boosted with SAMME.R by default; 1.6 removed it, and SAMME
-    (`adaboost-samme`) learns far less on Acrobot-v1 (results/README.md). This is 1.5.2's arithmetic, step for step: its
-    probabilities equal that version's.
+    """AdaBoost as the paper ran it: SAMME.R (Zhu et al. 2009, Algorithm 4) on decision stumps. The authors'
+    scikit-learn (1.5.2) boosted with SAMME.R by default; 1.6 removed it, and SAMME (`adaboost-samme`) learns far less
+    on Acrobot-v1 (results/README.md). This is 1.5.2's arithmetic, step for step: the same probabilities.
 
     SAMME.R boosts on each stump's class probabilities p(k | x), not its votes. Round m fits a stump to the weighted
     rows; its contribution at x is h_m(x)_k = (K - 1) (log p_k - mean_j log p_j), and f's score, the mean of the h_m,
     gives probabilities by a softmax. A row's weight is then multiplied by exp(-lr (K - 1) / K * sum_k y_k log p_k(x)),
-    y coding its class as 1 and the others as -1 / (K - 1): rows the stump found unlikely weigh more next round.
-    """
+    y coding its class as 1 and the others as -1 / (K - 1): rows the stump found unlikely weigh more next round."""
 
     def __init__(self, n_estimators: int = 50, learning_rate: float = 1.0, random_state=None):
         self.n_estimators, self.learning_rate, self.random_state = n_estimators, learning_rate, random_state
@@ -1068,19 +1063,16 @@ LEARNERS["adaboost-samme"] = Learner(samme_adaboost, "scikit-learn's AdaBoost (S
 
 
 class FlatForest:
-    """A fitted random forest or extra-trees, flattened into NumPy arrays for fast acting.
+    """A fitted random forest or extra-trees, flattened into NumPy arrays for fast acting. scikit-learn's
+    `predict_proba` makes a Python call per tree, milliseconds for 100 trees however few rows: inside the episode loop
+    that dwarfs the simulator. Here all at once.
 
-    scikit-learn's `predict_proba` makes a Python call per tree, milliseconds for 100 trees
-    however few rows: inside the episode loop that dwarfs the simulator. Here all at once.
-
-    How a fitted tree is stored (`tree_` of each estimator): node i is either a split,
-    "go left if x[feature[i]] <= threshold[i], else right", with children children_left[i] and children_right[i], or a
-    leaf (children -1), whose value[i] holds the class fractions of the training samples that ended there. The trees'
-    nodes are concatenated into one array per field, each tree's node numbers shifted by where the tree starts, and a
-    leaf's children are set to the leaf itself. Then one step moves every (row, tree) pair one level down at once, and a
-    pair already at a leaf stays put; after max_depth steps every pair is at its leaf. The forest's probability is the
-    mean of the trees' leaf values, as scikit-learn computes it, in its order: the results are equal, not merely close.
-    """
+    A fitted tree (`tree_`) stores node i as a split, "go left if x[feature[i]] <= threshold[i], else right", with
+    children children_left[i] and children_right[i], or as a leaf (children -1) whose value[i] holds the class fractions
+    of the training samples that ended there. The trees' nodes are concatenated into one array per field, node numbers
+    shifted by where each tree starts, a leaf its own children. Then one step moves every (row, tree) pair one level
+    down at once, a pair at a leaf staying put; after max_depth steps all are at their leaves. The forest's probability
+    is the mean of the trees' leaf values, in scikit-learn's order: equal to its own, not merely close."""
 
     def __init__(self, forest):
         trees = [estimator.tree_ for estimator in forest.estimators_]
@@ -1111,6 +1103,7 @@ class FlatForest:
         return node
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        """The mean over the trees of the leaf values that the rows of X reach."""
         return self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_)
 
 
@@ -1132,15 +1125,15 @@ class FlatAdaBoost(FlatForest):
 
 
 class FlatSAMMER(FlatForest):
-    """A fitted SAMMERAdaBoost on the same flat arrays: each stump leaf's contribution
-    h_k = (K - 1) (log p_k - mean_j log p_j) is computed once, when it is flattened."""
+    """A fitted SAMMERAdaBoost on the same flat arrays: each stump leaf's value is its contribution
+    h_k = (K - 1) (log p_k - mean_j log p_j), computed once, so the forest's mean is f's score."""
 
     def __init__(self, model: SAMMERAdaBoost):
         super().__init__(model)
         self.value_ = samme_r_contribution(self.value_)
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        return samme_r_probabilities(self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_))
+        return samme_r_probabilities(super().predict_proba(X))  # the mean of the h_m: SAMMERAdaBoost.class_scores
 
 
 def flat_adaboost(model: AdaBoostClassifier):
@@ -1152,9 +1145,11 @@ def flat_adaboost(model: AdaBoostClassifier):
     return model
 
 
-# Measured: gradient boosting and knn cost well under a millisecond a call; they act as they are.
-FASTER_POLICIES.update({RandomForestClassifier: FlatForest, ExtraTreesClassifier: FlatForest})
-FASTER_POLICIES.update({AdaBoostClassifier: flat_adaboost, SAMMERAdaBoost: FlatSAMMER})
+# The ensembles whose estimators_ are decision trees (ensemble_trees reads them), each flattened to act. Measured:
+# gradient boosting and knn cost well under a millisecond a call; they act as they are.
+TREE_ENSEMBLES = {RandomForestClassifier: FlatForest, ExtraTreesClassifier: FlatForest}
+TREE_ENSEMBLES.update({AdaBoostClassifier: flat_adaboost, SAMMERAdaBoost: FlatSAMMER})
+FASTER_POLICIES.update(TREE_ENSEMBLES)
 
 
 # =========================================================================================
@@ -1185,9 +1180,8 @@ def write_files(files: dict) -> None:
     """Write each file (path -> text or bytes) under a fresh temporary name beside it (created anew, so never through a
     link already there), flushed to the disk, then rename them one by one, in order. No reader sees half a file, two
     writers never share a temporary file; a crash between two renames can leave some files new and the rest old, so
-    the last (a run's result.json) is what marks the set done.
-    Edge case: a full disk. Every temporary file is removed, the files they were to replace are
-    left as they were, and the user gets one line that names the file (a UdrlError)."""
+    the last (a run's result.json) is what marks the set done. Edge case, a full disk: every temporary file is removed,
+    the files they were to replace are left as they were, and the user gets one line that names the file (UdrlError)."""
     import os
     import secrets
 
@@ -1219,18 +1213,16 @@ NAMES = {  # each environment's observation (the paper's symbols) and actions (G
 }
 
 
-def feature_names(env_id: str, n_state: int, actions: bool = False) -> list[str]:
-    """The names of f's inputs: the state's (s0, s1, ... for an unknown env), then d_r, d_h; with
-    `actions`, the names of the n_state actions instead ('action 0', 'action 1', ... if unknown)."""
-    names = NAMES.get(env_id.split("-")[0], ("", ""))[actions].split("|")
-    if len(names) != n_state:
-        names = [f"action {k}" if actions else f"s{k}" for k in range(n_state)]
-    return names if actions else [*names, "d_r", "d_h"]
+def feature_names(env_id: str, n_state: int) -> list[str]:
+    """The names of f's inputs: the state's n_state (s0, s1, ... for an unknown env), then d_r, d_h."""
+    names = NAMES.get(env_id.split("-")[0], ("", ""))[0].split("|")
+    return [*(names if len(names) == n_state else [f"s{k}" for k in range(n_state)]), "d_r", "d_h"]
 
 
 def action_names(env_id: str, n_actions: int) -> list[str]:
-    """The names of an environment's actions (see feature_names)."""
-    return feature_names(env_id, n_actions, actions=True)
+    """The names of an environment's n_actions actions ('action 0', 'action 1', ... for an unknown env)."""
+    names = NAMES.get(env_id.split("-")[0], ("", ""))[1].split("|")
+    return names if len(names) == n_actions else [f"action {k}" for k in range(n_actions)]
 
 
 def episode_inputs(episode: Episode, command: tuple[float, float], scales: tuple[float, float]) -> np.ndarray:
@@ -1243,7 +1235,7 @@ def episode_inputs(episode: Episode, command: tuple[float, float], scales: tuple
 
 def ensemble_trees(model) -> list:
     """The decision trees inside a fitted tree ensemble, in order."""
-    if isinstance(model, (RandomForestClassifier, ExtraTreesClassifier, AdaBoostClassifier, SAMMERAdaBoost)):
+    if isinstance(model, tuple(TREE_ENSEMBLES)):
         return list(model.estimators_)
     if isinstance(model, GradientBoostingClassifier):
         return list(model.estimators_.ravel())  # n_stages x (1 or n_classes) regression trees
@@ -1254,11 +1246,10 @@ def ensemble_trees(model) -> list:
 
 
 def path_drops(tree, X: np.ndarray) -> np.ndarray:
-    """Per row of X, the impurity drops along its decision path in one tree: (rows, features).
-
-    Each split node n on the row's path credits its feature with impurity(n) - impurity(c), c being the child the row
-    enters. Written as a product: decision_path(X) is the 0/1 matrix "row visits node"; `credit` puts, at each non-root
-    node c, the drop from c's parent in the column of the parent's split feature. A leaf credits nothing."""
+    """Per row of X, the impurity drops along its decision path in one tree, (rows, features): each split node n on the
+    row's path credits its feature with impurity(n) - impurity(c), c the child the row enters; a leaf credits nothing.
+    As a product: decision_path(X) is the 0/1 matrix "row visits node"; `credit` puts, at each non-root node c, the
+    drop from c's parent in the column of the parent's split feature."""
     t = tree.tree_
     splits = np.flatnonzero(t.children_left != -1)
     parent = np.full(t.node_count, -1)
@@ -1270,15 +1261,14 @@ def path_drops(tree, X: np.ndarray) -> np.ndarray:
 
 
 def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-state feature importance of a tree ensemble: which inputs f used for each row of X.
+    """Per-state feature importance of a tree ensemble: which inputs f used for each row of X. Returned: the mean and
+    standard deviation over its trees (ensemble_trees) of the row's path drops (path_drops), each (rows, features).
 
-    For each tree, the row's path drops (see path_drops); returned are their mean and standard deviation over the trees,
-    each of shape (rows, features). Averaged over a tree's own training samples, weighted as the tree saw them, the path
-    drops are exactly that tree's mean decrease in impurity (scikit-learn's feature_importances_ before normalisation),
-    so this is MDI "for one state". Drops can be negative: a child can be less pure than its parent.
-
-    The paper (Figures 4-6) sums the drops over trees: the same ranking. For gradient boosting the impurity is
-    the regression trees' MSE of the gradients; for AdaBoost the stumps' Gini."""
+    Averaged over a tree's own training samples, weighted as the tree saw them, the path drops are exactly that tree's
+    mean decrease in impurity (scikit-learn's feature_importances_ before normalisation): this is MDI "for one state".
+    Drops can be negative: a child can be less pure than its parent. The paper (Figures 4-6) sums the drops over trees:
+    the same ranking. The impurity is, for gradient boosting, the regression trees' MSE of the gradients; for AdaBoost,
+    the stumps' Gini."""
     drops = np.stack([path_drops(tree, X) for tree in ensemble_trees(model)])
     return drops.mean(axis=0), drops.std(axis=0)
 
@@ -1318,10 +1308,9 @@ def command_sweep(agent: Agent, returns, horizon, episodes: int = 20, seed: int 
 
 def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray]:
     """The commands obedience is measured with: n desired returns spread evenly from the 5th to the 95th percentile of
-    the returns still to collect at the steps of the agent's buffer (the d_r of f's own training rows), each with the
-    median number of steps that the buffer's steps with about that return to go had left (the nearest 5% of them). So
-    the measure means the same on every environment: commands in the range f learnt from, with the horizons such returns
-    took. On CartPole (each step pays 1) the horizon is the return itself; on Acrobot (each costs 1), its negative."""
+    the returns to go at the steps of the agent's buffer (f's own training rows' d_r), each with the median steps left
+    at the nearest 5% of those steps by return to go. So it means the same on every environment: commands in the range
+    f learnt from, with the horizons such returns took (CartPole: the return itself; Acrobot: its negative)."""
     to_go = [returns_to_go(e) for e in agent.buffer.episodes]
     R, H = np.concatenate(to_go), np.concatenate([np.arange(len(r), 0, -1) for r in to_go]).astype(float)
     returns = np.linspace(*np.percentile(R, [5, 95]), n)
