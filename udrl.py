@@ -1365,9 +1365,8 @@ UNSCALED = (1.0, 1.0)  # the command scales of the rules' inputs: d_r in reward,
 
 
 def rules_agent(tree, agent: Agent) -> Agent:
-    """The agent with `tree` as its behaviour function, for evaluate and command_sweep. The
-    tree reads unscaled inputs [state, d_r, d_h], so this agent's settings are the agent's with
-    both command scales 1; its commands and buffer are the agent's own."""
+    """The agent with `tree` as its behaviour function, for evaluate and command_sweep: the tree reads unscaled inputs
+    [state, d_r, d_h], so its settings are the agent's with both command scales 1, its commands and buffer its own."""
     settings = dataclasses.replace(agent.settings, return_scale=UNSCALED[0], horizon_scale=UNSCALED[1])
     return dataclasses.replace(agent, settings=settings, model=tree, policy=tree)
 
@@ -1378,10 +1377,10 @@ def teacher_actions(agent: Agent, X: np.ndarray) -> np.ndarray:
 
 
 def student_commands(agent: Agent, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Starting commands for n distillation episodes, shape (n, 2). The first half get the evaluation command. The
-    others get the command of a trailing segment of a random episode in the agent's final buffer: the (d_r, d_h) of one
-    of f's own training rows, so the tree also learns what the agent does when asked for more or less. An agent without
-    a buffer (a hand-written policy) gets the evaluation command throughout."""
+    """Starting commands for n distillation episodes, shape (n, 2): the first half the evaluation command, the others
+    the (d_r, d_h) of a trailing segment of a random episode in the agent's buffer (one rng.integers, then
+    trailing_segment's draw, each), so the tree learns what the agent does when asked for more or less too. An agent
+    without a buffer (a hand-written policy) gets the evaluation command throughout."""
     commands = np.tile(evaluation_command(agent), (n, 1))
     if agent.buffer is not None and len(agent.buffer):
         for k in range(math.ceil(n / 2), n):
@@ -1391,22 +1390,19 @@ def student_commands(agent: Agent, n: int, rng: np.random.Generator) -> np.ndarr
 
 
 def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: int = 20, seed: int = 0):
-    """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger).
+    """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger); any learner will do.
 
     Round 0 lets the agent play `episodes_per_round` greedy episodes. Then each round fits a tree on every state seen so
     far, labelled with the agent's greedy action there; the tree plays as many episodes itself, and the agent labels the
-    states it visited. This is how DAgger (Ross et al. 2011) teaches a student: it learns what to do in the states it
-    reaches itself, not just in those the teacher reaches. Half the episodes are played with the evaluation command,
-    half with commands from the agent's training (see student_commands): the command is part of what the tree learns.
+    states it visited. So DAgger (Ross et al. 2011) teaches a student what to do in the states it reaches itself, not
+    only in the teacher's. Half the episodes are played with the evaluation command, half with commands from the
+    agent's training (student_commands): the command is part of what the tree learns.
 
     Returned is the round's tree whose own evaluation-command episodes scored best, as VIPER chooses (Bastani et al.
     2018); on a tie, the later one, which learnt from more states. These episodes are seeded by `seed`, not as the final
-    evaluation (the agent's seed + 1), so the choice is not made on the episodes it is measured on. The trees are
-    unweighted: VIPER weights states by Q-values, and UDRL has none.
-
-    The tree is fitted on unscaled inputs, so its thresholds read in the environment's units, and the command in reward
-    and steps. Act with it through rules_agent(tree, agent). It needs only the agent's actions: any learner will do.
-    """
+    evaluation (the agent's seed + 1): the choice is not made on the episodes it is measured on. The trees are
+    unweighted (VIPER weights states by Q-values; UDRL has none), fitted on unscaled inputs: the thresholds read in the
+    environment's units, the command in reward and steps. Act with it through rules_agent(tree, agent)."""
     rng, s, n = np.random.default_rng(seed), agent.settings, episodes_per_round
     envs = make_envs(s.env, n, rng, s.max_steps)
     n_eval = math.ceil(n / 2) if agent.buffer is not None and len(agent.buffer) else n  # see student_commands
@@ -1433,10 +1429,9 @@ def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: i
 
 
 def merged_rules(tree) -> tuple:
-    """A fitted decision tree as nested rules: ("leaf", action) or ("split", feature, threshold, below, above), "below"
-    being x[feature] <= threshold. Working up from the leaves, a split whose two sides end in the same action becomes
-    that one leaf. This changes no decision, and a depth-3 tree then reads as the few rules it is. A leaf's action is
-    the majority of its training labels, as the tree's predict."""
+    """A fitted decision tree as nested rules: ("leaf", action: its training labels' majority, as predict) or ("split",
+    feature, threshold, below, above), below meaning x[feature] <= threshold. A split whose two sides end in the same
+    action becomes that leaf (from the leaves up): no decision changes, and a depth-3 tree reads as its few rules."""
     t = tree.tree_
 
     def node(i):
@@ -1451,9 +1446,8 @@ def merged_rules(tree) -> tuple:
 
 
 def rule_paths(rules: tuple) -> list[tuple[list[tuple], int]]:
-    """Each rule of `rules` (see merged_rules), in reading order (below before above): the
-    conditions on its path, each (feature, below, threshold) as `condition` takes them, and its
-    action. How many there are is how many rules are left after merging."""
+    """Each rule of `rules` (merged_rules), in reading order (below before above): the conditions on its path, each
+    (feature, below, threshold) as `condition` takes them, and its action; as many as there are rules after merging."""
     if rules[0] == "leaf":
         return [([], rules[1])]
     _, feature, threshold, below, above = rules
@@ -1467,9 +1461,8 @@ def condition(names: list[str], feature: int, below: bool, threshold: float) -> 
 
 
 def rule_in_force(rules: tuple, x: np.ndarray) -> tuple[list[tuple], int]:
-    """The rule of `rules` (see merged_rules) that decides for one unscaled input x: the
-    conditions on its path, each (feature, below, threshold) as `condition` takes them, and its
-    action. x is compared in float32, as scikit-learn's trees compare it: it decides as the tree."""
+    """The rule of `rules` (merged_rules) that decides for one unscaled input x, as rule_paths gives it: its conditions
+    and its action. x is compared in float32, as scikit-learn's trees compare it: it decides as the tree."""
     x = np.asarray(x, dtype=np.float32).astype(np.float64)
     return next((path, a) for path, a in rule_paths(rules) if all((x[f] <= t) == below for f, below, t in path))
 
@@ -1626,9 +1619,8 @@ def rules_summary(agent: Agent, tree, row: dict) -> str:
 
 
 def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> list[dict]:
-    """--rules: distil at each depth; print the rules of the smallest depth that keeps the agent's
-    return and its obedience (chosen_index), then one line per depth; with `out`, write them to
-    out/rules.txt and the table to out/rules.csv."""
+    """--rules: distil at each depth; print the rules of the smallest depth that keeps the agent's return and its
+    obedience (chosen_index), then one line per depth; with `out`, written to out/rules.txt and out/rules.csv."""
     rows, trees = rules_table(agent, depths)
     k = chosen_index(rows)
     text = rules_summary(agent, trees[k], rows[k])
@@ -2033,14 +2025,12 @@ def format_seconds(seconds: float) -> str:
 
 
 class ProgressLine:
-    """Prints `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`:
-    rewritten in place on a terminal, one line per 10% of the run otherwise (logs, notebooks).
-    The rate and ETA are the pace of the last fifth of the iterations so far (at least 5).
-
-    Edge case: an iteration costs as long as its episodes, which grow as the agent learns
-    (CartPole) or shrink (Acrobot). Where the newer half of that fifth took 10% more (or fewer)
-    steps than the older, no past pace tells the rest, and the line says so: "ETA 2m36s or more
-    (episodes are lengthening)". In place: "\\r" and padding (old Windows consoles print ANSI codes)."""
+    """train's `progress`: prints `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`,
+    rewritten in place on a terminal ("\\r" and padding: old Windows consoles print ANSI codes), else one line per 10%
+    of the run (logs, notebooks). The rate and ETA are the pace of the last fifth of the iterations so far (at least 5).
+    Edge case: an iteration costs as long as its episodes, which grow as the agent learns (CartPole) or shrink
+    (Acrobot). Where the newer half of that fifth took 10% more (or fewer) steps than the older, no past pace tells the
+    rest, and the line says so: "ETA 2m36s or more (episodes are lengthening)"."""
 
     def __init__(self, stream=None):
         self.stream = stream  # None: sys.stderr as it is at each call (redirect_stderr sees it)
@@ -2102,9 +2092,8 @@ def run_one(
     settings: Settings, out: Path | None, quiet: bool, save_model: bool = True, explained=False, rules=None
 ) -> dict:
     """Train, evaluate and report one (env, learner, seed); with `out`, write its files (see write_run; if `explained`,
-    the importances: see explain; with `rules`, a list of depths, the rules: see distill_and_report).
-
-    Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files so far are written
+    the importances: see explain; with `rules`, a list of depths, the rules: see distill_and_report). Returns the
+    result. Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files so far are written
     (a finished training's agent too) and named, then the interrupt goes on."""
     if explained and out is None:
         raise UdrlError("explaining writes importance.csv and permutation.csv: give `out`, a folder for them")
@@ -2139,18 +2128,16 @@ def run_one(
 
 def evaluate_saved(path: Path | str, grader: Settings, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> tuple:
     """--load, run_one's twin for a saved agent: load it (load_agent) and evaluate it. Returns the agent and the result.
-
     The grade is the grader's: the evaluation takes the `grader` settings' episodes, seed (episodes seeded seed + 1),
     command rule and command (on CartPole its fixed command; elsewhere see graded_command) and the environment's own
     time limit; of the file, only what it learnt (f, its buffer and its training's commands)."""
-    agent = load_agent(path, quiet, limit_mb)
-    trained_with, g = agent.settings.seed, grader
-    own = dict(seed=g.seed, eval_episodes=g.eval_episodes, eval_rule=g.eval_rule, eval_command=g.eval_command)
-    agent.settings = dataclasses.replace(agent.settings, max_steps=None, **own).check()
-    command = graded_command(agent, path)
-    returns = evaluate(agent, command, g.eval_episodes, evaluation_seed(agent.settings))
-    result = dict(**evaluation_summary(agent.settings, command, returns), loaded_from=str(path))
-    return agent, result | dict(trained_seed=trained_with, eval_seed=evaluation_seed(agent.settings))
+    agent, g = load_agent(path, quiet, limit_mb), grader
+    trained_with = agent.settings.seed
+    graders = dict(seed=g.seed, eval_episodes=g.eval_episodes, eval_rule=g.eval_rule, eval_command=g.eval_command)
+    agent.settings = dataclasses.replace(agent.settings, max_steps=None, **graders).check()
+    command, seed = graded_command(agent, path), evaluation_seed(agent.settings)
+    found = evaluation_summary(agent.settings, command, evaluate(agent, command, g.eval_episodes, seed))
+    return agent, found | dict(loaded_from=str(path), trained_seed=trained_with, eval_seed=seed)
 
 
 def graded_command(agent: Agent, path) -> tuple[float, float]:
@@ -2178,45 +2165,38 @@ def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, li
     """--load with several files or a folder: each agent evaluated as evaluate_saved does, one line per file as it is
     done (environment, learner, evaluation; or its one-line refusal), then the table; with `out`, out/grades.csv (the
     command each was graded with too). A refused file never stops the rest. Returns 2 if any was refused, else 0."""
-    rows = []
+    rows, say = [], print if not quiet else lambda *args, **kwargs: None  # say: print, or nothing when quiet
     for path in paths:
         row = dict.fromkeys([*GRADE_COLUMNS, "refused"], "") | dict(file=str(path))
         try:
             r = evaluate_saved(path, grader, quiet=True, limit_mb=limit_mb)[1]
-            row.update(
-                {k: r[k] for k in GRADE_COLUMNS[1:5]}, eval_command=" ".join(f"{v:g}" for v in r["eval_command"])
-            )
-            row.update(eval_mean=round(r["eval_mean"], 2), eval_std=round(r["eval_std"], 2))
+            row.update({k: r[k] for k in GRADE_COLUMNS[1:5]}, eval_mean=round(r["eval_mean"], 2))
+            row.update(eval_command=" ".join(f"{v:g}" for v in r["eval_command"]), eval_std=round(r["eval_std"], 2))
             said = f"{r['env']} {r['learner']}: {r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
         except UdrlError as e:
             row["refused"] = str(e)
             said = "refused: " + str(e).removeprefix(f"--load: {shown(path, 200)}: ")
         rows.append(row)
-        if not quiet:
-            print(f"{shown(path, 200)}: {said}", flush=True)
-    if not quiet:
-        lines = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
-        for r in rows:
-            graded = "refused" if r["refused"] else f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
-            lines.append(f"| {shown(r['file'], 200)} | {r['env']} | {r['learner']} | {graded} | {r['eval_command']} |")
-        print("\n".join(lines))
+        say(f"{shown(path, 200)}: {said}", flush=True)
+    lines = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
+    for r in rows:
+        graded = "refused" if r["refused"] else f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
+        lines.append(f"| {shown(r['file'], 200)} | {r['env']} | {r['learner']} | {graded} | {r['eval_command']} |")
+    say("\n".join(lines))
     if out is not None:
         write_files({out / "grades.csv": csv_text([*GRADE_COLUMNS, "refused"], (r.values() for r in rows))})
     return 2 if any(r["refused"] for r in rows) else 0
 
 
 def report_and_inspect(result: dict, agent: Agent, out: Path | None, explained: bool, quiet: bool, rules=None) -> dict:
-    """What follows an evaluation: print its report; if `explained`, explain the agent into out;
-    with `rules` (depths), distil it (see distill_and_report). Returns the result."""
-    if not quiet:
-        print(report(result))
+    """What follows an evaluation: print its report; if `explained`, explain the agent into out (see explain); with
+    `rules` (depths), distil it (see distill_and_report). Returns the result."""
+    say = print if not quiet else lambda *args, **kwargs: None  # print, or nothing when quiet
+    say(report(result))
     if explained:
-        text = explain(agent, out)
-        if not quiet:
-            print(text)
+        say(explain(agent, out))
     if rules:
-        if not quiet:
-            print(f"distilling into trees of depth {', '.join(map(str, rules))} ...", file=sys.stderr, flush=True)
+        say(f"distilling into trees of depth {', '.join(map(str, rules))} ...", file=sys.stderr, flush=True)
         distill_and_report(agent, rules, out, quiet)
     return result
 
@@ -2759,16 +2739,13 @@ def build_parser() -> argparse.ArgumentParser:
     out = "write curve.csv, commands.csv, result.json and agent.zip here"
     parser.add_argument("--out", type=Path, metavar="DIR", help=out)
     load = "evaluate saved agents, anyone's: an agent.zip, several, or a folder of them (then one line each, a table, "
-    load += (
-        "DIR/grades.csv with --out, exit status 2 if any was refused). Each is checked, nothing in it run, and its f "
-    )
-    load += "fitted again from its data by the learner registered under its name; its evaluation takes --seed "
+    load += "DIR/grades.csv with --out, exit status 2 if any was refused). Each is checked, nothing in it run, and its "
+    load += "f fitted again from its data by the learner registered under its name; its evaluation takes --seed "
     load += "(episodes seeded N + 1), --eval-episodes, --eval-rule and --eval-command from here, not from the file"
     parser.add_argument("--load", type=Path, nargs="+", metavar="FILE", help=load)
     most = f"with --load: the most a file may hold inflated, in MB (default: {AGENT_LIMIT_MB}; the committed agents "
-    parser.add_argument(
-        "--max-agent-mb", type=float, default=AGENT_LIMIT_MB, metavar="MB", help=most + "hold 6.0 at most)"
-    )
+    most += "hold 6.0 at most)"
+    parser.add_argument("--max-agent-mb", type=float, default=AGENT_LIMIT_MB, metavar="MB", help=most)
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
     explain = "with --out: per-state importance along one greedy episode (DIR/importance.csv, tree learners) and "
     explain += "permutation importance (DIR/permutation.csv, all learners), with the inputs ranked"
@@ -2800,7 +2777,8 @@ def check_out(out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line; returns the exit status (2 for a user's mistake, 130 for Ctrl-C)."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     limit_threads()
     try:
         if args.summarize is not None:
@@ -2814,9 +2792,8 @@ def main(argv: list[str] | None = None) -> int:
             check_out(args.out)
         if args.load is not None:
             kept = ("eval_command", "eval_episodes", "eval_rule", "seed", "load", "out", "explain", "quiet", "rules")
-            defaults = vars(build_parser().parse_args([]))
-            given = [k for k, v in vars(args).items() if k not in (*kept, "max_agent_mb") and v != defaults[k]]
-            given = ["--" + k.replace("_", "-") for k in given]
+            changed = [k for k, v in vars(args).items() if v != parser.get_default(k) and k != "max_agent_mb"]
+            given = ["--" + k.replace("_", "-") for k in changed if k not in kept]  # would change the agent
             if given:
                 raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
             own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule)
