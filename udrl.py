@@ -829,10 +829,9 @@ def imported_torch():
 
 
 def checked_table(model, X, y, reset: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """A training table checked as scikit-learn's own classifiers check theirs: X numbers, 2-d, finite, dense and not
-    empty, y class labels, one per row. `reset` (a fresh fit) records X's number of features (n_features_in_); otherwise
-    X must have it. A mistake is a ValueError that says what is wrong. (scikit-learn 1.6's validate_data does this;
-    written out here, it also runs on the older releases that udrl supports.)"""
+    """A training table checked as scikit-learn's classifiers check theirs (its 1.6 validate_data, written out for the
+    older releases udrl supports): X numbers, 2-d, finite, dense and not empty, y class labels, one per row; a mistake
+    is a ValueError that says what. `reset` (a fresh fit) records X's n_features_in_; otherwise X must have it."""
     X, y = check_X_y(X, y)
     check_classification_targets(y)
     if reset:
@@ -851,26 +850,22 @@ def checked_inputs(model, X) -> np.ndarray:
 
 
 class TorchBehaviour(ClassifierMixin, BaseEstimator):
-    """The `nn` behaviour function, a scikit-learn classifier (fit, partial_fit, predict_proba).
+    """The `nn` behaviour function, a scikit-learn classifier (fit, partial_fit, predict_proba). Not refit from
+    scratch: each `partial_fit(X, y)` (what UDRL's loop calls: minibatch_steps) takes ONE Adam step (lr 1e-3,
+    cross-entropy on the logits; the authors' code softmaxes twice) on the minibatch, so the weights carry over.
 
-    Not refit from scratch: each `partial_fit(X, y)` takes ONE Adam step (lr 1e-3, cross-entropy
-    on the logits; the authors' code softmaxes twice) on the minibatch, so the weights carry over.
-
-    Its classes are learnt from y, as a scikit-learn classifier's are (or from partial_fit's `classes` on
-    the first call), unless `n_actions` is given, as UDRL gives it: then classes_ is every action 0 ..
-    n_actions - 1, seen in y or not, one output each. The last two inputs are the command (d_r, d_h).
-    `fit` (for scikit-learn's tools; UDRL's loop calls partial_fit, see minibatch_steps) starts a fresh
-    network and makes `max_iter` passes over X in minibatches of `batch_size`."""
+    Its classes are learnt from y (or partial_fit's first `classes`), unless `n_actions` is given, as UDRL gives it:
+    then classes_ is every action 0 .. n_actions - 1, seen in y or not, one output each. The last two inputs are the
+    command (d_r, d_h). `fit`, for scikit-learn's tools, starts a fresh network and makes `max_iter` passes over X in
+    minibatches of `batch_size`."""
 
     def __init__(self, n_actions=None, lr=1e-3, max_iter=100, batch_size=256, random_state=0):
         self.n_actions, self.lr, self.max_iter = n_actions, lr, max_iter
         self.batch_size, self.random_state = batch_size, random_state
 
     def partial_fit(self, X, y, classes=None) -> TorchBehaviour:
-        """One Adam step on the minibatch X, y (the first call makes the network).
-
-        Edge case, for speed: scikit-learn's checks of a table cost a third of a step. A table that cannot fail them, as
-        udrl makes it (a finite 2-d float64 array with n_features_in_ columns, one whole-number label per row), skips
+        """One Adam step on the minibatch X, y (the first call makes the network). Edge case, for speed: scikit-learn's
+        checks of a table cost a third of a step. A table that cannot fail them, as udrl makes it (plain_table), skips
         them after the first call; any other goes through them (checked_table) and gets their messages."""
         first = not hasattr(self, "net_")
         if first or not self.plain_table(X, y):
@@ -890,17 +885,17 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         return self.adam_step(X, y)
 
     def plain_table(self, X, y) -> bool:
-        """Is X, y a table that scikit-learn's checks would pass as it is (see partial_fit)?"""
+        """Is X, y a table that scikit-learn's checks would pass as it is: a finite 2-d float64 array with
+        n_features_in_ columns, not empty, and one whole-number label per row (see partial_fit)?"""
         arrays = type(X) is np.ndarray and type(y) is np.ndarray and X.dtype == np.float64 and y.dtype.kind in "iu"
         shapes = arrays and X.ndim == 2 and X.shape[1] == self.n_features_in_ and y.shape == (len(X),) and len(X) > 0
         return shapes and bool(np.isfinite(X).all())
 
     def make_network(self) -> None:
         """The authors' network and its Adam, for n_features_in_ inputs and one output per class: a sigmoid embedding of
-        the state times a sigmoid embedding of the command (the last two inputs; the multiplicative interaction of
-        Srivastava et al. 2019), then three 64-unit ReLU layers and one logit per action. With two inputs or fewer (no
-        UDRL table) the state's embedding goes on alone. Its weights are drawn from torch's random numbers as they
-        stand: partial_fit seeds them with random_state first, then puts them back."""
+        the state times one of the command (the last two inputs; Srivastava et al. 2019's multiplicative interaction),
+        then three 64-unit ReLU layers and one logit per action; with two inputs or fewer (no UDRL table) the state's
+        alone. Its weights are drawn from torch's random numbers as they stand (partial_fit seeds them first)."""
         torch = imported_torch()
         nn = torch.nn
         n_command = 2 if self.n_features_in_ > 2 else 0
@@ -963,9 +958,12 @@ def network() -> TorchBehaviour:
     return TorchBehaviour()
 
 
-about = "neural network (PyTorch), weights carried over between iterations"
-defaults = {"warm_up": 260, "exploration": "sample"}  # the authors' code: see Settings, resolved
-LEARNERS["nn"] = Learner(network, about, incremental=True, defaults=defaults)
+LEARNERS["nn"] = Learner(
+    network,
+    "neural network (PyTorch), weights carried over between iterations",
+    incremental=True,
+    defaults={"warm_up": 260, "exploration": "sample"},  # the authors' code: see Settings, resolved
+)
 # what acts: its classes and its probabilities, without predict_proba's checks
 FASTER_POLICIES[TorchBehaviour] = lambda f: SimpleNamespace(classes_=f.classes_, predict_proba=f.probabilities)
 
@@ -976,17 +974,14 @@ FASTER_POLICIES[TorchBehaviour] = lambda f: SimpleNamespace(classes_=f.classes_,
 
 
 class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
-    """AdaBoost as the paper ran it: SAMME.R (Zhu et al. 2009, Algorithm 4) on decision stumps.
-
-    Why it is here: the authors' scikit-learn (1.5.2) boosted with SAMME.R by default; 1.6 removed it, and SAMME
-    (`adaboost-samme`) learns far less on Acrobot-v1 (results/README.md). This is 1.5.2's arithmetic, step for step: its
-    probabilities equal that version's.
+    """AdaBoost as the paper ran it: SAMME.R (Zhu et al. 2009, Algorithm 4) on decision stumps. The authors'
+    scikit-learn (1.5.2) boosted with SAMME.R by default; 1.6 removed it, and SAMME (`adaboost-samme`) learns far less
+    on Acrobot-v1 (results/README.md). This is 1.5.2's arithmetic, step for step: the same probabilities.
 
     SAMME.R boosts on each stump's class probabilities p(k | x), not its votes. Round m fits a stump to the weighted
     rows; its contribution at x is h_m(x)_k = (K - 1) (log p_k - mean_j log p_j), and f's score, the mean of the h_m,
     gives probabilities by a softmax. A row's weight is then multiplied by exp(-lr (K - 1) / K * sum_k y_k log p_k(x)),
-    y coding its class as 1 and the others as -1 / (K - 1): rows the stump found unlikely weigh more next round.
-    """
+    y coding its class as 1 and the others as -1 / (K - 1): rows the stump found unlikely weigh more next round."""
 
     def __init__(self, n_estimators: int = 50, learning_rate: float = 1.0, random_state=None):
         self.n_estimators, self.learning_rate, self.random_state = n_estimators, learning_rate, random_state
@@ -1069,19 +1064,16 @@ LEARNERS["adaboost-samme"] = Learner(samme_adaboost, "scikit-learn's AdaBoost (S
 
 
 class FlatForest:
-    """A fitted random forest or extra-trees, flattened into NumPy arrays for fast acting.
+    """A fitted random forest or extra-trees, flattened into NumPy arrays for fast acting. scikit-learn's
+    `predict_proba` makes a Python call per tree, milliseconds for 100 trees however few rows: inside the episode loop
+    that dwarfs the simulator. Here all at once.
 
-    scikit-learn's `predict_proba` makes a Python call per tree, milliseconds for 100 trees
-    however few rows: inside the episode loop that dwarfs the simulator. Here all at once.
-
-    How a fitted tree is stored (`tree_` of each estimator): node i is either a split,
-    "go left if x[feature[i]] <= threshold[i], else right", with children children_left[i] and children_right[i], or a
-    leaf (children -1), whose value[i] holds the class fractions of the training samples that ended there. The trees'
-    nodes are concatenated into one array per field, each tree's node numbers shifted by where the tree starts, and a
-    leaf's children are set to the leaf itself. Then one step moves every (row, tree) pair one level down at once, and a
-    pair already at a leaf stays put; after max_depth steps every pair is at its leaf. The forest's probability is the
-    mean of the trees' leaf values, as scikit-learn computes it, in its order: the results are equal, not merely close.
-    """
+    A fitted tree (`tree_`) stores node i as a split, "go left if x[feature[i]] <= threshold[i], else right", with
+    children children_left[i] and children_right[i], or as a leaf (children -1) whose value[i] holds the class fractions
+    of the training samples that ended there. The trees' nodes are concatenated into one array per field, node numbers
+    shifted by where each tree starts, a leaf its own children. Then one step moves every (row, tree) pair one level
+    down at once, a pair at a leaf staying put; after max_depth steps all are at their leaves. The forest's probability
+    is the mean of the trees' leaf values, in scikit-learn's order: equal to its own, not merely close."""
 
     def __init__(self, forest):
         trees = [estimator.tree_ for estimator in forest.estimators_]
@@ -1112,6 +1104,7 @@ class FlatForest:
         return node
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        """The mean over the trees of the leaf values that the rows of X reach."""
         return self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_)
 
 
@@ -1133,15 +1126,15 @@ class FlatAdaBoost(FlatForest):
 
 
 class FlatSAMMER(FlatForest):
-    """A fitted SAMMERAdaBoost on the same flat arrays: each stump leaf's contribution
-    h_k = (K - 1) (log p_k - mean_j log p_j) is computed once, when it is flattened."""
+    """A fitted SAMMERAdaBoost on the same flat arrays: each stump leaf's value is its contribution
+    h_k = (K - 1) (log p_k - mean_j log p_j), computed once, so the forest's mean is f's score."""
 
     def __init__(self, model: SAMMERAdaBoost):
         super().__init__(model)
         self.value_ = samme_r_contribution(self.value_)
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        return samme_r_probabilities(self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_))
+        return samme_r_probabilities(super().predict_proba(X))  # the mean of the h_m: SAMMERAdaBoost.class_scores
 
 
 def flat_adaboost(model: AdaBoostClassifier):
@@ -1153,9 +1146,11 @@ def flat_adaboost(model: AdaBoostClassifier):
     return model
 
 
-# Measured: gradient boosting and knn cost well under a millisecond a call; they act as they are.
-FASTER_POLICIES.update({RandomForestClassifier: FlatForest, ExtraTreesClassifier: FlatForest})
-FASTER_POLICIES.update({AdaBoostClassifier: flat_adaboost, SAMMERAdaBoost: FlatSAMMER})
+# The ensembles whose estimators_ are decision trees (ensemble_trees reads them), each flattened to act. Measured:
+# gradient boosting and knn cost well under a millisecond a call; they act as they are.
+TREE_ENSEMBLES = {RandomForestClassifier: FlatForest, ExtraTreesClassifier: FlatForest}
+TREE_ENSEMBLES.update({AdaBoostClassifier: flat_adaboost, SAMMERAdaBoost: FlatSAMMER})
+FASTER_POLICIES.update(TREE_ENSEMBLES)
 
 
 # =========================================================================================
@@ -1186,9 +1181,8 @@ def write_files(files: dict) -> None:
     """Write each file (path -> text or bytes) under a fresh temporary name beside it (created anew, so never through a
     link already there), flushed to the disk, then rename them one by one, in order. No reader sees half a file, two
     writers never share a temporary file; a crash between two renames can leave some files new and the rest old, so
-    the last (a run's result.json) is what marks the set done.
-    Edge case: a full disk. Every temporary file is removed, the files they were to replace are
-    left as they were, and the user gets one line that names the file (a UdrlError)."""
+    the last (a run's result.json) is what marks the set done. Edge case, a full disk: every temporary file is removed,
+    the files they were to replace are left as they were, and the user gets one line that names the file (UdrlError)."""
     import os
     import secrets
 
@@ -1220,18 +1214,16 @@ NAMES = {  # each environment's observation (the paper's symbols) and actions (G
 }
 
 
-def feature_names(env_id: str, n_state: int, actions: bool = False) -> list[str]:
-    """The names of f's inputs: the state's (s0, s1, ... for an unknown env), then d_r, d_h; with
-    `actions`, the names of the n_state actions instead ('action 0', 'action 1', ... if unknown)."""
-    names = NAMES.get(env_id.split("-")[0], ("", ""))[actions].split("|")
-    if len(names) != n_state:
-        names = [f"action {k}" if actions else f"s{k}" for k in range(n_state)]
-    return names if actions else [*names, "d_r", "d_h"]
+def feature_names(env_id: str, n_state: int) -> list[str]:
+    """The names of f's inputs: the state's n_state (s0, s1, ... for an unknown env), then d_r, d_h."""
+    names = NAMES.get(env_id.split("-")[0], ("", ""))[0].split("|")
+    return [*(names if len(names) == n_state else [f"s{k}" for k in range(n_state)]), "d_r", "d_h"]
 
 
 def action_names(env_id: str, n_actions: int) -> list[str]:
-    """The names of an environment's actions (see feature_names)."""
-    return feature_names(env_id, n_actions, actions=True)
+    """The names of an environment's n_actions actions ('action 0', 'action 1', ... for an unknown env)."""
+    names = NAMES.get(env_id.split("-")[0], ("", ""))[1].split("|")
+    return names if len(names) == n_actions else [f"action {k}" for k in range(n_actions)]
 
 
 def episode_inputs(episode: Episode, command: tuple[float, float], scales: tuple[float, float]) -> np.ndarray:
@@ -1244,7 +1236,7 @@ def episode_inputs(episode: Episode, command: tuple[float, float], scales: tuple
 
 def ensemble_trees(model) -> list:
     """The decision trees inside a fitted tree ensemble, in order."""
-    if isinstance(model, (RandomForestClassifier, ExtraTreesClassifier, AdaBoostClassifier, SAMMERAdaBoost)):
+    if isinstance(model, tuple(TREE_ENSEMBLES)):
         return list(model.estimators_)
     if isinstance(model, GradientBoostingClassifier):
         return list(model.estimators_.ravel())  # n_stages x (1 or n_classes) regression trees
@@ -1255,11 +1247,10 @@ def ensemble_trees(model) -> list:
 
 
 def path_drops(tree, X: np.ndarray) -> np.ndarray:
-    """Per row of X, the impurity drops along its decision path in one tree: (rows, features).
-
-    Each split node n on the row's path credits its feature with impurity(n) - impurity(c), c being the child the row
-    enters. Written as a product: decision_path(X) is the 0/1 matrix "row visits node"; `credit` puts, at each non-root
-    node c, the drop from c's parent in the column of the parent's split feature. A leaf credits nothing."""
+    """Per row of X, the impurity drops along its decision path in one tree, (rows, features): each split node n on the
+    row's path credits its feature with impurity(n) - impurity(c), c the child the row enters; a leaf credits nothing.
+    As a product: decision_path(X) is the 0/1 matrix "row visits node"; `credit` puts, at each non-root node c, the
+    drop from c's parent in the column of the parent's split feature."""
     t = tree.tree_
     splits = np.flatnonzero(t.children_left != -1)
     parent = np.full(t.node_count, -1)
@@ -1271,15 +1262,14 @@ def path_drops(tree, X: np.ndarray) -> np.ndarray:
 
 
 def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-state feature importance of a tree ensemble: which inputs f used for each row of X.
+    """Per-state feature importance of a tree ensemble: which inputs f used for each row of X. Returned: the mean and
+    standard deviation over its trees (ensemble_trees) of the row's path drops (path_drops), each (rows, features).
 
-    For each tree, the row's path drops (see path_drops); returned are their mean and standard deviation over the trees,
-    each of shape (rows, features). Averaged over a tree's own training samples, weighted as the tree saw them, the path
-    drops are exactly that tree's mean decrease in impurity (scikit-learn's feature_importances_ before normalisation),
-    so this is MDI "for one state". Drops can be negative: a child can be less pure than its parent.
-
-    The paper (Figures 4-6) sums the drops over trees: the same ranking. For gradient boosting the impurity is
-    the regression trees' MSE of the gradients; for AdaBoost the stumps' Gini."""
+    Averaged over a tree's own training samples, weighted as the tree saw them, the path drops are exactly that tree's
+    mean decrease in impurity (scikit-learn's feature_importances_ before normalisation): this is MDI "for one state".
+    Drops can be negative: a child can be less pure than its parent. The paper (Figures 4-6) sums the drops over trees:
+    the same ranking. The impurity is, for gradient boosting, the regression trees' MSE of the gradients; for AdaBoost,
+    the stumps' Gini."""
     drops = np.stack([path_drops(tree, X) for tree in ensemble_trees(model)])
     return drops.mean(axis=0), drops.std(axis=0)
 
@@ -1319,10 +1309,9 @@ def command_sweep(agent: Agent, returns, horizon, episodes: int = 20, seed: int 
 
 def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray]:
     """The commands obedience is measured with: n desired returns spread evenly from the 5th to the 95th percentile of
-    the returns still to collect at the steps of the agent's buffer (the d_r of f's own training rows), each with the
-    median number of steps that the buffer's steps with about that return to go had left (the nearest 5% of them). So
-    the measure means the same on every environment: commands in the range f learnt from, with the horizons such returns
-    took. On CartPole (each step pays 1) the horizon is the return itself; on Acrobot (each costs 1), its negative."""
+    the returns to go at the steps of the agent's buffer (f's own training rows' d_r), each with the median steps left
+    at the nearest 5% of those steps by return to go. So it means the same on every environment: commands in the range
+    f learnt from, with the horizons such returns took (CartPole: the return itself; Acrobot: its negative)."""
     to_go = [returns_to_go(e) for e in agent.buffer.episodes]
     R, H = np.concatenate(to_go), np.concatenate([np.arange(len(r), 0, -1) for r in to_go]).astype(float)
     returns = np.linspace(*np.percentile(R, [5, 95]), n)
@@ -1377,9 +1366,8 @@ UNSCALED = (1.0, 1.0)  # the command scales of the rules' inputs: d_r in reward,
 
 
 def rules_agent(tree, agent: Agent) -> Agent:
-    """The agent with `tree` as its behaviour function, for evaluate and command_sweep. The
-    tree reads unscaled inputs [state, d_r, d_h], so this agent's settings are the agent's with
-    both command scales 1; its commands and buffer are the agent's own."""
+    """The agent with `tree` as its behaviour function, for evaluate and command_sweep: the tree reads unscaled inputs
+    [state, d_r, d_h], so its settings are the agent's with both command scales 1, its commands and buffer its own."""
     settings = dataclasses.replace(agent.settings, return_scale=UNSCALED[0], horizon_scale=UNSCALED[1])
     return dataclasses.replace(agent, settings=settings, model=tree, policy=tree)
 
@@ -1390,10 +1378,10 @@ def teacher_actions(agent: Agent, X: np.ndarray) -> np.ndarray:
 
 
 def student_commands(agent: Agent, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Starting commands for n distillation episodes, shape (n, 2). The first half get the evaluation command. The
-    others get the command of a trailing segment of a random episode in the agent's final buffer: the (d_r, d_h) of one
-    of f's own training rows, so the tree also learns what the agent does when asked for more or less. An agent without
-    a buffer (a hand-written policy) gets the evaluation command throughout."""
+    """Starting commands for n distillation episodes, shape (n, 2): the first half the evaluation command, the others
+    the (d_r, d_h) of a trailing segment of a random episode in the agent's buffer (one rng.integers, then
+    trailing_segment's draw, each), so the tree learns what the agent does when asked for more or less too. An agent
+    without a buffer (a hand-written policy) gets the evaluation command throughout."""
     commands = np.tile(evaluation_command(agent), (n, 1))
     if agent.buffer is not None and len(agent.buffer):
         for k in range(math.ceil(n / 2), n):
@@ -1403,22 +1391,19 @@ def student_commands(agent: Agent, n: int, rng: np.random.Generator) -> np.ndarr
 
 
 def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: int = 20, seed: int = 0):
-    """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger).
+    """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger); any learner will do.
 
     Round 0 lets the agent play `episodes_per_round` greedy episodes. Then each round fits a tree on every state seen so
     far, labelled with the agent's greedy action there; the tree plays as many episodes itself, and the agent labels the
-    states it visited. This is how DAgger (Ross et al. 2011) teaches a student: it learns what to do in the states it
-    reaches itself, not just in those the teacher reaches. Half the episodes are played with the evaluation command,
-    half with commands from the agent's training (see student_commands): the command is part of what the tree learns.
+    states it visited. So DAgger (Ross et al. 2011) teaches a student what to do in the states it reaches itself, not
+    only in the teacher's. Half the episodes are played with the evaluation command, half with commands from the
+    agent's training (student_commands): the command is part of what the tree learns.
 
     Returned is the round's tree whose own evaluation-command episodes scored best, as VIPER chooses (Bastani et al.
     2018); on a tie, the later one, which learnt from more states. These episodes are seeded by `seed`, not as the final
-    evaluation (the agent's seed + 1), so the choice is not made on the episodes it is measured on. The trees are
-    unweighted: VIPER weights states by Q-values, and UDRL has none.
-
-    The tree is fitted on unscaled inputs, so its thresholds read in the environment's units, and the command in reward
-    and steps. Act with it through rules_agent(tree, agent). It needs only the agent's actions: any learner will do.
-    """
+    evaluation (the agent's seed + 1): the choice is not made on the episodes it is measured on. The trees are
+    unweighted (VIPER weights states by Q-values; UDRL has none), fitted on unscaled inputs: the thresholds read in the
+    environment's units, the command in reward and steps. Act with it through rules_agent(tree, agent)."""
     rng, s, n = np.random.default_rng(seed), agent.settings, episodes_per_round
     envs = make_envs(s.env, n, rng, s.max_steps)
     n_eval = math.ceil(n / 2) if agent.buffer is not None and len(agent.buffer) else n  # see student_commands
@@ -1445,10 +1430,9 @@ def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: i
 
 
 def merged_rules(tree) -> tuple:
-    """A fitted decision tree as nested rules: ("leaf", action) or ("split", feature, threshold, below, above), "below"
-    being x[feature] <= threshold. Working up from the leaves, a split whose two sides end in the same action becomes
-    that one leaf. This changes no decision, and a depth-3 tree then reads as the few rules it is. A leaf's action is
-    the majority of its training labels, as the tree's predict."""
+    """A fitted decision tree as nested rules: ("leaf", action: its training labels' majority, as predict) or ("split",
+    feature, threshold, below, above), below meaning x[feature] <= threshold. A split whose two sides end in the same
+    action becomes that leaf (from the leaves up): no decision changes, and a depth-3 tree reads as its few rules."""
     t = tree.tree_
 
     def node(i):
@@ -1463,9 +1447,8 @@ def merged_rules(tree) -> tuple:
 
 
 def rule_paths(rules: tuple) -> list[tuple[list[tuple], int]]:
-    """Each rule of `rules` (see merged_rules), in reading order (below before above): the
-    conditions on its path, each (feature, below, threshold) as `condition` takes them, and its
-    action. How many there are is how many rules are left after merging."""
+    """Each rule of `rules` (merged_rules), in reading order (below before above): the conditions on its path, each
+    (feature, below, threshold) as `condition` takes them, and its action; as many as there are rules after merging."""
     if rules[0] == "leaf":
         return [([], rules[1])]
     _, feature, threshold, below, above = rules
@@ -1479,9 +1462,8 @@ def condition(names: list[str], feature: int, below: bool, threshold: float) -> 
 
 
 def rule_in_force(rules: tuple, x: np.ndarray) -> tuple[list[tuple], int]:
-    """The rule of `rules` (see merged_rules) that decides for one unscaled input x: the
-    conditions on its path, each (feature, below, threshold) as `condition` takes them, and its
-    action. x is compared in float32, as scikit-learn's trees compare it: it decides as the tree."""
+    """The rule of `rules` (merged_rules) that decides for one unscaled input x, as rule_paths gives it: its conditions
+    and its action. x is compared in float32, as scikit-learn's trees compare it: it decides as the tree."""
     x = np.asarray(x, dtype=np.float32).astype(np.float64)
     return next((path, a) for path, a in rule_paths(rules) if all((x[f] <= t) == below for f, below, t in path))
 
@@ -1638,9 +1620,8 @@ def rules_summary(agent: Agent, tree, row: dict) -> str:
 
 
 def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> list[dict]:
-    """--rules: distil at each depth; print the rules of the smallest depth that keeps the agent's
-    return and its obedience (chosen_index), then one line per depth; with `out`, write them to
-    out/rules.txt and the table to out/rules.csv."""
+    """--rules: distil at each depth; print the rules of the smallest depth that keeps the agent's return and its
+    obedience (chosen_index), then one line per depth; with `out`, written to out/rules.txt and out/rules.csv."""
     rows, trees = rules_table(agent, depths)
     k = chosen_index(rows)
     text = rules_summary(agent, trees[k], rows[k])
@@ -2018,14 +1999,12 @@ def format_seconds(seconds: float) -> str:
 
 
 class ProgressLine:
-    """Prints `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`:
-    rewritten in place on a terminal, one line per 10% of the run otherwise (logs, notebooks).
-    The rate and ETA are the pace of the last fifth of the iterations so far (at least 5).
-
-    Edge case: an iteration costs as long as its episodes, which grow as the agent learns
-    (CartPole) or shrink (Acrobot). Where the newer half of that fifth took 10% more (or fewer)
-    steps than the older, no past pace tells the rest, and the line says so: "ETA 2m36s or more
-    (episodes are lengthening)". In place: "\\r" and padding (old Windows consoles print ANSI codes)."""
+    """train's `progress`: prints `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`,
+    rewritten in place on a terminal ("\\r" and padding: old Windows consoles print ANSI codes), else one line per 10%
+    of the run (logs, notebooks). The rate and ETA are the pace of the last fifth of the iterations so far (at least 5).
+    Edge case: an iteration costs as long as its episodes, which grow as the agent learns (CartPole) or shrink
+    (Acrobot). Where the newer half of that fifth took 10% more (or fewer) steps than the older, no past pace tells the
+    rest, and the line says so: "ETA 2m36s or more (episodes are lengthening)"."""
 
     def __init__(self, stream=None):
         self.stream = stream  # None: sys.stderr as it is at each call (redirect_stderr sees it)
@@ -2087,9 +2066,8 @@ def run_one(
     settings: Settings, out: Path | None, quiet: bool, save_model: bool = True, explained=False, rules=None
 ) -> dict:
     """Train, evaluate and report one (env, learner, seed); with `out`, write its files (see write_run; if `explained`,
-    the importances: see explain; with `rules`, a list of depths, the rules: see distill_and_report).
-
-    Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files so far are written
+    the importances: see explain; with `rules`, a list of depths, the rules: see distill_and_report). Returns the
+    result. Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files so far are written
     (a finished training's agent too) and named, then the interrupt goes on."""
     if explained and out is None:
         raise UdrlError("explaining writes importance.csv and permutation.csv: give `out`, a folder for them")
@@ -2124,18 +2102,16 @@ def run_one(
 
 def evaluate_saved(path: Path | str, grader: Settings, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> tuple:
     """--load, run_one's twin for a saved agent: load it (load_agent) and evaluate it. Returns the agent and the result.
-
     The grade is the grader's: the evaluation takes the `grader` settings' episodes, seed (episodes seeded seed + 1),
     command rule and command (on CartPole its fixed command; elsewhere see graded_command) and the environment's own
     time limit; of the file, only what it learnt (f, its buffer and its training's commands)."""
-    agent = load_agent(path, quiet, limit_mb)
-    trained_with, g = agent.settings.seed, grader
-    own = dict(seed=g.seed, eval_episodes=g.eval_episodes, eval_rule=g.eval_rule, eval_command=g.eval_command)
-    agent.settings = dataclasses.replace(agent.settings, max_steps=None, **own).check()
-    command = graded_command(agent, path)
-    returns = evaluate(agent, command, g.eval_episodes, evaluation_seed(agent.settings))
-    result = dict(**evaluation_summary(agent.settings, command, returns), loaded_from=str(path))
-    return agent, result | dict(trained_seed=trained_with, eval_seed=evaluation_seed(agent.settings))
+    agent, g = load_agent(path, quiet, limit_mb), grader
+    trained_with = agent.settings.seed
+    graders = dict(seed=g.seed, eval_episodes=g.eval_episodes, eval_rule=g.eval_rule, eval_command=g.eval_command)
+    agent.settings = dataclasses.replace(agent.settings, max_steps=None, **graders).check()
+    command, seed = graded_command(agent, path), evaluation_seed(agent.settings)
+    found = evaluation_summary(agent.settings, command, evaluate(agent, command, g.eval_episodes, seed))
+    return agent, found | dict(loaded_from=str(path), trained_seed=trained_with, eval_seed=seed)
 
 
 def graded_command(agent: Agent, path) -> tuple[float, float]:
@@ -2163,45 +2139,38 @@ def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, li
     """--load with several files or a folder: each agent evaluated as evaluate_saved does, one line per file as it is
     done (environment, learner, evaluation; or its one-line refusal), then the table; with `out`, out/grades.csv (the
     command each was graded with too). A refused file never stops the rest. Returns 2 if any was refused, else 0."""
-    rows = []
+    rows, say = [], print if not quiet else lambda *args, **kwargs: None  # say: print, or nothing when quiet
     for path in paths:
         row = dict.fromkeys([*GRADE_COLUMNS, "refused"], "") | dict(file=str(path))
         try:
             r = evaluate_saved(path, grader, quiet=True, limit_mb=limit_mb)[1]
-            row.update(
-                {k: r[k] for k in GRADE_COLUMNS[1:5]}, eval_command=" ".join(f"{v:g}" for v in r["eval_command"])
-            )
-            row.update(eval_mean=round(r["eval_mean"], 2), eval_std=round(r["eval_std"], 2))
+            row.update({k: r[k] for k in GRADE_COLUMNS[1:5]}, eval_mean=round(r["eval_mean"], 2))
+            row.update(eval_command=" ".join(f"{v:g}" for v in r["eval_command"]), eval_std=round(r["eval_std"], 2))
             said = f"{r['env']} {r['learner']}: {r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
         except UdrlError as e:
             row["refused"] = str(e)
             said = "refused: " + str(e).removeprefix(f"--load: {shown(path, 200)}: ")
         rows.append(row)
-        if not quiet:
-            print(f"{shown(path, 200)}: {said}", flush=True)
-    if not quiet:
-        lines = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
-        for r in rows:
-            graded = "refused" if r["refused"] else f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
-            lines.append(f"| {shown(r['file'], 200)} | {r['env']} | {r['learner']} | {graded} | {r['eval_command']} |")
-        print("\n".join(lines))
+        say(f"{shown(path, 200)}: {said}", flush=True)
+    lines = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
+    for r in rows:
+        graded = "refused" if r["refused"] else f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
+        lines.append(f"| {shown(r['file'], 200)} | {r['env']} | {r['learner']} | {graded} | {r['eval_command']} |")
+    say("\n".join(lines))
     if out is not None:
         write_files({out / "grades.csv": csv_text([*GRADE_COLUMNS, "refused"], (r.values() for r in rows))})
     return 2 if any(r["refused"] for r in rows) else 0
 
 
 def report_and_inspect(result: dict, agent: Agent, out: Path | None, explained: bool, quiet: bool, rules=None) -> dict:
-    """What follows an evaluation: print its report; if `explained`, explain the agent into out;
-    with `rules` (depths), distil it (see distill_and_report). Returns the result."""
-    if not quiet:
-        print(report(result))
+    """What follows an evaluation: print its report; if `explained`, explain the agent into out (see explain); with
+    `rules` (depths), distil it (see distill_and_report). Returns the result."""
+    say = print if not quiet else lambda *args, **kwargs: None  # print, or nothing when quiet
+    say(report(result))
     if explained:
-        text = explain(agent, out)
-        if not quiet:
-            print(text)
+        say(explain(agent, out))
     if rules:
-        if not quiet:
-            print(f"distilling into trees of depth {', '.join(map(str, rules))} ...", file=sys.stderr, flush=True)
+        say(f"distilling into trees of depth {', '.join(map(str, rules))} ...", file=sys.stderr, flush=True)
         distill_and_report(agent, rules, out, quiet)
     return result
 
@@ -2232,54 +2201,6 @@ def report(result: dict) -> str:
 # =========================================================================================
 # 16. The comparison: the paper's grid of environments x learners x seeds
 # =========================================================================================
-
-# The paper's Table 4, mean +- std of 100 greedy episodes, in PAPER_LEARNERS' order (its LunarLander is v2,
-# removed from Gymnasium 1.x; v3 is the same task with bug fixes).
-PAPER_TABLE4 = {  # first as printed: the means, then the stds
-    "CartPole-v0": ((199.93, 188.25, 181.56, 168.61, 199.27, 85.11), (0.255, 13.82, 31.63, 31.02, 4.06, 50.3)),
-    "Acrobot-v1": ((-75.0, -100.05, -100.0, -109.0, -100.0, -160.5), (15.36, 62.8, 93.72, 63.7, 34.71, 36.66)),
-    "LunarLander-v3": (
-        (-157.04, -54.74, -127.79, -108.26, -76.96, -128.47),
-        (71.26, 96.22, 49.19, 80.71, 89.69, 47.49),
-    ),
-}
-PAPER_TABLE4 = {env: dict(zip(PAPER_LEARNERS, zip(*t, strict=True), strict=True)) for env, t in PAPER_TABLE4.items()}
-
-
-def cross_evaluate(agents: list[Agent]) -> list[dict]:
-    """The authors' inference for Acrobot and LunarLander: every seed's agent with every seed's
-    evaluation command (5 x 5 pairs), eval_episodes greedy episodes each, seeded as the agent's
-    own evaluation: the pairs (agent k, command k) repeat the runs' evaluations exactly."""
-    commands = {a.settings.seed: evaluation_command(a) for a in agents}
-    return [pair for agent in agents for pair in cross_pairs(agent, commands)]
-
-
-def cross_pairs(agent: Agent | Path, commands: dict, learner: tuple | None = None) -> list[dict]:
-    """One agent's pairs of the cross-evaluation, one per command (seed -> command). `agent` may be its agent.zip: a
-    grid runs it so, as a task, with `learner` (name, registry entry) registered first (see grid_run)."""
-    if learner is not None:
-        LEARNERS[learner[0]] = learner[1]
-    if isinstance(agent, Path):
-        agent = load_agent(agent, quiet=True)
-    s = agent.settings
-    play = lambda c: evaluate(agent, c, s.eval_episodes, evaluation_seed(s)).tolist()  # noqa: E731
-    return [dict(agent_seed=s.seed, command_seed=k, command=list(c), returns=play(c)) for k, c in commands.items()]
-
-
-def authors_score(returns) -> float:
-    """The composite score by which the authors' script picks one (agent, command) pair:
-    0.5 (median + s) + 0.1 (mean + s) + 1 / (1 + 0.3 std) + 1 / (1 + 0.1 (max - min)), with s = 1000 where the median is
-    negative. Taken as written: a pair whose median is negative outranks every pair whose median is positive."""
-    r = np.asarray(returns, dtype=np.float64)
-    median = np.median(r)
-    s = 1000.0 if median < 0 else 0.0
-    return 0.5 * (median + s) + 0.1 * (r.mean() + s) + 1 / (1 + 0.3 * r.std()) + 1 / (1 + 0.1 * (r.max() - r.min()))
-
-
-def authors_selection(pairs: list[dict]) -> dict:
-    """The pair the authors' script reports (its median +- std is Table 4's entry, its command
-    Table 3's): a best-of-25 selection, which favours the reporter."""
-    return max(pairs, key=lambda pair: authors_score(pair["returns"]))
 
 
 def run_dir(out: Path, settings: Settings) -> Path:
@@ -2318,15 +2239,15 @@ def grid_run(settings: Settings, out: Path, rules=None, learner=None) -> tuple[S
 
 
 def stored_result(path: Path, quiet: bool = True) -> dict | None:
-    """A run's result.json, None if there is none; a corrupt one is named in one line and is
-    taken as missing, so that a resumed grid runs it again."""
+    """A run's result.json, None if there is none. The one policy for a corrupt one (not JSON): it is taken as
+    missing, named in one line unless `quiet`: a resumed grid runs it again, the summaries leave it out."""
     try:
         return read_json(path)
     except FileNotFoundError:
         return None
     except (ValueError, UnicodeDecodeError):
         if not quiet:
-            print(f"note: {path} is corrupt (not JSON): its run is done again", file=sys.stderr)
+            print(f"note: {path} is corrupt (not JSON): taken as missing (a grid runs it again)", file=sys.stderr)
         return None
 
 
@@ -2349,29 +2270,26 @@ def cross_evaluated(runs: list[Settings]) -> bool:
     return len(runs) > 1 and runs[0].eval_command is None and not fixed_command(runs[0].env)
 
 
-def run_grid(
-    base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None
-) -> None:
-    """Every (env, learner, seed) in `jobs` worker processes, then the summaries; with
-    `scheduler`, on that Dask cluster's workers (`out` a folder they all see); with `rules`, each
-    agent distilled too (see grid_run).
+def cross_pairs(agent: Agent | Path, commands: dict, learner: tuple | None = None) -> list[dict]:
+    """The authors' inference for Acrobot and LunarLander, one agent's share: the agent with every seed's evaluation
+    command (`commands`: seed -> command; 5 x 5 pairs a cell), eval_episodes greedy episodes each, seeded as its own
+    evaluation, so its pair with its own command repeats its run's evaluation exactly. `agent` may be its agent.zip:
+    a grid runs it so, as a task, with `learner` (name, registry entry) registered first (see grid_run)."""
+    if learner is not None:
+        LEARNERS[learner[0]] = learner[1]
+    if isinstance(agent, Path):
+        agent = load_agent(agent, quiet=True)
+    s = agent.settings
+    play = lambda c: evaluate(agent, c, s.eval_episodes, evaluation_seed(s)).tolist()  # noqa: E731
+    return [dict(agent_seed=s.seed, command_seed=k, command=list(c), returns=play(c)) for k, c in commands.items()]
 
-    Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has one (see cross_evaluated),
-    its cross-evaluation runs (one task per agent, cross_pairs, its commands read from the runs' result.json) and is
-    written: from then on the cell needs its agents no more, and its files hold all that the summaries read. Runs and
-    cross-evaluations go to one executor: the cluster's (Client.get_executor; Dask gives a lost worker's task to
-    another) or a pool of `jobs` processes here, started afresh as on Windows and macOS (spawn).
 
-    Resumable: a run whose result.json exists is kept and skipped, so an interrupted grid continues where it
-    stopped; a run cut off half-way starts over. A kept run whose agent.zip is gone (a fresh clone: agents are
-    not committed) is trained again, deterministically the same, if its cell awaits its cross-evaluation."""
-    import concurrent.futures
-    import multiprocessing
-
-    cells = {(env, learner): [] for env in envs for learner in learners}  # each cell's runs, one per seed
-    for (env, learner), runs in cells.items():
-        runs += [named_as_registered(dataclasses.replace(base, env=env, learner=learner, seed=k)) for k in seeds]
-    todo, to_distil = [], 0  # to_distil: trained runs that only lack their rules
+def runs_to_do(cells: dict, out: Path, rules, quiet: bool) -> tuple[list[Settings], int]:
+    """The runs of `cells` (env, learner -> its runs) that a grid does, and how many of them only lack their rules:
+    a run without a result.json (or with a corrupt one: stored_result), a kept run whose agent.zip is gone while its
+    cell awaits its cross-evaluation, and with `rules` a kept run without rules.csv. A kept run made with other
+    settings is refused (check_same_settings)."""
+    todo, to_distil = [], 0
     for runs in cells.values():
         awaits_cross = cross_evaluated(runs) and not cross_file(out, runs[0]).exists()
         for s in runs:
@@ -2383,22 +2301,53 @@ def run_grid(
             elif rules and not (run_dir(out, s) / "rules.csv").exists():
                 todo.append(s)
                 to_distil += 1
-    left = collections.Counter((s.env, s.learner) for s in todo)
-    total, client, where = sum(map(len, cells.values())), None, f"{jobs} at a time"
+    return todo, to_distil
+
+
+def grid_executor(jobs: int, scheduler: str | None) -> tuple:
+    """Where a grid's tasks run: (executor, Dask client or None, where, for a person to read). With `scheduler`, the
+    cluster's (Client.get_executor; Dask gives a lost worker's task to another); else a pool of `jobs` processes here,
+    started afresh as on Windows and macOS (spawn), or for one job this process (InProcess)."""
+    import concurrent.futures
+    import multiprocessing
+
     if scheduler is None:
         spawn = multiprocessing.get_context("spawn")
         executor = InProcess() if jobs == 1 else concurrent.futures.ProcessPoolExecutor(jobs, mp_context=spawn)
-    else:
-        client = dask_client(scheduler)
-        executor = client.get_executor(pure=False)
-        where = f"on the cluster at {scheduler} ({len(client.nthreads())} workers)"
+        return executor, None, f"{jobs} at a time"
+    client = dask_client(scheduler)
+    return client.get_executor(pure=False), client, f"on the cluster at {scheduler} ({len(client.nthreads())} workers)"
+
+
+def run_grid(
+    base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None
+) -> None:
+    """Every (env, learner, seed), as tasks of one executor (grid_executor: `jobs` worker processes, or with `scheduler`
+    that Dask cluster's workers, `out` a folder they all see), then the summaries; with `rules`, each agent distilled
+    too (see grid_run). Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has one
+    (see cross_evaluated), its cross-evaluation runs (one task per agent, cross_pairs, its commands read from the runs'
+    result.json) and is written: from then on the cell needs its agents no more, and its files hold all that the
+    summaries read. Resumable (see runs_to_do): a run whose result.json exists is kept and skipped, so an interrupted
+    grid continues where it stopped; a run cut off half-way starts over. A kept run whose agent.zip is gone (a fresh
+    clone: agents are not committed) is trained again, deterministically the same, if its cell awaits its
+    cross-evaluation."""
+    import concurrent.futures
+
+    cells = {(env, learner): [] for env in envs for learner in learners}  # each cell's runs, one per seed
+    for (env, learner), runs in cells.items():
+        runs += [named_as_registered(dataclasses.replace(base, env=env, learner=learner, seed=k)) for k in seeds]
+    todo, to_distil = runs_to_do(cells, out, rules, quiet)
+    left = collections.Counter((s.env, s.learner) for s in todo)  # each cell's runs still to finish
+    total = sum(map(len, cells.values()))
+    executor, client, where = grid_executor(jobs, scheduler)
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
     kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
     say(f"grid: {total} runs, {kept} already on disk, {len(todo) - to_distil} to go{distil}, {where}")
     tasks, crossing, start, queue = {}, {}, time.perf_counter(), list(todo)  # tasks: task -> its run, or None
+    running = lambda: sum(s is not None for s in tasks.values())  # noqa: E731 (the runs submitted, not yet done)
 
     def submit_runs():  # `jobs` runs at a time here (each a process's), all at once to a cluster
-        while queue and (client or sum(s is not None for s in tasks.values()) < jobs):
+        while queue and (client or running() < jobs):
             s = queue.pop(0)
             tasks[executor.submit(grid_run, s, out, rules, LEARNERS[s.learner])] = s
 
@@ -2425,7 +2374,7 @@ def run_grid(
                     say(f"skipped {run_dir(out, settings)}: another grid is running it")
                     continue
                 left[settings.env, settings.learner] -= 1
-                done = len(todo) - len(queue) - sum(s is not None for s in tasks.values())
+                done = len(todo) - len(queue) - running()
                 eta = format_seconds((time.perf_counter() - start) / done * (len(todo) - done))
                 last = f"{result['env']} {result['learner']} seed {result['seed']} -> {result['eval_mean']:.2f}"
                 took = format_seconds(result["total_seconds"])
@@ -2474,12 +2423,11 @@ CLUSTER_TIMEOUT = 60  # seconds: how long a grid waits for a cluster to show tha
 
 
 def dask_client(address: str):
-    """A client of the Dask cluster whose scheduler is at `address` (see the README), checked.
-
-    udrl.py is sent to the scheduler and to every worker (Client.upload_file; a worker that joins later gets it too), so
-    no one has to start them in a checkout. Then the cluster must show, within CLUSTER_TIMEOUT seconds, that it can run
-    udrl: at least one worker, and the scheduler and each worker importing udrl with this machine's library versions.
-    Any other outcome is one UdrlError that names the problem, never a silent wait."""
+    """A client of the Dask cluster whose scheduler is at `address` (see the README), checked. udrl.py is sent to the
+    scheduler and to every worker (Client.upload_file; a worker that joins later gets it too), so no one has to start
+    them in a checkout. Then the cluster must show, within CLUSTER_TIMEOUT seconds, that it can run udrl: at least one
+    worker, and the scheduler and each worker importing udrl with this machine's library versions. Any other outcome is
+    one UdrlError that names the problem, never a silent wait."""
     try:
         from distributed import Client
     except ImportError:
@@ -2517,6 +2465,40 @@ def dask_client(address: str):
     return client
 
 
+# The summaries, from the runs on disk: the paper's numbers, the authors' statistic, the tables and curves.
+
+# The paper's Table 4, mean +- std of 100 greedy episodes, in PAPER_LEARNERS' order (its LunarLander is v2,
+# removed from Gymnasium 1.x; v3 is the same task with bug fixes).
+TABLE4_AS_PRINTED = {  # the means, then the stds
+    "CartPole-v0": ((199.93, 188.25, 181.56, 168.61, 199.27, 85.11), (0.255, 13.82, 31.63, 31.02, 4.06, 50.3)),
+    "Acrobot-v1": ((-75.0, -100.05, -100.0, -109.0, -100.0, -160.5), (15.36, 62.8, 93.72, 63.7, 34.71, 36.66)),
+    "LunarLander-v3": (
+        (-157.04, -54.74, -127.79, -108.26, -76.96, -128.47),
+        (71.26, 96.22, 49.19, 80.71, 89.69, 47.49),
+    ),
+}
+PAPER_TABLE4 = {  # env -> learner -> (mean, std)
+    env: dict(zip(PAPER_LEARNERS, zip(means, stds, strict=True), strict=True))
+    for env, (means, stds) in TABLE4_AS_PRINTED.items()
+}
+
+
+def authors_score(returns) -> float:
+    """The composite score by which the authors' script picks one (agent, command) pair:
+    0.5 (median + s) + 0.1 (mean + s) + 1 / (1 + 0.3 std) + 1 / (1 + 0.1 (max - min)), with s = 1000 where the median is
+    negative. Taken as written: a pair whose median is negative outranks every pair whose median is positive."""
+    r = np.asarray(returns, dtype=np.float64)
+    median = np.median(r)
+    s = 1000.0 if median < 0 else 0.0
+    return 0.5 * (median + s) + 0.1 * (r.mean() + s) + 1 / (1 + 0.3 * r.std()) + 1 / (1 + 0.1 * (r.max() - r.min()))
+
+
+def authors_selection(pairs: list[dict]) -> dict:
+    """The pair the authors' script reports (its median +- std is Table 4's entry, its command
+    Table 3's): a best-of-25 selection, which favours the reporter."""
+    return max(pairs, key=lambda pair: authors_score(pair["returns"]))
+
+
 def summarize(out: Path, quiet: bool = False) -> None:
     """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/, cross.json):
 
@@ -2526,7 +2508,7 @@ def summarize(out: Path, quiet: bool = False) -> None:
     <env>.csv     per iteration, each learner's training return, mean and std over seeds
     <env>.png     those training curves (the paper's Figure 3)
     """
-    runs = stored_runs(out)
+    runs = stored_runs(out, quiet)
     machines = collections.Counter(dispatch(r) for found in runs.values() for r, _ in found)
     machines.pop(None, None)  # runs made before machines were recorded
     if len(machines) > 1 and not quiet:
@@ -2554,14 +2536,17 @@ def summarize(out: Path, quiet: bool = False) -> None:
         plot_curves(env, curves, out / f"{env}.png")
 
 
-def stored_runs(out: Path) -> dict:
-    """The runs on disk under out: (env, learner) -> [(result.json, curve.csv's rows)], one per seed."""
+def stored_runs(out: Path, quiet: bool = False) -> dict:
+    """The runs on disk under out: (env, learner) -> [(result.json, curve.csv's rows)], one per seed. A run whose
+    result.json is corrupt (stored_result) or whose curve.csv is missing is left out, in one line unless `quiet`."""
     runs = collections.defaultdict(list)
     for path in sorted(out.glob("*/*/seed*/result.json")):
-        try:
-            result = read_json(path)
-        except (ValueError, UnicodeDecodeError):
-            raise UdrlError(f"--summarize: {path} is corrupt (not JSON); resume the grid to run it again") from None
+        if (result := stored_result(path, quiet)) is None:
+            continue
+        if not (path.parent / "curve.csv").exists():
+            if not quiet:
+                print(f"note: {path.parent} has no curve.csv: left out of the summaries", file=sys.stderr)
+            continue
         with open(path.parent / "curve.csv", newline="", encoding="utf-8") as f:
             runs[result["env"], result["learner"]].append((result, list(csv.DictReader(f))))
     if not runs:
@@ -2584,10 +2569,9 @@ def summary_row(out: Path, env: str, learner: str, found: list) -> dict:
 
 
 def authors_statistic(results: list[dict], pairs: list[dict] | None) -> dict:
-    """The statistic behind the paper's Table 4, computed as the authors' scripts do.
-
-    With a cross-evaluation (Acrobot, LunarLander): the median +- std of the pair authors_selection picks of all
-    (agent, command) pairs (best of 25). Otherwise (CartPole): the median of the seeds' mean evaluations."""
+    """The statistic behind the paper's Table 4, computed as the authors' scripts do. With a cross-evaluation (Acrobot,
+    LunarLander): the median +- std of the pair authors_selection picks of all (agent, command) pairs (best of 25).
+    Otherwise (CartPole): the median of the seeds' mean evaluations."""
     if pairs:
         best = authors_selection(pairs)
         r, c = np.asarray(best["returns"]), best["command"]
@@ -2729,16 +2713,13 @@ def build_parser() -> argparse.ArgumentParser:
     out = "write curve.csv, commands.csv, result.json and agent.zip here"
     parser.add_argument("--out", type=Path, metavar="DIR", help=out)
     load = "evaluate saved agents, anyone's: an agent.zip, several, or a folder of them (then one line each, a table, "
-    load += (
-        "DIR/grades.csv with --out, exit status 2 if any was refused). Each is checked, nothing in it run, and its f "
-    )
-    load += "fitted again from its data by the learner registered under its name; its evaluation takes --seed "
+    load += "DIR/grades.csv with --out, exit status 2 if any was refused). Each is checked, nothing in it run, and its "
+    load += "f fitted again from its data by the learner registered under its name; its evaluation takes --seed "
     load += "(episodes seeded N + 1), --eval-episodes, --eval-rule and --eval-command from here, not from the file"
     parser.add_argument("--load", type=Path, nargs="+", metavar="FILE", help=load)
     most = f"with --load: the most a file may hold inflated, in MB (default: {AGENT_LIMIT_MB}; the committed agents "
-    parser.add_argument(
-        "--max-agent-mb", type=float, default=AGENT_LIMIT_MB, metavar="MB", help=most + "hold 6.0 at most)"
-    )
+    most += "hold 6.0 at most)"
+    parser.add_argument("--max-agent-mb", type=float, default=AGENT_LIMIT_MB, metavar="MB", help=most)
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
     explain = "with --out: per-state importance along one greedy episode (DIR/importance.csv, tree learners) and "
     explain += "permutation importance (DIR/permutation.csv, all learners), with the inputs ranked"
@@ -2770,7 +2751,8 @@ def check_out(out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line; returns the exit status (2 for a user's mistake, 130 for Ctrl-C)."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     limit_threads()
     try:
         if args.summarize is not None:
@@ -2784,9 +2766,8 @@ def main(argv: list[str] | None = None) -> int:
             check_out(args.out)
         if args.load is not None:
             kept = ("eval_command", "eval_episodes", "eval_rule", "seed", "load", "out", "explain", "quiet", "rules")
-            defaults = vars(build_parser().parse_args([]))
-            given = [k for k, v in vars(args).items() if k not in (*kept, "max_agent_mb") and v != defaults[k]]
-            given = ["--" + k.replace("_", "-") for k in given]
+            changed = [k for k, v in vars(args).items() if v != parser.get_default(k) and k != "max_agent_mb"]
+            given = ["--" + k.replace("_", "-") for k in changed if k not in kept]  # would change the agent
             if given:
                 raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
             own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule)
