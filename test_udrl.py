@@ -878,15 +878,15 @@ CRAFTED = {  # name: (the learner whose file it starts from, the attack, what th
     "a table of 5 inputs": ("rf", with_array("table/X.npy", lambda a: a[:, :5]), "table/X.npy is missing, or not"),
     "a table of integers": ("rf", with_array("table/X.npy", lambda a: a.astype(np.int64)), "table/X.npy is missing"),
     "a table of objects": ("rf", with_array("table/X.npy", lambda a: a.astype(object)), "table/X.npy is missing"),
-    "a table with NaN": ("rf", with_array("table/X.npy", lambda a: a.__setitem__((0, 0), np.nan)), "its table is not"),
-    "a table with inf": ("gb", with_array("table/X.npy", lambda a: a.__setitem__((0, 4), np.inf)), "its table is not"),
-    "a label outside the actions": ("rf", with_array("table/y.npy", lambda a: a.__setitem__(0, 7)), "its table is not"),
+    "a table with NaN": ("rf", with_array("table/X.npy", lambda a: a.__setitem__((0, 0), np.nan)), "its table is not a refit's"),
+    "a table with inf": ("gb", with_array("table/X.npy", lambda a: a.__setitem__((0, 4), np.inf)), "its table is not a refit's"),
+    "a label outside the actions": ("rf", with_array("table/y.npy", lambda a: a.__setitem__(0, 7)), "its table is not a refit's"),
     "a table of more rows than episodes": (
         "rf",
         lambda real: with_array("table/y.npy", lambda a: np.tile(a, 100))(
             with_array("table/X.npy", lambda a: np.tile(a, (100, 1)))(real)
         ),
-        "its table is not one a refit makes",
+        "its table is not a refit's",
     ),
     "a table header claiming 4e12 rows": ("rf", claimed, "table/X.npy is missing, or not"),
     "more episodes than the buffer holds": (

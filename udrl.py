@@ -1648,52 +1648,17 @@ AGENT_LIMIT_MB = 32  # what --load reads of one file, inflated, at most (--max-a
 AGENT_MEMBERS = 32  # members of an agent file, at most (a network's: 19)
 
 
-def library_versions() -> dict:
-    """Python's version and the libraries' (torch: None where it is not installed), without importing torch."""
-    import importlib.metadata
-
-    found = {"numpy": np.__version__, "scikit-learn": sklearn.__version__, "torch": None, "gymnasium": gym.__version__}
-    with contextlib.suppress(importlib.metadata.PackageNotFoundError):
-        found["torch"] = importlib.metadata.version("torch")
-    return {"python": platform.python_version(), **found}
-
-
-def machine() -> dict:
-    """What decides the vector kernels a run's numbers rest on, from the libraries' public APIs:
-    the SIMD extensions numpy found at run time beyond its baseline (show_config), torch's CPU
-    capability, and each BLAS library with its kernels' core type (threadpoolctl). Runs of
-    nn, gb and adaboost can differ between machines where these differ (see the README)."""
-    from threadpoolctl import threadpool_info
-
-    simd = np.show_config(mode="dicts")["SIMD Extensions"]
-    try:
-        torch = imported_torch()
-    except UdrlError:  # no PyTorch here
-        torch = None
-    libraries = [i for i in threadpool_info() if i["user_api"] == "blas"]
-    blas = [f"{i['internal_api']} {i.get('architecture') or ''}".strip() for i in libraries]
-    simd = [*simd.get("baseline", []), *simd.get("found", [])]
-    return {"numpy_simd": simd, "torch_cpu": torch and torch.backends.cpu.get_cpu_capability(), "blas": blas}
-
-
-def dispatch(result: dict) -> str | None:
-    """A run's machine as one string ('X86_V2 X86_V3 | AVX2 | openblas Haswell'), None if not recorded."""
-    m = result.get("machine")
-    return None if m is None else f"{' '.join(m['numpy_simd'])} | {m['torch_cpu']} | {', '.join(m['blas'])}"
-
-
 def save_agent(agent: Agent, path: Path | str) -> None:
     """One file, a zip of data that runs no code when it is read (see agent_bytes)."""
     write_atomically(Path(path), agent_bytes(agent))
 
 
 def agent_bytes(agent: Agent) -> bytes:
-    """The agent as a zip of JSON and .npy arrays, nothing that runs when read: agent.json (format, library versions,
-    settings, history, commands, times), the buffer's episodes (buffer/*.npy, best first, states in float32) and f as
-    data. A refit learner's f is its last table (table/X.npy, table/y.npy, as fit_table received them) and that fit's
-    random_state, from which load_agent fits f again: the same f on the same library versions. The network's f is its
-    weights (network/*.npy; not Adam's state: a loaded network acts, it is not trained further). An incremental
-    learner of your own is saved without its f."""
+    """The agent as a zip of JSON and .npy arrays, nothing that runs when read: agent.json (format, versions, settings,
+    history, commands, times), the buffer (buffer/*.npy, best episode first) and f as data: a refit learner's last table
+    (table/*.npy, as fit_table received it) and random_state, which load_agent fits again (the same f on the same
+    library versions), or the network's weights (not Adam's: it is not trained further). An incremental learner of your
+    own is saved without its f."""
     a, f, arrays = agent, agent.model, {}
     meta = dict(format=AGENT_FORMAT, versions=library_versions(), settings=dataclasses.asdict(a.settings))
     meta.update(history=a.history, commands=a.episode_commands, seconds=a.seconds, env_steps=a.env_steps)
@@ -1719,12 +1684,11 @@ def agent_bytes(agent: Agent) -> bytes:
 
 def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> Agent:
     """Read a file written by save_agent, as a file from anyone, and fit its f again. Nothing in it is imported or run:
-    it is checked first (agent_members, checked_meta, buffer_from), its environment made without the file's folder on
-    sys.path (imports_not_from); then the learner registered under its name is fitted on its table with its
-    random_state (refit), or the network given its weights (network_from). UdrlError, one line, for a file that is
-    missing, not a file, not an agent or a malformed one, larger than a real agent of its settings or than `limit_mb`
-    inflated, or whose learner is not registered here. Under another scikit-learn the refit f may differ: a note says
-    so, unless `quiet`."""
+    all is checked first (agent_members, checked_meta, buffer_from, the table), the environment made without the
+    file's folder on sys.path; then the learner registered under its name is fitted on the table as train fitted it, or
+    the network given its weights. UdrlError, one line, for a file that is missing, not a file, malformed, larger than
+    a real agent of its settings or `limit_mb` inflated, or whose learner is not registered here. Under another
+    scikit-learn the refit f may differ: a note says so, unless `quiet`."""
     path = Path(path)
 
     def refused(problem: str) -> UdrlError:
@@ -1751,10 +1715,20 @@ def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LI
             raise refused(f"it holds no behaviour function that udrl can rebuild for its learner {s.learner!r}")
         if fit is None:
             agent.model = network_from(meta["network"], files, n_state + 2, n_actions, refused)
-        else:  # a refit's table holds a row per buffered episode (segments 'all': one per segment)
-            rows = (len(agent.buffer.episodes) if agent.buffer else s.buffer_size) * (steps * (steps + 1) // 2)
-            shape = (n_state + 2, n_actions, rows if s.segments == "all" else rows // (steps * (steps + 1) // 2))
-            agent.model, agent.table = refit(s.learner, files, fit["random_state"], shape, refused)
+        else:  # a refit's table: a row per buffered episode (segments 'all': per segment), X finite, y actions
+            most = (len(agent.buffer.episodes) if agent.buffer else s.buffer_size) * (steps * (steps + 1) // 2)
+            most = most if s.segments == "all" else most // (steps * (steps + 1) // 2)
+            X = array_from(files, "table/X.npy", "f", (None, n_state + 2), refused, np.float64)
+            y = array_from(files, "table/y.npy", "iu", (len(X),), refused, np.int64)
+            if not (1 <= len(X) <= most and np.isfinite(X).all() and np.all((0 <= y) & (y < n_actions))):
+                raise refused(f"its table is not a refit's ({len(X)} rows, at most {most}; {n_actions} actions)")
+            checks = sklearn.config_context(skip_parameter_validation=s.learner in PAPER_LEARNERS)  # as train's
+            try:
+                with threadpool_limits(1), checks:
+                    agent.model = fit_table(new_learner(s.learner, n_actions, fit["random_state"]), X, y)
+            except Exception as e:  # a learner of the grader's that refuses the table
+                raise refused(f"its learner cannot be fitted on its table ({type(e).__name__}: {shown(e)})") from None
+            agent.table = (X, y, fit["random_state"])
         agent.policy = acting_policy(agent.model, s.acting)
     if fit and meta["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
         saved = f"{path} was saved with scikit-learn {meta['versions']['scikit-learn']}, this is {sklearn.__version__}"
@@ -1814,31 +1788,34 @@ def agent_members(path: Path, limit: int, refused) -> dict:
         raise refused(f"it is not a saved udrl agent (expected an {AGENT_FILE} written by --out)")
     if int.from_bytes(end[10:12], "little") > AGENT_MEMBERS or int.from_bytes(end[12:16], "little") > 2**16:
         raise refused("its zip directory is longer than an agent file's")
+    damaged = (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError, OSError, RuntimeError)
     try:
-        with zipfile.ZipFile(io.BytesIO(data)) as z:
-            infos, names = z.infolist(), z.namelist()
-            if {"model.skops", "model.pt", "buffer.npz"} & set(names):
-                raise refused(f"it was written by an older udrl (format 3); {REMAKE}")
-            if len(infos) > AGENT_MEMBERS or len(set(names)) < len(names):
-                raise refused("its zip directory is longer than an agent file's, or names a member twice")
-            if not all(re.fullmatch(MEMBER_NAME, name) for name in names):
-                raise refused(f"its members are not udrl's ({shown(', '.join(names))})")
-            for info in infos:
-                if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or info.flag_bits & 1:
-                    raise refused(f"{info.filename} is encrypted or compressed as udrl does not (stored or deflated)")
-                if stat.S_IFMT(info.external_attr >> 16) not in (0, stat.S_IFREG):
-                    raise refused(f"{info.filename} is a link or a folder, not a file's data")
-            if sum(info.file_size for info in infos) > limit or z.getinfo("agent.json").file_size > limit // 8:
-                raise refused(
-                    f"its members add up to more than {most} inflated, agent.json to an eighth (--max-agent-mb)"
-                )
-            return {info.filename: z.open(info).read(info.file_size) for info in infos}
-    except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError, OSError, RuntimeError) as e:
+        z = zipfile.ZipFile(io.BytesIO(data))
+    except damaged as e:
+        raise refused(f"it is a damaged zip ({type(e).__name__})") from None
+    infos, names = z.infolist(), z.namelist()
+    if {"model.skops", "model.pt", "buffer.npz"} & set(names):
+        raise refused(f"it was written by an older udrl (format 3); {REMAKE}")
+    if len(infos) > AGENT_MEMBERS or len(set(names)) < len(names):
+        raise refused("its zip directory is longer than an agent file's, or names a member twice")
+    if not all(re.fullmatch(MEMBER_NAME, name) for name in names):
+        raise refused(f"its members are not udrl's ({shown(', '.join(names))})")
+    for i in infos:  # a link (as unzip would make it) or a folder is no member save_agent writes
+        if i.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or i.flag_bits & 1:
+            raise refused(f"{i.filename} is encrypted or compressed as udrl does not (stored or deflated)")
+        if stat.S_IFMT(i.external_attr >> 16) not in (0, stat.S_IFREG):
+            raise refused(f"{i.filename} is a link or a folder, not a file's data")
+    sizes = {info.filename: info.file_size for info in infos}
+    if sum(sizes.values()) > limit or sizes.get("agent.json", 0) > limit // 8:
+        raise refused(f"its members add up to more than {most} inflated, agent.json to an eighth (--max-agent-mb)")
+    try:
+        return {info.filename: z.open(info).read(info.file_size) for info in infos}
+    except damaged as e:
         raise refused(f"it is a damaged zip ({type(e).__name__})") from None
 
 
 def json_number(text: str):
-    """A number in agent.json: an int of 15 digits at most, or a finite float (json's parse_int, parse_float)."""
+    """A number in agent.json: an int of 15 digits at most, or a finite float (json's parse_int, _float, _constant)."""
     value = int(text) if text.lstrip("-").isdigit() and len(text) <= 16 else float(text)
     if isinstance(value, float) and (not math.isfinite(value) or text.lstrip("-").isdigit()):
         raise ValueError("a number larger than udrl reads")
@@ -1852,11 +1829,8 @@ def checked_meta(data: bytes | None, refused) -> dict:
     per iteration and episodes_per_iter commands per row, each finite with a horizon of 1 or more."""
     import re
 
-    def no_constant(name):
-        raise ValueError(f"{name} is not a number udrl writes")
-
-    try:
-        meta = json.loads(data, parse_constant=no_constant, parse_int=json_number, parse_float=json_number)
+    try:  # NaN and Infinity through json_number too: refused
+        meta = json.loads(data, parse_constant=json_number, parse_int=json_number, parse_float=json_number)
     except (TypeError, ValueError, RecursionError):
         raise refused("its agent.json is not JSON as save_agent writes it (no NaN; 15 digits at most)") from None
     if not isinstance(meta, dict) or meta.get("format") != AGENT_FORMAT:
@@ -1914,9 +1888,8 @@ def array_from(files: dict, name: str, kinds: str, shape: tuple, refused, dtype)
 
 
 def buffer_from(files: dict, settings: Settings, n_state: int, n_actions: int, steps: int, refused) -> ReplayBuffer:
-    """The replay buffer again (None if the file has none), its episodes in their order (best first), checked: at most
-    buffer_size episodes of 1 to `steps` steps (the environment's limit), states of n_state finite numbers, actions
-    among the environment's, finite rewards of at most 1e9 in size."""
+    """The replay buffer again (None if the file has none), best episode first, checked: at most buffer_size episodes of
+    1 to `steps` steps, states of n_state finite numbers, the environment's actions, rewards of at most 1e9 in size."""
     if not any(name.startswith("buffer/") for name in files):
         return None
     lengths = array_from(files, "buffer/lengths.npy", "iu", (None,), refused, np.int64)
@@ -1932,22 +1905,6 @@ def buffer_from(files: dict, settings: Settings, n_state: int, n_actions: int, s
     for start, end in zip(ends - lengths, ends, strict=True):
         buffer.episodes.append(Episode(states[start:end], actions[start:end], rewards[start:end]))  # sorted, best first
     return buffer
-
-
-def refit(name: str, files: dict, random_state: int, shape: tuple, refused) -> tuple:
-    """f fitted again as train fitted it (fit_table, new_learner, one thread) from the file's table, checked: X of
-    shape[0] finite inputs per row, labels y among the shape[1] actions, at most shape[2] rows. Returns f and the table
-    (X, y, random_state)."""
-    n_inputs, n_actions, most = shape
-    X = array_from(files, "table/X.npy", "f", (None, n_inputs), refused, np.float64)
-    y = array_from(files, "table/y.npy", "iu", (len(X),), refused, np.int64)
-    if not (1 <= len(X) <= most and np.isfinite(X).all() and np.all((0 <= y) & (y < n_actions))):
-        raise refused(f"its table is not one a refit makes ({len(X)} rows, at most {most}; actions below {n_actions})")
-    try:
-        with threadpool_limits(1), sklearn.config_context(skip_parameter_validation=name in PAPER_LEARNERS):
-            return fit_table(new_learner(name, n_actions, random_state), X, y), (X, y, random_state)
-    except Exception as e:  # a learner of the grader's that refuses the table
-        raise refused(f"its learner {name!r} cannot be fitted on its table ({type(e).__name__}: {shown(e)})") from None
 
 
 def network_from(network: dict, files: dict, n_inputs: int, n_actions: int, refused) -> TorchBehaviour:
@@ -1982,6 +1939,40 @@ def network_from(network: dict, files: dict, n_inputs: int, n_actions: int, refu
 # =========================================================================================
 # 15. One run, start to finish
 # =========================================================================================
+
+
+def library_versions() -> dict:
+    """Python's version and the libraries' (torch: None where it is not installed), without importing torch."""
+    import importlib.metadata
+
+    found = {"numpy": np.__version__, "scikit-learn": sklearn.__version__, "torch": None, "gymnasium": gym.__version__}
+    with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+        found["torch"] = importlib.metadata.version("torch")
+    return {"python": platform.python_version(), **found}
+
+
+def machine() -> dict:
+    """What decides the vector kernels a run's numbers rest on, from the libraries' public APIs:
+    the SIMD extensions numpy found at run time beyond its baseline (show_config), torch's CPU
+    capability, and each BLAS library with its kernels' core type (threadpoolctl). Runs of
+    nn, gb and adaboost can differ between machines where these differ (see the README)."""
+    from threadpoolctl import threadpool_info
+
+    simd = np.show_config(mode="dicts")["SIMD Extensions"]
+    try:
+        torch = imported_torch()
+    except UdrlError:  # no PyTorch here
+        torch = None
+    libraries = [i for i in threadpool_info() if i["user_api"] == "blas"]
+    blas = [f"{i['internal_api']} {i.get('architecture') or ''}".strip() for i in libraries]
+    simd = [*simd.get("baseline", []), *simd.get("found", [])]
+    return {"numpy_simd": simd, "torch_cpu": torch and torch.backends.cpu.get_cpu_capability(), "blas": blas}
+
+
+def dispatch(result: dict) -> str | None:
+    """A run's machine as one string ('X86_V2 X86_V3 | AVX2 | openblas Haswell'), None if not recorded."""
+    m = result.get("machine")
+    return None if m is None else f"{' '.join(m['numpy_simd'])} | {m['torch_cpu']} | {', '.join(m['blas'])}"
 
 
 def limit_threads() -> None:
@@ -2132,7 +2123,7 @@ def graded_command(agent: Agent, path) -> tuple[float, float]:
     return d_r, d_h
 
 
-GRADE_COLUMNS = ["file", "env", "learner", "trained_seed", "eval_seed", "eval_command", "eval_mean", "eval_std"]
+GRADE_COLUMNS = "file env learner trained_seed eval_seed eval_command eval_mean eval_std refused".split()
 
 
 def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, limit_mb: float = AGENT_LIMIT_MB) -> int:
@@ -2141,7 +2132,7 @@ def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, li
     command each was graded with too). A refused file never stops the rest. Returns 2 if any was refused, else 0."""
     rows, say = [], print if not quiet else lambda *args, **kwargs: None  # say: print, or nothing when quiet
     for path in paths:
-        row = dict.fromkeys([*GRADE_COLUMNS, "refused"], "") | dict(file=str(path))
+        row = dict.fromkeys(GRADE_COLUMNS, "") | dict(file=str(path))
         try:
             r = evaluate_saved(path, grader, quiet=True, limit_mb=limit_mb)[1]
             row.update({k: r[k] for k in GRADE_COLUMNS[1:5]}, eval_mean=round(r["eval_mean"], 2))
@@ -2158,7 +2149,7 @@ def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, li
         lines.append(f"| {shown(r['file'], 200)} | {r['env']} | {r['learner']} | {graded} | {r['eval_command']} |")
     say("\n".join(lines))
     if out is not None:
-        write_files({out / "grades.csv": csv_text([*GRADE_COLUMNS, "refused"], (r.values() for r in rows))})
+        write_files({out / "grades.csv": csv_text(GRADE_COLUMNS, (r.values() for r in rows))})
     return 2 if any(r["refused"] for r in rows) else 0
 
 
