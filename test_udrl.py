@@ -2278,6 +2278,7 @@ def test_a_full_disk_is_one_line_naming_the_file_and_leaves_the_earlier_run_as_i
     after_training = [line for line in done.stderr.splitlines() if not line.startswith("iteration ")]
     assert done.returncode == 2 and len(after_training) == 1  # the progress lines, then one line
     assert f"the disk is full: {tmp_path}/result.json could not be written" in done.stderr
+    assert "CartPole-v0 / rf / seed 7: evaluation" in done.stdout  # what the run found, printed before the files
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # no new file, no temporary one
 
 

@@ -2060,6 +2060,7 @@ def run_one(
     the importances: see explain; with `rules`, a list of depths, the rules: see distill_and_report). Returns the
     result. Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files so far are written
     (a finished training's agent too) and named, then the interrupt goes on."""
+    out = None if out is None else Path(out)  # a str will do
     if explained and out is None:
         raise UdrlError("explaining writes importance.csv and permutation.csv: give `out`, a folder for them")
     agent = Agent(named_as_registered(settings))
@@ -2086,13 +2087,16 @@ def run_one(
     now = time.perf_counter()
     result.update(eval_seconds=now - start - train_seconds, train_seconds=train_seconds, total_seconds=now - start)
     result.update(versions=library_versions(), machine=machine())
+    if not quiet:
+        print(report(result), flush=True)  # before the files: a full disk still shows what the run found
     if out is not None:
         write_run(agent, out, result, save_model)
     return report_and_inspect(result, agent, out, explained, quiet, rules)
 
 
 def evaluate_saved(path: Path | str, grader: Settings, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> tuple:
-    """--load, run_one's twin for a saved agent: load it (load_agent) and evaluate it. Returns the agent and the result.
+    """--load, run_one's twin for a saved agent: load it (load_agent), evaluate it, print the report unless `quiet`.
+    Returns the agent and the result.
     The grade is the grader's: the evaluation takes the `grader` settings' episodes, seed (episodes seeded seed + 1),
     command rule and command (on CartPole its fixed command; elsewhere see graded_command) and the environment's own
     time limit; of the file, only what it learnt (f, its buffer and its training's commands)."""
@@ -2102,7 +2106,10 @@ def evaluate_saved(path: Path | str, grader: Settings, quiet: bool = False, limi
     agent.settings = dataclasses.replace(agent.settings, max_steps=None, **graders).check()
     command, seed = graded_command(agent, path), evaluation_seed(agent.settings)
     found = evaluation_summary(agent.settings, command, evaluate(agent, command, g.eval_episodes, seed))
-    return agent, found | dict(loaded_from=str(path), trained_seed=trained_with, eval_seed=seed)
+    found |= dict(loaded_from=str(path), trained_seed=trained_with, eval_seed=seed)
+    if not quiet:
+        print(report(found), flush=True)
+    return agent, found
 
 
 def graded_command(agent: Agent, path) -> tuple[float, float]:
@@ -2154,10 +2161,9 @@ def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, li
 
 
 def report_and_inspect(result: dict, agent: Agent, out: Path | None, explained: bool, quiet: bool, rules=None) -> dict:
-    """What follows an evaluation: print its report; if `explained`, explain the agent into out (see explain); with
+    """What follows an evaluation and its report: if `explained`, explain the agent into out (see explain); with
     `rules` (depths), distil it (see distill_and_report). Returns the result."""
     say = print if not quiet else lambda *args, **kwargs: None  # print, or nothing when quiet
-    say(report(result))
     if explained:
         say(explain(agent, out))
     if rules:
