@@ -33,9 +33,15 @@ from sklearn.ensemble import (
 from sklearn.tree import DecisionTreeClassifier
 from sklearn.utils.estimator_checks import parametrize_with_checks
 
-import udrl
-
 HERE = Path(__file__).parent
+# The module under test, named in one place: a renamed copy is tested with UDRL_MODULE=udrl_mine pytest
+MODULE = os.environ.get("UDRL_MODULE", "udrl")
+udrl = __import__(MODULE)
+UDRL_PY = Path(udrl.__file__)  # its file, for the tests that run it as a program
+IMPORT = f"import {MODULE} as udrl"  # how a test's own interpreter imports it
+TUTORIAL = pytest.mark.skipif(
+    MODULE != "udrl" or not (HERE / "tutorial.ipynb").exists(), reason="the tutorial imports udrl, beside it"
+)
 
 
 def read(path: Path) -> str:
@@ -89,7 +95,7 @@ def run_main(*args):
 
 def run_cli(*args, timeout=120, env=None):
     return subprocess.run(
-        [sys.executable, str(HERE / "udrl.py"), *args],
+        [sys.executable, str(UDRL_PY), *args],
         capture_output=True,
         encoding="utf-8",
         timeout=timeout,
@@ -664,7 +670,7 @@ def test_predict_only_learners_agents_complete_an_acrobot_grids_cross_evaluation
 
 
 def test_an_edited_copy_of_udrl_runs_itself_alone_in_its_folder_its_grid_workers_too(tmp_path):
-    source = read(HERE / "udrl.py")
+    source = read(UDRL_PY)
     edited = source.replace('iterations: int = setting(500, "', 'iterations: int = setting(2, "')
     assert edited != source
     (tmp_path / "udrl_mine.py").write_text(edited, encoding="utf-8")
@@ -878,9 +884,21 @@ CRAFTED = {  # name: (the learner whose file it starts from, the attack, what th
     "a table of 5 inputs": ("rf", with_array("table/X.npy", lambda a: a[:, :5]), "table/X.npy is missing, or not"),
     "a table of integers": ("rf", with_array("table/X.npy", lambda a: a.astype(np.int64)), "table/X.npy is missing"),
     "a table of objects": ("rf", with_array("table/X.npy", lambda a: a.astype(object)), "table/X.npy is missing"),
-    "a table with NaN": ("rf", with_array("table/X.npy", lambda a: a.__setitem__((0, 0), np.nan)), "its table is not a refit's"),
-    "a table with inf": ("gb", with_array("table/X.npy", lambda a: a.__setitem__((0, 4), np.inf)), "its table is not a refit's"),
-    "a label outside the actions": ("rf", with_array("table/y.npy", lambda a: a.__setitem__(0, 7)), "its table is not a refit's"),
+    "a table with NaN": (
+        "rf",
+        with_array("table/X.npy", lambda a: a.__setitem__((0, 0), np.nan)),
+        "its table is not a refit's",
+    ),
+    "a table with inf": (
+        "gb",
+        with_array("table/X.npy", lambda a: a.__setitem__((0, 4), np.inf)),
+        "its table is not a refit's",
+    ),
+    "a label outside the actions": (
+        "rf",
+        with_array("table/y.npy", lambda a: a.__setitem__(0, 7)),
+        "its table is not a refit's",
+    ),
     "a table of more rows than episodes": (
         "rf",
         lambda real: with_array("table/y.npy", lambda a: np.tile(a, 100))(
@@ -1042,7 +1060,7 @@ FUZZ = r"""
 import faulthandler, io, random, sys, zipfile
 from pathlib import Path
 sys.path.insert(0, sys.argv[1])
-import udrl
+udrl = __import__(sys.argv[5])
 
 folder, cases, inside = Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 for real_path in sorted(folder.glob("real-*.zip")):
@@ -1093,7 +1111,9 @@ def test_a_few_hundred_damaged_copies_of_each_learners_file_end_in_a_refusal_or_
     script = tmp_path / "fuzz.py"
     script.write_text(FUZZ, encoding="utf-8")
     done = subprocess.run(
-        [sys.executable, str(script), str(HERE), str(tmp_path), "60", "30"], capture_output=True, encoding="utf-8"
+        [sys.executable, str(script), str(UDRL_PY.parent), str(tmp_path), "60", "30", MODULE],
+        capture_output=True,
+        encoding="utf-8",
     )
     last = done.stdout.strip().splitlines()[-2:]
     assert done.returncode == 0 and done.stdout.endswith("done\n"), (done.returncode, last, done.stderr[-2000:])
@@ -1118,7 +1138,7 @@ def test_without_pytorch_every_learner_but_nn_runs_and_nn_is_one_line_saying_wha
     (tmp_path / "nn.zip").write_bytes(real_agent("nn"))
     loads = [["--load", str(tmp_path / "rf" / "agent.zip"), "--rules", "1"], ["--load", str(tmp_path / "nn.zip")]]
     runs = [run, [*grid, "--out", str(tmp_path / "grid")], loads[0], ["--learner", "nn", *TINY_FLAGS], loads[1]]
-    code = f"{NO_TORCH}; import udrl; print([udrl.main(a) for a in {runs!r}])"
+    code = f"{NO_TORCH}; {IMPORT}; print([udrl.main(a) for a in {runs!r}])"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, encoding="utf-8", cwd=HERE, timeout=120)
     assert done.stdout.strip().splitlines()[-1] == "[0, 0, 0, 2, 2]", (done.stdout[-500:], done.stderr[-2000:])
     refusals = [line for line in done.stderr.splitlines() if line.startswith("udrl.py: error:")]
@@ -1763,7 +1783,7 @@ def test_without_fcntl_and_in_an_ascii_locale_as_on_windows_a_run_a_grid_and_sum
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONIOENCODING", "LANG", "LC_CTYPE")}
     strict = ["-X", "warn_default_encoding", "-W", "error::EncodingWarning:udrl"]
     code = (
-        "import sys; sys.modules['fcntl'] = None; import udrl; "
+        f"import sys; sys.modules['fcntl'] = None; {IMPORT}; "
         f"sys.exit(max(udrl.main(args) for args in {commands(tmp_path / 'windows')!r}))"
     )
     done = subprocess.run(
@@ -1896,7 +1916,7 @@ def test_lunar_lander_without_box2d_says_how_to_install_it(monkeypatch):
 def test_ctrl_c_during_training_writes_the_curve_so_far_and_says_so(tmp_path):
     run = ["--env", "CartPole-v0", "--learner", "knn", "--iterations", "100", "--out", str(tmp_path)]  # knn: fits fast
     process = subprocess.Popen(
-        [sys.executable, str(HERE / "udrl.py"), *run],
+        [sys.executable, str(UDRL_PY), *run],
         stderr=subprocess.PIPE,
         encoding="utf-8",
         cwd=HERE,
@@ -2246,7 +2266,7 @@ def test_a_cluster_that_cannot_run_the_grid_is_one_line_within_a_bounded_time(tm
 def test_a_grid_killed_outright_then_started_again_finishes_as_an_uninterrupted_one(tmp_path, request):
     flags = [*LAB_GRID, "--out", str(tmp_path / "killed")]  # one run at a time: one process to kill
     grid = subprocess.Popen(
-        [sys.executable, str(HERE / "udrl.py"), *flags],
+        [sys.executable, str(UDRL_PY), *flags],
         stderr=subprocess.PIPE,
         encoding="utf-8",
         cwd=HERE,
@@ -2391,6 +2411,7 @@ def markdown_of_the_tutorial() -> str:
     return "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "markdown")
 
 
+@TUTORIAL
 def test_the_readme_and_the_tutorial_count_the_learners_and_environments_that_the_comparison_runs():
     learners, envs = NUMBER_WORDS[len(udrl.PAPER_LEARNERS)], NUMBER_WORDS[len(udrl.PAPER_TABLE4)]
     assert f"## Results: {learners} learners, {envs} environments" in read(HERE / "README.md")
@@ -2420,7 +2441,7 @@ def test_every_package_udrl_imports_is_declared_and_the_versions_the_readme_name
     lowest = dict(re.match(r"([\w-]+)>=([\w.]+)", requirement).groups() for requirement in declared)
     lock = dict(line.split("==") for line in read(HERE / "requirements.txt").split())
     modules = set()
-    for node in ast.walk(ast.parse(read(HERE / "udrl.py"))):
+    for node in ast.walk(ast.parse(read(UDRL_PY))):
         if isinstance(node, ast.Import):
             modules |= {alias.name.split(".")[0] for alias in node.names}
         elif isinstance(node, ast.ImportFrom) and node.level == 0:
@@ -2439,6 +2460,7 @@ def test_every_package_udrl_imports_is_declared_and_the_versions_the_readme_name
         assert version in (lowest[name], lock[name]), (name, version)
 
 
+@TUTORIAL
 def test_the_tutorials_text_gives_only_the_durations_that_its_committed_run_printed():
     notebook = json.loads(read(HERE / "tutorial.ipynb"))
     outputs = [o for c in notebook["cells"] if c["cell_type"] == "code" for o in c["outputs"]]
@@ -2518,6 +2540,7 @@ ALGORITHM_1_SETTINGS = {  # every setting algorithm_1 can express (all but actin
 }
 
 
+@TUTORIAL
 @pytest.mark.parametrize("name", list(ALGORITHM_1_SETTINGS))
 def test_the_tutorials_algorithm_1_by_hand_gives_exactly_the_curve_of_train(name, monkeypatch):
     monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))
@@ -2529,7 +2552,7 @@ def test_the_tutorials_algorithm_1_by_hand_gives_exactly_the_curve_of_train(name
 
 
 def test_the_algorithms_sections_use_no_name_before_it_is_defined():
-    source = read(HERE / "udrl.py")
+    source = read(UDRL_PY)
     tree = ast.parse(source)
     end = source[: source.index("# 9. The network")].count("\n")  # sections 1-8 end on this line
     assert end <= 812
@@ -2548,6 +2571,7 @@ def test_the_algorithms_sections_use_no_name_before_it_is_defined():
     assert ahead == []
 
 
+@TUTORIAL
 def test_the_tutorial_runs_top_to_bottom_with_a_quick_budget(monkeypatch):
     import nbclient
     import nbformat
@@ -2564,6 +2588,68 @@ def test_the_tutorial_runs_top_to_bottom_with_a_quick_budget(monkeypatch):
     assert sum("image/png" in o.get("data", {}) for o in outputs) >= 9
     assert sum("image/gif" in o.get("data", {}) for o in outputs) == 1  # watch it decide
     assert [int(n) for n in re.findall(r"\(exercise (\d+): \w+\)", text)] == list(range(1, 11))  # every solution ran
+
+
+# --- What a homework meets ---------------------------------------------------------------
+
+
+class NoisyForest(RandomForestClassifier):
+    """A student's forest that computes its probabilities its own way: the fast path must not stand in for it."""
+
+    def predict_proba(self, X):
+        p = super().predict_proba(X)
+        return p[:, ::-1]  # every choice the other way round
+
+
+def test_a_subclass_of_a_forest_acts_by_its_own_predict_proba_not_the_parents_fast_path():
+    X, y = np.random.default_rng(0).random((40, 6)), np.arange(40) % 2
+    forest, plain = (kind(n_estimators=5, random_state=0).fit(X, y) for kind in (NoisyForest, RandomForestClassifier))
+    assert udrl.acting_policy(forest) is forest and isinstance(udrl.acting_policy(plain), udrl.FlatForest)
+    assert np.array_equal(udrl.acting_policy(forest).predict_proba(X), plain.predict_proba(X)[:, ::-1])
+
+
+def test_update_registers_each_learner_as_an_assignment_does(monkeypatch):
+    monkeypatch.setattr(udrl, "LEARNERS", udrl.Registry(udrl.LEARNERS))
+    udrl.LEARNERS.update(
+        {"tree": (DecisionTreeClassifier, "a single decision tree")}, stump=(DecisionTreeClassifier, "s")
+    )
+    assert udrl.LEARNERS["tree"] == udrl.Learner(DecisionTreeClassifier, "a single decision tree")
+    assert isinstance(udrl.LEARNERS["stump"], udrl.Learner)
+
+
+def test_a_built_in_name_registered_again_is_what_every_grid_worker_trains(tmp_path, monkeypatch):
+    from sklearn.neighbors import KNeighborsClassifier
+
+    monkeypatch.setitem(udrl.LEARNERS, "knn", (functools.partial(KNeighborsClassifier, n_neighbors=1), "1-NN"))
+    udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=2, quiet=True)
+    for seed in (1, 2):
+        alone = udrl.train(udrl.Agent(tiny(iterations=2, learner="knn", seed=seed)))  # the 1-NN, here
+        with open(tmp_path / f"CartPole-v0/knn/seed{seed}/curve.csv", newline="", encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+        assert [float(r["return_mean"]) for r in rows] == [r["return_mean"] for r in alone.history]
+
+
+def test_the_suite_runs_against_a_renamed_copy_named_in_one_place_and_skips_the_tutorial_without_it(tmp_path):
+    (tmp_path / "udrl_mine.py").write_text(read(UDRL_PY), encoding="utf-8")
+    (tmp_path / "test_udrl.py").write_text(read(Path(__file__)), encoding="utf-8")
+    env = {**{k: v for k, v in os.environ.items() if k != "PYTHONPATH"}, "UDRL_MODULE": "udrl_mine"}
+    chosen = "saved_agent_loads_and_evaluates_exactly or tutorial_runs_top_to_bottom or edited_copy"
+    done = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-k", chosen, "test_udrl.py"],
+        capture_output=True,
+        encoding="utf-8",
+        cwd=tmp_path,
+        env=env,
+        timeout=300,
+    )
+    assert done.returncode == 0 and "2 passed, 1 skipped" in done.stdout, done.stdout[-2000:]
+
+
+def test_a_second_run_into_the_same_out_leaves_none_of_the_first_runs_rules_or_importances(tmp_path):
+    first = run_main("--env", "CartPole-v0", *TINY_FLAGS, "--out", str(tmp_path), "--explain", "--rules", "1")
+    assert first.returncode == 0 and (tmp_path / "rules.txt").exists() and (tmp_path / "importance.csv").exists()
+    assert run_main("--env", "CartPole-v0", *TINY_FLAGS, "--seed", "7", "--out", str(tmp_path)).returncode == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["agent.zip", "commands.csv", "curve.csv", "result.json"]
 
 
 # --- Benchmark (not a test: pytest -m bench -s prints it) ---------------------------------

@@ -2042,8 +2042,8 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
         files = {AGENT_FILE: agent_bytes(agent), **files}
     out.mkdir(parents=True, exist_ok=True)
     write_files({out / name: data for name, data in files.items()})
-    if not saved:
-        (out / AGENT_FILE).unlink(missing_ok=True)  # never an older run's agent beside this run's files
+    for older in ("rules.txt", "rules.csv", "importance.csv", "permutation.csv", *[AGENT_FILE] * (not saved)):
+        (out / older).unlink(missing_ok=True)  # never an older run's agent, rules or importances beside this run's
     return [out / name for name in files]
 
 
