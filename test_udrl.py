@@ -2652,6 +2652,22 @@ def test_a_second_run_into_the_same_out_leaves_none_of_the_first_runs_rules_or_i
     assert sorted(p.name for p in tmp_path.iterdir()) == ["agent.zip", "commands.csv", "curve.csv", "result.json"]
 
 
+@pytest.mark.parametrize("name", ["rf", "et", "adaboost", "adaboost-samme", "nn"])
+def test_the_fast_path_and_the_models_own_predict_proba_agree_on_nan_and_infinite_inputs(name):
+    agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=1)))
+    X = np.random.default_rng(0).normal(size=(6, 6))
+    X[0, 2], X[3, 5] = np.nan, np.inf
+    fast = udrl.acting_policy(agent.model)
+    assert fast is not agent.model
+    try:
+        expected = agent.model.predict_proba(X)
+    except ValueError as refused:
+        with pytest.raises(ValueError, match=re.escape(str(refused).split(".")[0])):
+            fast.predict_proba(X)
+    else:
+        assert np.array_equal(fast.predict_proba(X), expected)
+
+
 # --- Benchmark (not a test: pytest -m bench -s prints it) ---------------------------------
 
 

@@ -945,7 +945,10 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         return self.probabilities(checked_inputs(self, X))
 
     def probabilities(self, X: np.ndarray) -> np.ndarray:
-        """predict_proba without its checks of X: what acts (FASTER_POLICIES; a third faster a step)."""
+        """predict_proba without its checks of X: what acts (FASTER_POLICIES; a third faster a step). Edge case: X with
+        NaN or infinite values goes through predict_proba's checks, which refuse it."""
+        if not np.isfinite(X).all():
+            return self.predict_proba(X)
         torch = imported_torch()
         self.net_.eval()
         with torch.no_grad():
@@ -1089,6 +1092,7 @@ class FlatForest:
         self.value_ = np.concatenate([t.value[:, 0, :] for t in trees])
         self.is_leaf_ = np.concatenate([t.children_left == -1 for t in trees])
         self.roots_, self.max_depth_, self.classes_ = starts, max(t.max_depth for t in trees), forest.classes_
+        self.model_ = forest  # for inputs that are not all finite: see predict_proba
 
     def leaves(self, X: np.ndarray) -> np.ndarray:
         """The leaf that each row of X reaches in each tree: shape (rows, trees)."""
@@ -1104,8 +1108,13 @@ class FlatForest:
         return node
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        """The mean over the trees of the leaf values that the rows of X reach."""
-        return self.value_.take(self.leaves(X), axis=0).sum(axis=1) / len(self.roots_)
+        """f's probabilities from the leaves the rows of X reach (probabilities). Edge case: NaN or infinite inputs go
+        to the model itself, which decides them (or refuses them) as it does, not as a comparison here would."""
+        return self.probabilities(self.leaves(X)) if np.isfinite(X).all() else self.model_.predict_proba(X)
+
+    def probabilities(self, leaves: np.ndarray) -> np.ndarray:
+        """The mean over the trees of the values of their leaves (rows, trees)."""
+        return self.value_.take(leaves, axis=0).sum(axis=1) / len(self.roots_)
 
 
 class FlatAdaBoost(FlatForest):
@@ -1118,9 +1127,9 @@ class FlatAdaBoost(FlatForest):
         self.leaf_class_ = np.argmax(self.value_, axis=1)
         self.weights_, self.total_weight_ = model.estimator_weights_[: len(self.roots_)], model.estimator_weights_.sum()
 
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+    def probabilities(self, leaves: np.ndarray) -> np.ndarray:
         K = len(self.classes_)
-        votes_for = self.leaf_class_.take(self.leaves(X))[:, :, None] == np.arange(K)  # (rows, trees, K)
+        votes_for = self.leaf_class_.take(leaves)[:, :, None] == np.arange(K)  # (rows, trees, K)
         votes = np.where(votes_for, self.weights_[:, None], (-1 / (K - 1) * self.weights_)[:, None])
         return samme_r_probabilities(votes.sum(axis=1) / self.total_weight_)  # SAMME's softmax is SAMME.R's
 
@@ -1133,8 +1142,8 @@ class FlatSAMMER(FlatForest):
         super().__init__(model)
         self.value_ = samme_r_contribution(self.value_)
 
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        return samme_r_probabilities(super().predict_proba(X))  # the mean of the h_m: SAMMERAdaBoost.class_scores
+    def probabilities(self, leaves: np.ndarray) -> np.ndarray:
+        return samme_r_probabilities(super().probabilities(leaves))  # the mean of the h_m: SAMMERAdaBoost.class_scores
 
 
 def flat_adaboost(model: AdaBoostClassifier):
