@@ -634,7 +634,8 @@ def acting_policy(model, acting: str = "fast"):
 
 @dataclass
 class Agent:
-    """A behaviour function and how it was made: what `train` fills in and `save_agent` keeps.
+    """A behaviour function and how it was made: what `train` fills in and `save_agent` keeps. One made by hand (for
+    evaluate, explain, distill): Agent(settings, model=f, policy=acting_policy(f), buffer=a ReplayBuffer of episodes).
 
     settings: as given, the learner's name as registered (resolved(settings): the values used)
     model:    the fitted behaviour function (scikit-learn API), None before the first fit
@@ -689,7 +690,6 @@ def train(agent: Agent, progress=None) -> Agent:
     envs = make_envs(s.env, s.episodes_per_iter, rng, s.max_steps)
     n_actions = envs[0].action_space.n
     agent.buffer = buffer = ReplayBuffer(s.buffer_size)
-
     warm_envs = make_envs(s.env, s.warm_up, rng, s.max_steps)
     episodes, steps = collect_episodes(warm_envs, None, None, 1.0, rng, watch=watch)
     agent.env_steps += steps
