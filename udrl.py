@@ -205,9 +205,8 @@ class Settings:
 class Episode:
     """One episode: states[t], actions[t] and rewards[t] for t = 0 .. T-1.
 
-    states has shape (T, n_features) and holds copies. If a state were a view of an array
-    that the environment later overwrites, every stored state would become the last one, and
-    nothing would be learnt, without any error.
+    states has shape (T, n_features) and holds copies. If a state were a view of an array that the environment later
+    overwrites, every stored state would become the last one, and nothing would be learnt, without any error.
     """
 
     states: np.ndarray
@@ -257,11 +256,10 @@ def sample_commands(
 ) -> tuple[np.ndarray, np.ndarray]:
     """SampleCommands(M) of Algorithm 1, for n episodes: arrays d_r and d_h, one per episode.
 
-    Among the `last_few` best episodes in the buffer, d_h is their mean length and d_r is drawn
-    uniformly from [R, R + sigma], R and sigma being the mean and (population) standard
-    deviation of their returns (the paper's R-bar and sigma_R). Asking for a little more than
-    the best episodes achieved is what drives improvement; as the buffer only improves, so do
-    the commands. Each episode draws its own d_r, or with `shared` all n get one draw.
+    Among the `last_few` best episodes in the buffer, d_h is their mean length and d_r is drawn uniformly from [R, R +
+    sigma], R and sigma being the mean and (population) standard deviation of their returns (the paper's R-bar and
+    sigma_R). Asking for a little more than the best episodes achieved is what drives improvement; as the buffer only
+    improves, so do the commands. Each episode draws its own d_r, or with `shared` all n get one draw.
     """
     best = buffer.best(last_few)
     returns = np.array([e.total_return for e in best])
@@ -287,10 +285,9 @@ class Segment(NamedTuple):
 def trailing_segment(episode: Episode, rng: np.random.Generator) -> Segment:
     """One training row from one episode, as Algorithm 1's Train makes it.
 
-    Pick t1 uniformly in {0, ..., T-1} (one rng.integers) and let the segment run to the end. The row:
-    in state s_t1, the agent achieved d_r = r_t1 + ... + r_(T-1) in d_h = T - t1 steps by
-    starting with action a_t1. (The authors' code never picks t1 = T-1; this one does, so
-    that the last, often decisive, action of an episode can be learnt too.)
+    Pick t1 uniformly in {0, ..., T-1} (one rng.integers) and let the segment run to the end. The row: in state s_t1,
+    the agent achieved d_r = r_t1 + ... + r_(T-1) in d_h = T - t1 steps by starting with action a_t1. (The authors' code
+    never picks t1 = T-1; this one does, so that the last, often decisive, action of an episode can be learnt too.)
     """
     t1 = int(rng.integers(len(episode)))
     return Segment(episode.states[t1], float(episode.rewards[t1:].sum()), len(episode) - t1, int(episode.actions[t1]))
@@ -466,28 +463,26 @@ def collect_episodes(
 ) -> tuple[list[Episode], int]:
     """CollectEpisode(d_r, d_h) of Algorithm 1 for len(envs) episodes at once, in lockstep.
 
-    `commands` is (d_r, d_h): two arrays, episode i starting with d_r[i] and d_h[i] (see
-    sample_commands, one_command). Each environment plays one episode. At every step the
-    states of all still-running episodes go to the behaviour function in ONE call (calling it
-    once per environment would cost len(envs) times as much: for a forest, a call costs
-    milliseconds whatever the batch). Each episode then acts epsilon-greedily: a random action
-    with probability epsilon, else f's most probable action (so only the episodes that act
-    greedily this step are sent to f). With `sample=True` every episode instead draws its
-    action from f's probabilities and epsilon is not used. `policy=None` acts at random (the
-    warm-up; `commands` may then be None). `scales` are the command's (Settings.scales, needed
-    with a policy), and `watch` adds up the time spent acting and in the environment. Draws from
-    rng: a reset seed per environment (integers), then at each step one rng.random per running
-    episode (with policy None too), or with `sample` one per episode (sampled_actions).
+    `commands` is (d_r, d_h): two arrays, episode i starting with d_r[i] and d_h[i] (see sample_commands, one_command).
+    Each environment plays one episode. At every step the states of all still-running episodes go to the behaviour
+    function in ONE call (calling it once per environment would cost len(envs) times as much: for a forest, a call costs
+    milliseconds whatever the batch). Each episode then acts epsilon-greedily: a random action with probability epsilon,
+    else f's most probable action (so only the episodes that act greedily this step are sent to f). With `sample=True`
+    every episode instead draws its action from f's probabilities and epsilon is not used. `policy=None` acts at random
+    (the warm-up; `commands` may then be None). `scales` are the command's (Settings.scales, needed with a policy), and
+    `watch` adds up the time spent acting and in the environment. Draws from rng: a reset seed per environment
+    (integers), then at each step one rng.random per running episode (with policy None too), or with `sample` one per
+    episode (sampled_actions).
 
-    `policy` is anything with predict_proba and classes_ (or predict). With Settings.acting
-    'model', train passes the fitted f itself: step into an action in a debugger and you are in
-    scikit-learn. By default ('fast') it passes acting_policy's equivalent (section 6), which
-    computes the same probabilities faster: the same curve (test_udrl.py checks it per learner).
+    `policy` is anything with predict_proba and classes_ (or predict). With Settings.acting 'model', train passes the
+    fitted f itself: step into an action in a debugger and you are in scikit-learn. By default ('fast') it passes
+    acting_policy's equivalent (section 6), which computes the same probabilities faster: the same curve (test_udrl.py
+    checks it per learner).
 
-    After each step the command is updated as in the paper: d_r <- d_r - r (the return still
-    to collect) and d_h <- max(d_h - 1, 1) (the horizon never reaches zero, so a late episode
-    still asks for "the rest in one step"). An episode ends when the environment says
-    terminated or truncated (time limit); it is not reset, so no step of a next episode leaks in.
+    After each step the command is updated as in the paper: d_r <- d_r - r (the return still to collect) and d_h <-
+    max(d_h - 1, 1) (the horizon never reaches zero, so a late episode still asks for "the rest in one step"). An
+    episode ends when the environment says terminated or truncated (time limit); it is not reset, so no step of a next
+    episode leaks in.
 
     Returns the episodes, in the order of envs, and the number of environment steps taken.
     """
@@ -588,10 +583,9 @@ def learner_name(name: str) -> str:
 
 
 def new_learner(name: str, n_actions: int, random_state: int):
-    """A fresh, unfitted behaviour function: the registry's factory called without arguments,
-    then given `random_state` and `n_actions` where it has such parameters (its get_params).
-    KNN has no random_state (it is deterministic). "XGBoost" in the paper is scikit-learn's
-    GradientBoostingClassifier, not the xgboost package."""
+    """A fresh, unfitted behaviour function: the registry's factory called without arguments, then given
+    `random_state` and `n_actions` where it has such parameters (its get_params). KNN has no random_state (it is
+    deterministic). "XGBoost" in the paper is scikit-learn's GradientBoostingClassifier, not the xgboost package."""
     model = LEARNERS[name].make()
     wanted = {"random_state": random_state, "n_actions": n_actions}
     return model.set_params(**{key: value for key, value in wanted.items() if key in model.get_params()})
@@ -663,24 +657,22 @@ CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "de
 def train(agent: Agent, progress=None) -> Agent:
     """Algorithm 1: warm-up, then `iterations` times: refit f, sample commands, collect.
 
-    Fills in agent.model, agent.policy, agent.table and agent.history as it goes, so an interrupted run
-    (Ctrl-C) holds all learnt so far. `progress(agent)` is called after each iteration.
+    Fills in agent.model, agent.policy, agent.table and agent.history as it goes, so an interrupted run (Ctrl-C) holds
+    all learnt so far. `progress(agent)` is called after each iteration.
 
-    Each exploratory episode gets its own command (settings.commands == 'episode'), as in the
-    authors' code. Departure: their code samples each command from a buffer that already holds
-    the episodes before it; here an iteration's episodes run in lockstep (collect_episodes), so
-    all their commands come from the buffer as the iteration starts: one d_h (the best episodes'
-    mean length), a d_r each. With 'iteration', one command is shared by all. scikit-learn's
-    check of a learner's parameters at every fit is skipped for the paper's six (valid, and ~10%
-    of a gb, adaboost or knn refit); any other keeps it, and its messages.
+    Each exploratory episode gets its own command (settings.commands == 'episode'), as in the authors' code. Departure:
+    their code samples each command from a buffer that already holds the episodes before it; here an iteration's
+    episodes run in lockstep (collect_episodes), so all their commands come from the buffer as the iteration starts: one
+    d_h (the best episodes' mean length), a d_r each. With 'iteration', one command is shared by all. scikit-learn's
+    check of a learner's parameters at every fit is skipped for the paper's six (valid, and ~10% of a gb, adaboost or
+    knn refit); any other keeps it, and its messages.
 
-    Draws from rng = default_rng(seed), in this order (a loop that draws the same gets the same
-    curve): make_envs(episodes_per_iter), kept for every iteration, then make_envs(warm_up); the
-    warm-up's collect_episodes; first_seed = rng.integers(2**31), drawn for every learner (results/
-    was made so), an incremental f's random_state; then per iteration a refit f's random_state (the
-    same draw), training_table (or minibatch_steps), sample_commands, collect_episodes (their
-    docstrings say what they draw). n_actions: the env's action_space.n; return_mean: the mean of
-    the iteration's episodes' total_return. With acting 'fast', acting_policy(f) acts: the same numbers.
+    Draws from rng = default_rng(seed), in this order (a loop that draws the same gets the same curve):
+    make_envs(episodes_per_iter), kept for every iteration, then make_envs(warm_up); the warm-up's collect_episodes;
+    first_seed = rng.integers(2**31), drawn for every learner (results/ was made so), an incremental f's random_state;
+    then per iteration a refit f's random_state (the same draw), training_table (or minibatch_steps), sample_commands,
+    collect_episodes (their docstrings say what they draw). n_actions: the env's action_space.n; return_mean: the mean
+    of the iteration's episodes' total_return. With acting 'fast', acting_policy(f) acts: the same numbers.
     """
     s = resolved(agent.settings)
     agent.settings = dataclasses.replace(agent.settings, learner=s.learner)  # kept: None stays "the learner's"
