@@ -1976,13 +1976,23 @@ def dispatch(result: dict) -> str | None:
     return None if m is None else f"{' '.join(m['numpy_simd'])} | {m['torch_cpu']} | {', '.join(m['blas'])}"
 
 
-def limit_threads() -> None:
-    """One thread for BLAS and OpenMP, torch's too, for the rest of this process (the command line,
-    a grid's worker): threadpoolctl limits those loaded, OMP_NUM_THREADS a torch imported later."""
+def limit_threads() -> contextlib.ExitStack:
+    """One thread for BLAS and OpenMP, torch's too (threadpoolctl limits those loaded, OMP_NUM_THREADS a torch imported
+    later): for the rest of the process (a grid's worker), or as `with limit_threads():` until the block ends, when
+    both are put back as they were (main does so: a script that calls it keeps its threads)."""
     import os
 
+    def put_back(saved=os.environ.get("OMP_NUM_THREADS")):
+        if saved is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = saved
+
     os.environ["OMP_NUM_THREADS"] = "1"
-    threadpool_limits(1)
+    stack = contextlib.ExitStack()
+    stack.enter_context(threadpool_limits(1))
+    stack.callback(put_back)
+    return stack
 
 
 def format_seconds(seconds: float) -> str:
