@@ -1982,7 +1982,9 @@ def limit_threads() -> contextlib.ExitStack:
     both are put back as they were (main does so: a script that calls it keeps its threads)."""
     import os
 
-    def put_back(saved=os.environ.get("OMP_NUM_THREADS")):
+    saved = os.environ.get("OMP_NUM_THREADS")
+
+    def put_back():
         if saved is None:
             os.environ.pop("OMP_NUM_THREADS", None)
         else:
