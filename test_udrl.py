@@ -1615,6 +1615,8 @@ CLI_MISTAKES = {
     "rules depth 0": (["--rules", "0"], "--rules: expected depths of 1 or more, separated by commas"),
     "rules not a number": (["--rules", "x"], "--rules: expected depths of 1 or more, separated by commas"),
     "rules half a depth": (["--rules", "1,2.5"], "got '1,2.5'"),
+    "jobs for one run": (["--jobs", "2"], "--jobs runs a grid's runs side by side: give --seeds N"),
+    "rules, quiet, no out": (["--rules", "2", "--quiet"], "--rules with --quiet prints no rules: give --out DIR"),
 }
 
 
