@@ -1377,19 +1377,6 @@ def teacher_actions(agent: Agent, X: np.ndarray) -> np.ndarray:
     return greedy_actions(agent.policy, behaviour_inputs(X[:, :-2], X[:, -2], X[:, -1], agent.settings.scales))
 
 
-def student_commands(agent: Agent, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Starting commands for n distillation episodes, shape (n, 2): the first half the evaluation command, the others
-    the (d_r, d_h) of a trailing segment of a random episode in the agent's buffer (one rng.integers, then
-    trailing_segment's draw, each), so the tree learns what the agent does when asked for more or less too. An agent
-    without a buffer (a hand-written policy) gets the evaluation command throughout."""
-    commands = np.tile(evaluation_command(agent), (n, 1))
-    if agent.buffer is not None and len(agent.buffer):
-        for k in range(math.ceil(n / 2), n):
-            _, d_r, d_h, _ = trailing_segment(agent.buffer.episodes[rng.integers(len(agent.buffer))], rng)
-            commands[k] = d_r, d_h
-    return commands
-
-
 def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: int = 20, seed: int = 0):
     """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger); any learner will do.
 
@@ -1397,7 +1384,8 @@ def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: i
     far, labelled with the agent's greedy action there; the tree plays as many episodes itself, and the agent labels the
     states it visited. So DAgger (Ross et al. 2011) teaches a student what to do in the states it reaches itself, not
     only in the teacher's. Half the episodes are played with the evaluation command, half with commands from the
-    agent's training (student_commands): the command is part of what the tree learns.
+    agent's training, the (d_r, d_h) of a trailing segment of a random episode in its buffer: the command is part of
+    what the tree learns (an agent without a buffer, a hand-written policy, gets the evaluation command throughout).
 
     Returned is the round's tree whose own evaluation-command episodes scored best, as VIPER chooses (Bastani et al.
     2018); on a tie, the later one, which learnt from more states. These episodes are seeded by `seed`, not as the final
@@ -1406,10 +1394,13 @@ def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: i
     environment's units, the command in reward and steps. Act with it through rules_agent(tree, agent)."""
     rng, s, n = np.random.default_rng(seed), agent.settings, episodes_per_round
     envs = make_envs(s.env, n, rng, s.max_steps)
-    n_eval = math.ceil(n / 2) if agent.buffer is not None and len(agent.buffer) else n  # see student_commands
+    n_eval = math.ceil(n / 2) if agent.buffer is not None and len(agent.buffer) else n  # with the evaluation command
 
     def play(policy, scales):
-        commands = student_commands(agent, n, rng)
+        commands = np.tile(evaluation_command(agent), (n, 1))
+        for k in range(n_eval, n):  # one rng.integers, then trailing_segment's draw
+            segment = trailing_segment(agent.buffer.episodes[rng.integers(len(agent.buffer))], rng)
+            commands[k] = segment.d_r, segment.d_h
         found, _ = collect_episodes(envs, policy, (commands[:, 0], commands[:, 1]), 0.0, rng, scales=scales)
         X = np.concatenate([episode_inputs(e, c, UNSCALED) for e, c in zip(found, commands, strict=True)])
         return X, float(np.mean([e.total_return for e in found[:n_eval]]))
@@ -1483,11 +1474,6 @@ def rules_text(rules: tuple, names: list[str], actions: list[str]) -> str:
         lines[-1:] = [f"{lines[-1]} {actions[action]}"] if path else [actions[action]]
         said = path
     return "\n".join(lines)
-
-
-def agreement(agent: Agent, tree, X: np.ndarray) -> float:
-    """The fraction of unscaled inputs X on which the tree takes the agent's greedy action."""
-    return float(np.mean(greedy_actions(tree, X) == teacher_actions(agent, X)))
 
 
 def command_entries(rules: tuple, names: list[str]) -> list[str]:
@@ -1565,8 +1551,8 @@ def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0
         returns = np.array([e.total_return for e in own])
         on_rules = np.concatenate([episode_inputs(e, command, UNSCALED) for e in own])
         error = round(obedience_error(rules, commands, sweep, seed), 2) if commands else math.nan
-        measured = (returns.mean(), returns.std(), agent_mean, agreement(agent, tree, on_rules))
-        measured += (agreement(agent, tree, on_agents), error, agent_error)
+        agreement = [np.mean(greedy_actions(tree, X) == teacher_actions(agent, X)) for X in (on_rules, on_agents)]
+        measured = (returns.mean(), returns.std(), agent_mean, *agreement, error, agent_error)
         values = [depth, int(tree.get_n_leaves()), *map(round, map(float, measured), (2, 2, 2, 4, 4, 2, 2))]
         rows.append(dict(zip(RULES_COLUMNS, values, strict=True)))
         trees.append(tree)
@@ -1581,9 +1567,8 @@ def keeps_return(row: dict) -> bool:
 def keeps_command(row: dict) -> bool:
     """Do the rules obey as the agent does: an obedience error at most the agent's plus
     RULES_TOLERANCE (5%) of the agent's evaluation return? (No measure, NaN: nothing to keep.)"""
-    if math.isnan(row["agent_obedience_error"]):
-        return True
-    return row["obedience_error"] <= row["agent_obedience_error"] + RULES_TOLERANCE * abs(row["agent_return_mean"])
+    allowed = row["agent_obedience_error"] + RULES_TOLERANCE * abs(row["agent_return_mean"])
+    return math.isnan(row["agent_obedience_error"]) or row["obedience_error"] <= allowed
 
 
 def chosen_index(rows: list[dict]) -> int:
@@ -1629,12 +1614,11 @@ def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> l
     line += "(agent {agent_return_mean:.2f}) | agreement {agreement_on_rules_states:.3f} on its states, "
     line += "{agreement_on_agent_states:.3f} on the agent's | obedience error {obedience_error:.1f} "
     line += "(agent {agent_obedience_error:.1f})"
-    table = [line.format(**r) for r in rows]
     if out is not None:
         write_atomically(out / "rules.txt", text + "\n")
         write_atomically(out / "rules.csv", csv_text(RULES_COLUMNS, ([r[c] for c in RULES_COLUMNS] for r in rows)))
     if not quiet:
-        print(text + "\n\n" + "\n".join(table))
+        print(text + "\n\n" + "\n".join(line.format(**r) for r in rows))
     return rows
 
 
@@ -2386,10 +2370,8 @@ def run_grid(
                     write_atomically(cross_file(out, cells[env, learner][0]), json.dumps({"pairs": found}) + "\n")
                     say(f"cross-evaluated {env} {learner}: {len(pairs)} agents x {len(pairs)} commands")
             submit_runs()
-    except (UdrlError, KeyboardInterrupt):
-        raise
-    except Exception as e:
-        if client is None:
+    except Exception as e:  # a cluster's failure is one line; UdrlError and Ctrl-C (not an Exception) as they are
+        if client is None or isinstance(e, UdrlError):
             raise
         raise UdrlError(f"--scheduler: the cluster failed the grid ({type(e).__name__}: {e})") from None
     finally:
@@ -2503,7 +2485,7 @@ def summarize(out: Path, quiet: bool = False) -> None:
     """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/, cross.json):
 
     summary.csv   per (env, learner): the evaluation pooled over all seeds' episodes, each
-                  seed's mean, the authors' statistic (see authors_statistic) and the paper's value
+                  seed's mean, the authors' statistic (see summary_row) and the paper's value
     summary.md    the three side by side (see summary_table), and how many cells reach the paper
     <env>.csv     per iteration, each learner's training return, mean and std over seeds
     <env>.png     those training curves (the paper's Figure 3)
@@ -2555,52 +2537,54 @@ def stored_runs(out: Path, quiet: bool = False) -> dict:
 
 
 def summary_row(out: Path, env: str, learner: str, found: list) -> dict:
-    """One (env, learner)'s line of summary.csv, from its runs (stored_runs) and cross.json."""
+    """One (env, learner)'s line of summary.csv, from its runs (stored_runs) and cross.json. Its authors' statistic is
+    the one behind the paper's Table 4, computed as the authors' scripts do. With a cross-evaluation (Acrobot,
+    LunarLander): the median +- std of the pair authors_selection picks of all (agent, command) pairs (best of 25).
+    Otherwise (CartPole): the median of the seeds' mean evaluations."""
     results = sorted((r for r, _ in found), key=lambda r: r["seed"])
     returns, cross = np.concatenate([r["eval_returns"] for r in results]), out / env / learner / "cross.json"
     row = dict(env=env, learner=learner, seeds=" ".join(str(r["seed"]) for r in results))
     row.update(eval_mean=round(float(returns.mean()), 2), eval_std=round(float(returns.std()), 2))
     row.update(seed_means=" ".join(f"{r['eval_mean']:.2f}" for r in results))
-    row.update(authors_statistic(results, read_json(cross)["pairs"] if cross.exists() else None))
+    pairs = read_json(cross)["pairs"] if cross.exists() else None
+    if pairs:
+        best = authors_selection(pairs)
+        selected, c = np.asarray(best["returns"]), best["command"]
+        pair = f"agent {best['agent_seed']}, command {best['command_seed']} ({c[0]:g},{c[1]:g})"
+        row.update(authors_rule=f"best of {len(pairs)} pairs", authors_value=round(float(np.median(selected)), 2))
+        row.update(authors_std=round(float(selected.std()), 2), authors_pair=pair)
+    else:
+        median = round(float(np.median([r["eval_mean"] for r in results])), 2)
+        row.update(authors_rule="median of seed means", authors_value=median, authors_std=None, authors_pair=None)
     row.update(eval_commands=" ".join(f"({r['eval_command'][0]:g},{r['eval_command'][1]:g})" for r in results))
     row.update(mean_wall_seconds=round(float(np.mean([r["total_seconds"] for r in results])), 1))
     paper = PAPER_TABLE4.get(env, {}).get(learner, (None, None))
     return row | dict(paper_mean=paper[0], paper_std=paper[1])
 
 
-def authors_statistic(results: list[dict], pairs: list[dict] | None) -> dict:
-    """The statistic behind the paper's Table 4, computed as the authors' scripts do. With a cross-evaluation (Acrobot,
-    LunarLander): the median +- std of the pair authors_selection picks of all (agent, command) pairs (best of 25).
-    Otherwise (CartPole): the median of the seeds' mean evaluations."""
-    if pairs:
-        best = authors_selection(pairs)
-        r, c = np.asarray(best["returns"]), best["command"]
-        pair = f"agent {best['agent_seed']}, command {best['command_seed']} ({c[0]:g},{c[1]:g})"
-        found = dict(authors_rule=f"best of {len(pairs)} pairs", authors_value=round(float(np.median(r)), 2))
-        return found | dict(authors_std=round(float(r.std()), 2), authors_pair=pair)
-    median = round(float(np.median([r["eval_mean"] for r in results])), 2)
-    return dict(authors_rule="median of seed means", authors_value=median, authors_std=None, authors_pair=None)
-
-
 def summary_table(rows: list[dict]) -> str:
     """summary.md: a grid of the cells (pooled / authors' statistic [paper], a check mark where
     ours is at or above the paper's), how many cells reach the paper by each statistic, then
     one row per cell with the details (stds, the selected pair)."""
-    reach, compared, cell = collections.Counter(), 0, {}
+    reach, compared, cell, details = collections.Counter(), 0, {}, []
     for r in rows:
         marks = {}
         for name, value in (("pooled", r["eval_mean"]), ("authors", r["authors_value"])):
             at_paper = r["paper_mean"] is not None and value >= r["paper_mean"]
             marks[name], reach[name] = " ✓" * at_paper, reach[name] + at_paper
         compared += r["paper_mean"] is not None
-        paper = " [-]" if r["paper_mean"] is None else f" [{r['paper_mean']:.2f}]"
-        shown_in_grid = f"{r['eval_mean']:.2f}{marks['pooled']} / {r['authors_value']:.2f}{marks['authors']}{paper}"
-        cell[r["env"], r["learner"]] = (r, marks, shown_in_grid)
+        bracket = " [-]" if r["paper_mean"] is None else f" [{r['paper_mean']:.2f}]"
+        shown_in_grid = f"{r['eval_mean']:.2f}{marks['pooled']} / {r['authors_value']:.2f}{marks['authors']}{bracket}"
+        cell[r["env"], r["learner"]] = shown_in_grid
+        authors = f"{r['authors_value']:.2f}" + (f" +- {r['authors_std']:.2f}" if r["authors_std"] is not None else "")
+        authors += f" ({r['authors_rule']}{'; ' + r['authors_pair'] if r['authors_pair'] else ''})"
+        paper = "-" if r["paper_mean"] is None else f"{r['paper_mean']:.2f} +- {r['paper_std']:.2f}"
+        pooled, seeds = f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}{marks['pooled']}", len(r["seeds"].split())
+        details.append(f"| {r['env']} | {r['learner']} | {seeds} | {pooled} | {authors}{marks['authors']} | {paper} |")
     envs, learners = list(dict.fromkeys(r["env"] for r in rows)), list(dict.fromkeys(r["learner"] for r in rows))
     lines = ["| learner | " + " | ".join(envs) + " |", "|---" * (len(envs) + 1) + "|"]
     for learner in learners:
-        found = [cell[env, learner][2] if (env, learner) in cell else "not run" for env in envs]
-        lines.append(f"| {learner} | " + " | ".join(found) + " |")
+        lines.append(f"| {learner} | " + " | ".join(cell.get((env, learner), "not run") for env in envs) + " |")
     lines += [
         "",
         "Each cell: pooled / authors' statistic [paper]. pooled: the mean over all seeds' greedy episodes, each agent",
@@ -2614,13 +2598,8 @@ def summary_table(rows: list[dict]) -> str:
         "",
         "| env | learner | seeds | pooled mean +- std | authors' statistic | paper (Table 4) |",
         "|---|---|---|---|---|---|",
+        *details,
     ]
-    for (env, learner), (r, marks, _) in cell.items():
-        authors = f"{r['authors_value']:.2f}" + (f" +- {r['authors_std']:.2f}" if r["authors_std"] is not None else "")
-        authors += f" ({r['authors_rule']}{'; ' + r['authors_pair'] if r['authors_pair'] else ''})"
-        paper = "-" if r["paper_mean"] is None else f"{r['paper_mean']:.2f} +- {r['paper_std']:.2f}"
-        pooled, seeds = f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}{marks['pooled']}", len(r["seeds"].split())
-        lines.append(f"| {env} | {learner} | {seeds} | {pooled} | {authors}{marks['authors']} | {paper} |")
     return "\n".join(lines) + "\n"
 
 
