@@ -572,7 +572,7 @@ def test_the_authors_selection_picks_the_pair_with_the_best_composite_score():
         {"agent_seed": 3, "returns": [-200.0, -210.0, -220.0]},
     ]
     assert udrl.authors_score(pairs[0]["returns"]) == pytest.approx(542.0)
-    assert udrl.authors_selection(pairs)["agent_seed"] == 1
+    assert max(pairs, key=lambda pair: udrl.authors_score(pair["returns"]))["agent_seed"] == 1  # as summary_row picks
     assert udrl.authors_score([10.0, 10.0]) == pytest.approx(0.5 * 10 + 0.1 * 10 + 2)  # s = 0: median not negative
 
 

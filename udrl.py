@@ -2475,12 +2475,6 @@ def authors_score(returns) -> float:
     return 0.5 * (median + s) + 0.1 * (r.mean() + s) + 1 / (1 + 0.3 * r.std()) + 1 / (1 + 0.1 * (r.max() - r.min()))
 
 
-def authors_selection(pairs: list[dict]) -> dict:
-    """The pair the authors' script reports (its median +- std is Table 4's entry, its command
-    Table 3's): a best-of-25 selection, which favours the reporter."""
-    return max(pairs, key=lambda pair: authors_score(pair["returns"]))
-
-
 def summarize(out: Path, quiet: bool = False) -> None:
     """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/, cross.json):
 
@@ -2539,8 +2533,9 @@ def stored_runs(out: Path, quiet: bool = False) -> dict:
 def summary_row(out: Path, env: str, learner: str, found: list) -> dict:
     """One (env, learner)'s line of summary.csv, from its runs (stored_runs) and cross.json. Its authors' statistic is
     the one behind the paper's Table 4, computed as the authors' scripts do. With a cross-evaluation (Acrobot,
-    LunarLander): the median +- std of the pair authors_selection picks of all (agent, command) pairs (best of 25).
-    Otherwise (CartPole): the median of the seeds' mean evaluations."""
+    LunarLander): the median +- std of the pair the authors' script reports, of all (agent, command) pairs the best by
+    authors_score (best of 25, which favours the reporter; its command is Table 3's). Otherwise (CartPole): the median
+    of the seeds' mean evaluations."""
     results = sorted((r for r, _ in found), key=lambda r: r["seed"])
     returns, cross = np.concatenate([r["eval_returns"] for r in results]), out / env / learner / "cross.json"
     row = dict(env=env, learner=learner, seeds=" ".join(str(r["seed"]) for r in results))
@@ -2548,7 +2543,7 @@ def summary_row(out: Path, env: str, learner: str, found: list) -> dict:
     row.update(seed_means=" ".join(f"{r['eval_mean']:.2f}" for r in results))
     pairs = read_json(cross)["pairs"] if cross.exists() else None
     if pairs:
-        best = authors_selection(pairs)
+        best = max(pairs, key=lambda pair: authors_score(pair["returns"]))
         selected, c = np.asarray(best["returns"]), best["command"]
         pair = f"agent {best['agent_seed']}, command {best['command_seed']} ({c[0]:g},{c[1]:g})"
         row.update(authors_rule=f"best of {len(pairs)} pairs", authors_value=round(float(np.median(selected)), 2))
@@ -2562,10 +2557,23 @@ def summary_row(out: Path, env: str, learner: str, found: list) -> dict:
     return row | dict(paper_mean=paper[0], paper_std=paper[1])
 
 
+SUMMARY_KEY = """
+Each cell: pooled / authors' statistic [paper]. pooled: the mean over all seeds' greedy episodes, each agent
+with its own command (the number to quote). authors' statistic: as the authors' scripts computed Table 4: on
+CartPole the median of the seeds' means; elsewhere the median of the best of all (agent, command) pairs by
+their composite score, a selection that favours the reporter. ✓: at or above the paper. [-]: the paper
+has no value there.
+
+At or above the paper: pooled {pooled} of {compared} cells, authors' statistic {authors} of {compared}.
+
+| env | learner | seeds | pooled mean +- std | authors' statistic | paper (Table 4) |
+|---|---|---|---|---|---|"""
+
+
 def summary_table(rows: list[dict]) -> str:
-    """summary.md: a grid of the cells (pooled / authors' statistic [paper], a check mark where
-    ours is at or above the paper's), how many cells reach the paper by each statistic, then
-    one row per cell with the details (stds, the selected pair)."""
+    """summary.md: a grid of the cells (pooled / authors' statistic [paper], a check mark where ours is at or above
+    the paper's); SUMMARY_KEY, what they mean and how many cells reach the paper by each statistic; then one row per
+    cell with the details (stds, the selected pair)."""
     reach, compared, cell, details = collections.Counter(), 0, {}, []
     for r in rows:
         marks = {}
@@ -2585,22 +2593,8 @@ def summary_table(rows: list[dict]) -> str:
     lines = ["| learner | " + " | ".join(envs) + " |", "|---" * (len(envs) + 1) + "|"]
     for learner in learners:
         lines.append(f"| {learner} | " + " | ".join(cell.get((env, learner), "not run") for env in envs) + " |")
-    lines += [
-        "",
-        "Each cell: pooled / authors' statistic [paper]. pooled: the mean over all seeds' greedy episodes, each agent",
-        "with its own command (the number to quote). authors' statistic: as the authors' scripts computed Table 4: on",
-        "CartPole the median of the seeds' means; elsewhere the median of the best of all (agent, command) pairs by",
-        "their composite score, a selection that favours the reporter. ✓: at or above the paper. [-]: the paper",
-        "has no value there.",
-        "",
-        f"At or above the paper: pooled {reach['pooled']} of {compared} cells, authors' statistic "
-        f"{reach['authors']} of {compared}.",
-        "",
-        "| env | learner | seeds | pooled mean +- std | authors' statistic | paper (Table 4) |",
-        "|---|---|---|---|---|---|",
-        *details,
-    ]
-    return "\n".join(lines) + "\n"
+    key = SUMMARY_KEY.format(pooled=reach["pooled"], authors=reach["authors"], compared=compared)
+    return "\n".join([*lines, key, *details]) + "\n"
 
 
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:
