@@ -1611,7 +1611,10 @@ CLI_MISTAKES = {
     "out under a file": (["--out", "requirements.txt/run"], "--out requirements.txt/run: cannot write there"),
     "ALE without its package": (["--env", "ALE/Pong-v5"], "ALE/Pong-v5: no environments are registered under"),
     "all in any case": (["--learner", "ALL", "--env", "NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
-    "scheduler for one run": (["--scheduler", "tcp://127.0.0.1:9"], "--scheduler sends a grid's runs: give --seeds N"),
+    "scheduler for one run": (
+        ["--scheduler", "tcp://127.0.0.1:9"],
+        "--scheduler sends a grid's runs side by side: give --seeds N",
+    ),
     "rules depth 0": (["--rules", "0"], "--rules: expected depths of 1 or more, separated by commas"),
     "rules not a number": (["--rules", "x"], "--rules: expected depths of 1 or more, separated by commas"),
     "rules half a depth": (["--rules", "1,2.5"], "got '1,2.5'"),
@@ -2668,6 +2671,40 @@ def test_the_fast_path_and_the_models_own_predict_proba_agree_on_nan_and_infinit
             fast.predict_proba(X)
     else:
         assert np.array_equal(fast.predict_proba(X), expected)
+
+
+def test_main_called_from_a_script_puts_its_threads_and_omp_num_threads_back(monkeypatch):
+    from threadpoolctl import threadpool_info
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    before = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
+    assert run_main("--env", "CartPole-v0", *TINY_FLAGS, "--quiet").returncode == 0
+    assert "OMP_NUM_THREADS" not in os.environ
+    assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
+
+
+def test_a_learner_no_worker_can_import_runs_its_grid_here_and_says_so_in_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(udrl.LEARNERS, "lambda", (lambda: DecisionTreeClassifier(max_depth=3), "a lambda"))
+    udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["lambda"], [1, 2], str(tmp_path), jobs=2, quiet=False)
+    said = [line for line in capsys.readouterr().err.splitlines() if line.startswith("note:")]
+    assert said == [
+        "note: learner 'lambda' is a lambda, a local function or defined in a notebook, which worker processes "
+        "cannot import: the grid runs here, one run at a time"
+    ]
+    assert len(list(tmp_path.glob("CartPole-v0/lambda/seed*/result.json"))) == 2
+
+
+def test_a_learner_defined_in_a_notebook_cell_is_not_taken_as_importable_by_a_worker(monkeypatch):
+    import types
+
+    def make():
+        return DecisionTreeClassifier()
+
+    make.__module__, make.__qualname__ = "__main__", "make"  # as a notebook cell's def is
+    monkeypatch.setitem(sys.modules, "__main__", types.ModuleType("__main__"))  # a kernel's: no file to import
+    assert not udrl.importable(udrl.Learner(make, "a notebook's"))
+    assert udrl.importable(udrl.Learner(functools.partial(DecisionTreeClassifier, max_depth=2), "a partial"))
+    assert udrl.importable(udrl.LEARNERS["rf"]) and not udrl.importable(udrl.Learner(lambda: None, "a lambda"))
 
 
 # --- Benchmark (not a test: pytest -m bench -s prints it) ---------------------------------

@@ -2298,13 +2298,28 @@ def runs_to_do(cells: dict, out: Path, rules, quiet: bool) -> tuple[list[Setting
     return todo, to_distil
 
 
-def grid_executor(jobs: int, scheduler: str | None) -> tuple:
+def importable(learner: Learner) -> bool:
+    """Can a worker process import this learner's factory by name? Not a lambda, a local function, nor one defined in
+    a notebook or an interactive session (whose __main__ no worker can import)."""
+    make = getattr(learner.make, "func", learner.make)  # a functools.partial's function
+    main = sys.modules.get("__main__")
+    local = "<" in getattr(make, "__qualname__", "<")  # <lambda>, <locals>
+    return not local and not (getattr(make, "__module__", None) == "__main__" and not hasattr(main, "__file__"))
+
+
+def grid_executor(jobs: int, scheduler: str | None, learners=(), quiet=False) -> tuple:
     """Where a grid's tasks run: (executor, Dask client or None, where, for a person to read). With `scheduler`, the
     cluster's (Client.get_executor; Dask gives a lost worker's task to another); else a pool of `jobs` processes here,
-    started afresh as on Windows and macOS (spawn), or for one job this process (InProcess)."""
+    started afresh as on Windows and macOS (spawn), or for one job this process (InProcess). Edge case: a learner of
+    `learners` that no worker can import (see importable) runs the grid here, one run at a time, as a note says."""
     import concurrent.futures
     import multiprocessing
 
+    for name in (n for n in learners if jobs > 1 and scheduler is None and not importable(LEARNERS[n])):
+        if not quiet:
+            print(f"note: learner {name!r} is a lambda, a local function or defined in a notebook, which worker "
+                  "processes cannot import: the grid runs here, one run at a time", file=sys.stderr)  # fmt: skip
+        jobs = 1
     if scheduler is None:
         spawn = multiprocessing.get_context("spawn")
         executor = InProcess() if jobs == 1 else concurrent.futures.ProcessPoolExecutor(jobs, mp_context=spawn)
@@ -2327,13 +2342,16 @@ def run_grid(
     cross-evaluation."""
     import concurrent.futures
 
-    cells = {(env, learner): [] for env in envs for learner in learners}  # each cell's runs, one per seed
+    out, cells = (
+        Path(out),
+        {(env, learner): [] for env in envs for learner in learners},
+    )  # each cell's runs, a seed each
     for (env, learner), runs in cells.items():
         runs += [named_as_registered(dataclasses.replace(base, env=env, learner=learner, seed=k)) for k in seeds]
     todo, to_distil = runs_to_do(cells, out, rules, quiet)
     left = collections.Counter((s.env, s.learner) for s in todo)  # each cell's runs still to finish
     total = sum(map(len, cells.values()))
-    executor, client, where = grid_executor(jobs, scheduler)
+    executor, client, where = grid_executor(jobs, scheduler, learners, quiet)
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
     kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
     say(f"grid: {total} runs, {kept} already on disk, {len(todo) - to_distil} to go{distil}, {where}")
@@ -2736,8 +2754,10 @@ def main(argv: list[str] | None = None) -> int:
     """The command line; returns the exit status (2 for a user's mistake, 130 for Ctrl-C)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    limit_threads()
+    threads = limit_threads()  # put back when main returns: a script that calls it keeps its own
     try:
+        if args.rules and args.quiet and args.out is None:
+            raise UdrlError("--rules with --quiet prints no rules: give --out DIR for rules.txt, or drop --quiet")
         if args.summarize is not None:
             summarize(args.summarize, args.quiet)
             if not args.quiet:
@@ -2778,8 +2798,9 @@ def main(argv: list[str] | None = None) -> int:
         for env_id in args.env:
             make_env(env_id, settings.max_steps).close()  # fail early, before any training, on a bad env
         if len(args.env) == 1 and len(learners) == 1 and args.seeds is None:
-            if args.scheduler is not None:
-                raise UdrlError("--scheduler sends a grid's runs: give --seeds N (or several --env or --learner)")
+            if args.scheduler is not None or args.jobs > 1:
+                flag = "--scheduler sends" if args.scheduler is not None else "--jobs runs"
+                raise UdrlError(f"{flag} a grid's runs side by side: give --seeds N (or several --env or --learner)")
             run_one(settings, args.out, args.quiet, explained=args.explain, rules=args.rules)
             return 0
         if args.out is None:
@@ -2798,6 +2819,8 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"udrl.py: error: the disk is full: {e.filename or 'a file'} could not be written", file=sys.stderr)
         return 2
+    finally:
+        threads.close()
     return 0
 
 
