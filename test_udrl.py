@@ -2638,7 +2638,7 @@ def test_the_suite_runs_against_a_renamed_copy_named_in_one_place_and_skips_the_
     (tmp_path / "udrl_mine.py").write_text(read(UDRL_PY), encoding="utf-8")
     (tmp_path / "test_udrl.py").write_text(read(Path(__file__)), encoding="utf-8")
     env = {**{k: v for k, v in os.environ.items() if k != "PYTHONPATH"}, "UDRL_MODULE": "udrl_mine"}
-    chosen = "saved_agent_loads_and_evaluates_exactly or tutorial_runs_top_to_bottom or edited_copy"
+    chosen = "saved_agent_loads_and_evaluates_exactly or tutorial_runs_top_to_bottom or (crafted and front)"
     done = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-k", chosen, "test_udrl.py"],
         capture_output=True,
@@ -2647,7 +2647,7 @@ def test_the_suite_runs_against_a_renamed_copy_named_in_one_place_and_skips_the_
         env=env,
         timeout=300,
     )
-    assert done.returncode == 0 and "2 passed, 1 skipped" in done.stdout, done.stdout[-2000:]
+    assert done.returncode == 0 and "3 passed, 1 skipped" in done.stdout, done.stdout[-2000:]
 
 
 def test_a_second_run_into_the_same_out_leaves_none_of_the_first_runs_rules_or_importances(tmp_path):
