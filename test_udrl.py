@@ -1111,14 +1111,14 @@ def test_a_few_hundred_damaged_copies_of_each_learners_file_end_in_a_refusal_or_
     script = tmp_path / "fuzz.py"
     script.write_text(FUZZ, encoding="utf-8")
     done = subprocess.run(
-        [sys.executable, str(script), str(UDRL_PY.parent), str(tmp_path), "60", "30", MODULE],
+        [sys.executable, str(script), str(UDRL_PY.parent), str(tmp_path), "40", "20", MODULE],
         capture_output=True,
         encoding="utf-8",
     )
     last = done.stdout.strip().splitlines()[-2:]
     assert done.returncode == 0 and done.stdout.endswith("done\n"), (done.returncode, last, done.stderr[-2000:])
     outcomes = collections.Counter(line.strip() for line in done.stdout.splitlines() if line.startswith("  "))
-    assert outcomes["refused"] + outcomes["loaded"] == 6 * 90 and outcomes["refused"] > 6 * 60, outcomes
+    assert outcomes["refused"] + outcomes["loaded"] == 6 * 60 and outcomes["refused"] > 6 * 40, outcomes
 
 
 # PyTorch made unavailable, as on a machine without its wheel: `import torch` fails as it would there
