@@ -842,6 +842,13 @@ def a_link(real: bytes) -> bytes:
     return out.getvalue()
 
 
+def one_step_episodes(real: bytes, n: int) -> bytes:
+    """A buffer of n one-step episodes in a few kB: each an object of udrl's once loaded."""
+    buffer = {"lengths": np.ones(n, np.uint8), "states": np.zeros((n, 4), np.float16), "actions": np.zeros(n, np.uint8)}
+    buffer["rewards"] = np.zeros(n, np.float16)
+    return zipped({**members(real), **{f"buffer/{k}.npy": npy(v) for k, v in buffer.items()}})
+
+
 def many_members(real: bytes) -> bytes:
     return zipped({**members(real), **{f"network/w{k}.npy": b"" for k in range(40)}}, zipfile.ZIP_STORED)
 
@@ -922,6 +929,28 @@ CRAFTED = {  # name: (the learner whose file it starts from, the attack, what th
     "rewards of 1e308": ("knn", with_array("buffer/rewards.npy", lambda a: a * 1e308), "states, actions or rewards"),
     "complex rewards": ("knn", with_array("buffer/rewards.npy", lambda a: a + 1j), "buffer/rewards.npy is missing"),
     "no rewards": ("rf", lambda real: zipped(members(real) | {"buffer/rewards.npy": None}), "rewards.npy is missing"),
+    "200,000 one-step episodes": (
+        "knn",
+        lambda real: with_meta(lambda m: m["settings"].update(buffer_size=200_000))(one_step_episodes(real, 200_000)),
+        "its buffer holds more episodes, or longer ones, than its settings allow",
+    ),
+    "a table without its buffer": (
+        "rf",
+        lambda real: zipped({k: v for k, v in members(real).items() if not k.startswith("buffer/")}),
+        "it holds a refit's table but not the buffer it was drawn from",
+    ),
+    "commands of 1e300": (
+        "knn",
+        with_meta(lambda m: m.update(commands=[[1e300, 1e300]] * len(m["commands"]))),
+        "wrong kind or out of range",
+    ),
+    "a k-NN of 3 rows": (
+        "knn",
+        lambda real: with_array("table/y.npy", lambda a: np.array([0, 1, 0]))(
+            with_array("table/X.npy", lambda a: a[:3])(real)
+        ),
+        "its learner cannot be fitted on its table (ValueError",
+    ),
     "a weight of the wrong shape": (
         "nn",
         with_array("network/head.6.weight.npy", lambda a: np.zeros((3, 7), np.float32)),
@@ -1016,7 +1045,11 @@ def test_an_evaluation_command_from_the_file_must_be_one_its_buffer_backs_or_the
     assert run_main("--load", str(tmp_path / "real.zip"), "--eval-episodes", "2").returncode == 0
     for command, said in (([1e6, 50.0], "do not back"), ([-30.0, 1e9], "do not back"), (None, "no training commands")):
         empty = dict(history=[], commands=[]) if command is None else dict(commands=[command] * len(json_of(real)[1]))
-        (tmp_path / "agent.zip").write_bytes(with_meta(lambda m, e=empty: m.update(e))(real))
+        interrupted = (
+            {"warm_up": 50} if command is None else {}
+        )  # stopped before its first iteration: 50 warm-up episodes
+        craft = with_meta(lambda m, e=empty, w=interrupted: m.update(e) or m["settings"].update(w))
+        (tmp_path / "agent.zip").write_bytes(craft(real))
         done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2")
         assert done.returncode == 2 and said in done.stderr and "--eval-command R H" in done.stderr, done.stderr
         fixed = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2", "--eval-command", "-50", "60")
@@ -1142,7 +1175,11 @@ def test_without_pytorch_every_learner_but_nn_runs_and_nn_is_one_line_saying_wha
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, encoding="utf-8", cwd=HERE, timeout=120)
     assert done.stdout.strip().splitlines()[-1] == "[0, 0, 0, 2, 2]", (done.stdout[-500:], done.stderr[-2000:])
     refusals = [line for line in done.stderr.splitlines() if line.startswith("udrl.py: error:")]
-    assert refusals == ["udrl.py: error: the nn learner needs PyTorch, which is not installed: pip install torch"] * 2
+    needs = "the nn learner needs PyTorch, which is not installed: pip install torch"
+    assert refusals == [
+        f"udrl.py: error: {needs}",
+        f"udrl.py: error: --load: {tmp_path / 'nn.zip'}: {needs}; nothing in it was run",
+    ]
     assert "Traceback" not in done.stderr
 
 
@@ -2705,6 +2742,42 @@ def test_a_learner_defined_in_a_notebook_cell_is_not_taken_as_importable_by_a_wo
     assert not udrl.importable(udrl.Learner(make, "a notebook's"))
     assert udrl.importable(udrl.Learner(functools.partial(DecisionTreeClassifier, max_depth=2), "a partial"))
     assert udrl.importable(udrl.LEARNERS["rf"]) and not udrl.importable(udrl.Learner(lambda: None, "a lambda"))
+
+
+def test_a_refusal_after_the_version_note_is_still_one_line_and_the_note_escapes_the_path(tmp_path):
+    older = with_meta(lambda m: m["versions"].update({"scikit-learn": "0.1"}))
+    backless = with_meta(lambda m: m.update(commands=[[1e6, 400.0]] * len(m["commands"])))
+    (tmp_path / "agent.zip").write_bytes(backless(older(real_agent("knn", "Acrobot-v1"))))
+    done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "do not back" in done.stderr, done.stderr
+    odd = tmp_path / "a\x1b[31mred\x07.zip"
+    odd.write_bytes(older(real_agent("knn", "Acrobot-v1")))
+    done = run_main("--load", str(odd), "--eval-episodes", "2")
+    assert done.returncode == 0 and "was saved with scikit-learn 0.1" in done.stderr and "\x1b" not in done.stderr
+
+
+@pytest.mark.skipif(not Path("/proc/self/mem").exists(), reason="Linux's /proc")
+def test_a_file_that_cannot_be_read_is_one_line(tmp_path):
+    (tmp_path / "agent.zip").symlink_to("/proc/self/mem")  # a regular file to fstat, an error to read
+    done = run_main("--load", str(tmp_path / "agent.zip"))
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "it cannot be read" in done.stderr
+
+
+def test_grading_goes_on_past_a_file_that_fails_in_any_way_and_names_it(tmp_path, monkeypatch):
+    for name in ("a", "b", "c"):
+        (tmp_path / f"{name}.zip").write_bytes(real_agent("knn"))
+    graded_command = udrl.graded_command
+
+    def failing(agent, path):
+        if Path(path).name == "b.zip":
+            raise RuntimeError("a library's own error")
+        return graded_command(agent, path)
+
+    monkeypatch.setattr(udrl, "graded_command", failing)
+    done = run_main("--load", str(tmp_path), "--eval-episodes", "2", "--out", str(tmp_path / "grades"))
+    assert done.returncode == 2 and f"{tmp_path / 'b.zip'}: refused: it failed (RuntimeError)" in done.stdout
+    with open(tmp_path / "grades" / "grades.csv", newline="", encoding="utf-8") as f:
+        assert [bool(r["refused"]) for r in csv.DictReader(f)] == [False, True, False]
 
 
 # --- Benchmark (not a test: pytest -m bench -s prints it) ---------------------------------

@@ -1631,6 +1631,7 @@ AGENT_FORMAT = "udrl-agent-4"  # 4: JSON and plain arrays, f refit when loaded (
 AGENT_FILE = "agent.zip"
 AGENT_LIMIT_MB = 32  # what --load reads of one file, inflated, at most (--max-agent-mb); the largest committed: 6.0
 AGENT_MEMBERS = 32  # members of an agent file, at most (a network's: 19)
+AGENT_EPISODES, AGENT_ROWS = 2048, 4096  # buffered episodes and table rows per MB that --load reads, at most
 
 
 def save_agent(agent: Agent, path: Path | str) -> None:
@@ -1690,19 +1691,26 @@ def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LI
         except Exception as e:
             raise refused(f"its environment {s.env} cannot be made here ({type(e).__name__})") from None
         steps = s.max_steps or gym.spec(s.env).max_episode_steps or DEFAULT_MAX_STEPS  # as training capped them
-        agent = Agent(s, history=meta["history"], episode_commands=[tuple(c) for c in meta["commands"]])
-        agent.seconds, agent.env_steps = meta["seconds"], meta["env_steps"]
-        agent.buffer = buffer_from(files, s, n_state, n_actions, steps, refused)
         if s.learner not in LEARNERS:
             fix = f"udrl.LEARNERS['{shown(s.learner)}'] = (YourClassifier, 'about'), as the README shows"
             raise refused(f"its learner '{shown(s.learner)}' is not registered here: register it by that name ({fix})")
         if LEARNERS[s.learner].incremental != ("network" in meta) or ("network" in meta) == (fit is not None):
             raise refused(f"it holds no behaviour function that udrl can rebuild for its learner {s.learner!r}")
+        agent = Agent(s, history=meta["history"], episode_commands=[tuple(c) for c in meta["commands"]])
+        agent.seconds, agent.env_steps = meta["seconds"], meta["env_steps"]
+        try:
+            collected = resolved(s).warm_up + len(agent.episode_commands)  # the episodes training played, at most
+        except UdrlError as e:
+            raise refused(str(e)) from None
+        episodes = min(s.buffer_size, collected, AGENT_EPISODES * limit_mb)  # what its buffer can hold
+        agent.buffer = buffer_from(files, s, (n_state, n_actions, steps, episodes), refused)
         if fit is None:
             agent.model = network_from(meta["network"], files, n_state + 2, n_actions, refused)
         else:  # a refit's table: a row per buffered episode (segments 'all': per segment), X finite, y actions
-            most = (len(agent.buffer.episodes) if agent.buffer else s.buffer_size) * (steps * (steps + 1) // 2)
-            most = most if s.segments == "all" else most // (steps * (steps + 1) // 2)
+            if agent.buffer is None:
+                raise refused("it holds a refit's table but not the buffer it was drawn from")
+            per_episode = steps * (steps + 1) // 2 if s.segments == "all" else 1  # its segments, or one
+            most = min(len(agent.buffer.episodes) * per_episode, AGENT_ROWS * limit_mb)
             X = array_from(files, "table/X.npy", "f", (None, n_state + 2), refused, np.float64)
             y = array_from(files, "table/y.npy", "iu", (len(X),), refused, np.int64)
             if not (1 <= len(X) <= most and np.isfinite(X).all() and np.all((0 <= y) & (y < n_actions))):
@@ -1711,13 +1719,16 @@ def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LI
             try:
                 with threadpool_limits(1), checks:
                     agent.model = fit_table(new_learner(s.learner, n_actions, fit["random_state"]), X, y)
-            except Exception as e:  # a learner of the grader's that refuses the table
+                    greedy_actions(acting_policy(agent.model, s.acting), X[:1])  # it must act, as evaluate asks
+            except Exception as e:  # a learner of the grader's that refuses the table (a k-NN of fewer rows than k)
                 raise refused(f"its learner cannot be fitted on its table ({type(e).__name__}: {shown(e)})") from None
             agent.table = (X, y, fit["random_state"])
         agent.policy = acting_policy(agent.model, s.acting)
     if fit and meta["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
-        saved = f"{path} was saved with scikit-learn {meta['versions']['scikit-learn']}, this is {sklearn.__version__}"
-        print(f"note: {saved}: its f is fitted again here and may differ from the one trained", file=sys.stderr)
+        saved = f"{shown(path, 200)} was saved with scikit-learn {meta['versions']['scikit-learn']}"
+        print(
+            f"note: {saved}, this is {sklearn.__version__}: its f is fitted again here and may differ", file=sys.stderr
+        )
     return agent
 
 
@@ -1762,8 +1773,11 @@ def agent_members(path: Path, limit: int, refused) -> dict:
     if not stat.S_ISREG(os.fstat(handle).st_mode):
         os.close(handle)
         raise refused("it is not a file (a folder, a device, a FIFO or a socket)")
-    with open(handle, "rb") as f:
-        data = f.read(limit + 1)
+    try:
+        with open(handle, "rb") as f:
+            data = f.read(limit + 1)
+    except OSError as e:  # a regular file that cannot be read (/proc/self/mem)
+        raise refused(f"it cannot be read ({e.strerror})") from None
     end, most = data[-22:], f"{limit / 2**20:.2g} MB"  # end: the zip's end record (save_agent's: no comment, no zip64)
     if data[:1] == b"\x80":
         raise refused(f"it is a pickle (an older udrl's agent.pkl), which can run any code when it is read; {REMAKE}")
@@ -1842,6 +1856,7 @@ def checked_meta(data: bytes | None, refused) -> dict:
     ok = ok and [r["iteration"] for r in history] == list(range(1, min(len(history), settings.iterations) + 1))
     ok = ok and isinstance(commands, list) and len(commands) == len(history) * settings.episodes_per_iter
     ok = ok and all(isinstance(c, list) and len(c) == 2 and all(map(numeric, c)) and c[1] >= 1 for c in commands)
+    ok = ok and all(abs(d_r) <= 1e12 and d_h <= 1e9 for d_r, d_h in commands)  # as rewards are bounded
     ok = ok and isinstance(meta["seconds"], dict) and set(meta["seconds"]) <= {"fit", "act", "env"}
     ok = ok and all(map(numeric, meta["seconds"].values())) and type(meta["env_steps"]) is int
     ok = ok and isinstance(versions, dict) and isinstance(versions.get("scikit-learn"), str)
@@ -1872,13 +1887,15 @@ def array_from(files: dict, name: str, kinds: str, shape: tuple, refused, dtype)
     return array.astype(dtype, order="C")
 
 
-def buffer_from(files: dict, settings: Settings, n_state: int, n_actions: int, steps: int, refused) -> ReplayBuffer:
-    """The replay buffer again (None if the file has none), best episode first, checked: at most buffer_size episodes of
-    1 to `steps` steps, states of n_state finite numbers, the environment's actions, rewards of at most 1e9 in size."""
+def buffer_from(files: dict, settings: Settings, shape: tuple, refused) -> ReplayBuffer:
+    """The replay buffer again (None if the file has none), best episode first, checked against `shape`, (n_state,
+    n_actions, steps, episodes): at most `episodes` episodes of 1 to `steps` steps, states of n_state finite numbers,
+    the environment's actions, rewards of at most 1e9 in size."""
+    n_state, n_actions, steps, episodes = shape
     if not any(name.startswith("buffer/") for name in files):
         return None
     lengths = array_from(files, "buffer/lengths.npy", "iu", (None,), refused, np.int64)
-    if not (len(lengths) <= settings.buffer_size and np.all((1 <= lengths) & (lengths <= steps))):
+    if not (len(lengths) <= episodes and np.all((1 <= lengths) & (lengths <= steps))):
         raise refused("its buffer holds more episodes, or longer ones, than its settings allow")
     total = sum(lengths.tolist())  # Python's integers: no sum wraps around
     states = array_from(files, "buffer/states.npy", "f", (total, n_state), refused, np.float32)
@@ -2097,13 +2114,15 @@ def evaluate_saved(path: Path | str, grader: Settings, quiet: bool = False, limi
     The grade is the grader's: the evaluation takes the `grader` settings' episodes, seed (episodes seeded seed + 1),
     command rule and command (on CartPole its fixed command; elsewhere see graded_command) and the environment's own
     time limit; of the file, only what it learnt (f, its buffer and its training's commands)."""
-    agent, g = load_agent(path, quiet, limit_mb), grader
+    with contextlib.redirect_stderr(io.StringIO()) as notes:  # load_agent's note, printed once all is checked
+        agent, g = load_agent(path, quiet, limit_mb), grader
     trained_with = agent.settings.seed
     graders = dict(seed=g.seed, eval_episodes=g.eval_episodes, eval_rule=g.eval_rule, eval_command=g.eval_command)
     agent.settings = dataclasses.replace(agent.settings, max_steps=None, **graders).check()
     command, seed = graded_command(agent, path), evaluation_seed(agent.settings)
     found = evaluation_summary(agent.settings, command, evaluate(agent, command, g.eval_episodes, seed))
     found |= dict(loaded_from=str(path), trained_seed=trained_with, eval_seed=seed)
+    print(notes.getvalue(), end="", file=sys.stderr)
     if not quiet:
         print(report(found), flush=True)
     return agent, found
@@ -2142,7 +2161,8 @@ def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, li
             row.update({k: r[k] for k in GRADE_COLUMNS[1:5]}, eval_mean=round(r["eval_mean"], 2))
             row.update(eval_command=" ".join(f"{v:g}" for v in r["eval_command"]), eval_std=round(r["eval_std"], 2))
             said = f"{r['env']} {r['learner']}: {r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
-        except UdrlError as e:
+        except Exception as e:  # a UdrlError is the file's one line; anything else is named, and the rest go on
+            e = e if isinstance(e, UdrlError) else f"--load: {shown(path, 200)}: it failed ({type(e).__name__})"
             row["refused"] = str(e)
             said = "refused: " + str(e).removeprefix(f"--load: {shown(path, 200)}: ")
         rows.append(row)
