@@ -5,9 +5,9 @@ resident memory above what was resident once udrl was imported and an environmen
 
 The files: none at all (the measure's own floor); the largest committed agent
 (results/agents/CartPole-v1-rf-seed44); and, crafted from it, a member that inflates to 1 GiB while
-its header says 300 bytes, a directory that claims 65,535 members, an agent.json of 24 MB of
-commands (within the 32 MB that --load reads), honest float32 states of 24 MB in a buffer that
-claims them, and 12 MB of states with a table 100 times as long.
+its header says 300 bytes, a directory that claims 65,535 members, 2,500,000 one-step episodes,
+an agent.json of 24 MB of commands (within the 32 MB that --load reads), honest float32 states of
+24 MB in a buffer that claims them, and 12 MB of states with a table 100 times as long.
 
 Usage, from the checkout: python results/probes/load_memory.py
 """
@@ -107,6 +107,15 @@ def big_buffer(files: dict, table_times: int = 1, mb: int = 24) -> bytes:
     return zipped({**files, **changed})
 
 
+def one_step_episodes(files: dict, n: int = 2_500_000) -> bytes:
+    meta = json.loads(files["agent.json"])
+    meta["settings"].update(buffer_size=n)
+    buffer = {"lengths": np.ones(n, np.uint8), "states": np.zeros((n, 4), np.float16), "actions": np.zeros(n, np.uint8)}
+    buffer["rewards"] = np.zeros(n, np.float16)
+    changed = {f"buffer/{k}.npy": npy(v) for k, v in buffer.items()}
+    return zipped({**files, "agent.json": json.dumps(meta).encode(), **changed})
+
+
 def main() -> None:
     files = members(REAL.read_bytes())
     cases = {
@@ -115,6 +124,7 @@ def main() -> None:
         "a member inflating to 1 GiB": bomb(files),
         "a directory claiming 65,535 members": many_members(files),
         "an agent.json of 24 MB": big_json(files),
+        "2,500,000 one-step episodes": one_step_episodes(files),
         "24 MB of states": big_buffer(files),
         "12 MB of states, a table 100 times as long": big_buffer(files, 100, 12),
     }
