@@ -1775,7 +1775,7 @@ def agent_members(path: Path, limit: int, refused) -> dict:
         raise refused("it is not a file (a folder, a device, a FIFO or a socket)")
     try:
         with open(handle, "rb") as f:
-            data = f.read(limit + 1)
+            data = f.read(limit + 1) or b""  # None: a "file" with nothing to read yet (/proc/kmsg)
     except OSError as e:  # a regular file that cannot be read (/proc/self/mem)
         raise refused(f"it cannot be read ({e.strerror})") from None
     end, most = data[-22:], f"{limit / 2**20:.2g} MB"  # end: the zip's end record (save_agent's: no comment, no zip64)
