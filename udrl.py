@@ -43,12 +43,17 @@ import functools
 import io
 import json
 import math
+import os
 import platform
+import re
+import secrets
+import stat
 import sys
 import tempfile
 import time
 import warnings
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -1184,9 +1189,6 @@ def write_files(files: dict) -> None:
     writers never share a temporary file; a crash between two renames can leave some files new and the rest old, so
     the last (a run's result.json) is what marks the set done. Edge case, a full disk: every temporary file is removed,
     the files they were to replace are left as they were, and the user gets one line that names the file (UdrlError)."""
-    import os
-    import secrets
-
     temporaries = {}
     try:
         for path, data in files.items():
@@ -1760,11 +1762,6 @@ def agent_members(path: Path, limit: int, refused) -> dict:
     its directory at most AGENT_MEMBERS entries (counted before zipfile parses it), each member a name save_agent
     writes, once, stored or deflated (zipfile inflates other methods without bound), not encrypted, not a link, at most
     `limit` bytes inflated together, and each read once and no further than its declared size (then its CRC checked)."""
-    import os
-    import re
-    import stat
-    import zlib
-
     try:  # non-blocking: a FIFO opens at once, and is then refused unread
         handle = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
     except OSError as e:
@@ -1826,8 +1823,6 @@ def checked_meta(data: bytes | None, refused) -> dict:
     is no number; see json_number; NaN refused), settings as a run checks them, an environment that Gymnasium has
     registered (no "module:" prefix, which would import that module), versions that look like versions, one curve row
     per iteration and episodes_per_iter commands per row, each finite with a horizon of 1 or more."""
-    import re
-
     try:  # NaN and Infinity through json_number too: refused
         meta = json.loads(data, parse_constant=json_number, parse_int=json_number, parse_float=json_number)
     except (TypeError, ValueError, RecursionError):
@@ -1981,8 +1976,6 @@ def limit_threads() -> contextlib.ExitStack:
     """One thread for BLAS and OpenMP, torch's too (threadpoolctl limits those loaded, OMP_NUM_THREADS a torch imported
     later): for the rest of the process (a grid's worker), or as `with limit_threads():` until the block ends, when
     both are put back as they were (main does so: a script that calls it keeps its threads)."""
-    import os
-
     saved = os.environ.get("OMP_NUM_THREADS")
 
     def put_back():
@@ -2162,9 +2155,9 @@ def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, li
             row.update(eval_command=" ".join(f"{v:g}" for v in r["eval_command"]), eval_std=round(r["eval_std"], 2))
             said = f"{r['env']} {r['learner']}: {r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
         except Exception as e:  # a UdrlError is the file's one line; anything else is named, and the rest go on
-            e = e if isinstance(e, UdrlError) else f"--load: {shown(path, 200)}: it failed ({type(e).__name__})"
-            row["refused"] = str(e)
-            said = "refused: " + str(e).removeprefix(f"--load: {shown(path, 200)}: ")
+            failed = f"--load: {shown(path, 200)}: it failed ({type(e).__name__})"
+            row["refused"] = str(e) if isinstance(e, UdrlError) else failed
+            said = "refused: " + row["refused"].removeprefix(f"--load: {shown(path, 200)}: ")
         rows.append(row)
         say(f"{shown(path, 200)}: {said}", flush=True)
     lines = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
