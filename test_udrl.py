@@ -1524,6 +1524,16 @@ def test_rules_name_the_environments_inputs_and_actions_as_gymnasium_documents_t
     assert udrl.action_names("FrozenLake-v1", 4) == ["action 0", "action 1", "action 2", "action 3"]
 
 
+def test_rules_that_return_more_than_their_agent_say_why_in_one_line_and_others_do_not():
+    agent = hand_written_agent(balance)
+    (row,), (tree,) = udrl.rules_table(agent, [2], episodes=5, rounds=2, episodes_per_round=5)
+    why = "the rules return more than their agent"
+    more = dict(row, return_mean=row["agent_return_mean"] + 1.0, agreement_on_agent_states=0.9)
+    lines = udrl.rules_summary(agent, tree, more).splitlines()
+    assert lines[1].startswith(why) and lines[1].endswith("(10.0% of its states)")
+    assert why not in udrl.rules_summary(agent, tree, dict(row, return_mean=row["agent_return_mean"]))
+
+
 def rules_row(depth, return_mean, agent_return_mean, obedience_error=0.0, agent_obedience_error=0.0):
     return dict(locals())
 

@@ -1597,6 +1597,10 @@ def rules_summary(agent: Agent, tree, row: dict) -> str:
     if not math.isnan(row["agent_obedience_error"]):
         head += f"; asked for other returns, misses by {row['obedience_error']:.1f} on average "
         head += f"(the agent: {row['agent_obedience_error']:.1f})"
+    if row["return_mean"] > row["agent_return_mean"]:
+        slips = 100 - 100 * row["agreement_on_agent_states"]
+        head += "\nthe rules return more than their agent: a leaf acts the same way on every state in it, and "
+        head += f"the agent's slips are where the two disagree ({slips:.1f}% of its states)"
     if not (keeps_return(row) and keeps_command(row)):
         head += f"\nno depth keeps both the agent's return and its obedience (within {RULES_TOLERANCE:.0%}): "
         head += "these rules come nearest"
