@@ -238,8 +238,8 @@ class ReplayBuffer:
         self.capacity = capacity
         self.episodes: list[Episode] = []  # sorted, best first
 
-    def add(self, episode: Episode) -> None:
-        self.episodes.append(episode)
+    def add(self, *episodes: Episode) -> None:
+        self.episodes.extend(episodes)
         self.episodes.sort(key=lambda e: -e.total_return)  # stable: ties keep their order
         del self.episodes[self.capacity :]
 
@@ -463,21 +463,34 @@ def one_command(command: tuple[float, float], n: int) -> tuple[np.ndarray, np.nd
     return np.full(n, float(command[0])), np.full(n, float(command[1]))
 
 
+def next_actions(policy, running: list, obs: list, commands, epsilon: float, rng, scales, sample: bool, watch) -> dict:
+    """One step's choice of action in collect_episodes: {i: f's action} for the running episodes i that ask f, and
+    all of them in ONE call (once per environment would cost len(running) times as much: for a forest, a call costs
+    milliseconds whatever the batch); an episode left out acts at random. Epsilon-greedy: each running episode explores
+    with probability epsilon (one rng.random each, with policy None too: then none asks f), the others ask f for its
+    most probable action. With `sample` every one asks f and draws from its probabilities (sampled_actions' draws)."""
+    if policy is not None and sample:
+        asked = running
+    else:
+        explore = rng.random(len(running)) < epsilon
+        asked = [i for i, explores in zip(running, explore, strict=True) if not explores] if policy is not None else []
+    if not asked:
+        return {}
+    X = behaviour_inputs([obs[i] for i in asked], commands[0][asked], commands[1][asked], scales)
+    with watch("act"):
+        found = sampled_actions(policy, X, rng) if sample else greedy_actions(policy, X)
+    return dict(zip(asked, found, strict=True))
+
+
 def collect_episodes(
     envs, policy, commands, epsilon: float, rng: np.random.Generator, *, scales=None, sample=False, watch=None
 ) -> tuple[list[Episode], int]:
-    """CollectEpisode(d_r, d_h) of Algorithm 1 for len(envs) episodes at once, in lockstep.
-
-    `commands` is (d_r, d_h): two arrays, episode i starting with d_r[i] and d_h[i] (see sample_commands, one_command).
-    Each environment plays one episode. At every step the states of all still-running episodes go to the behaviour
-    function in ONE call (calling it once per environment would cost len(envs) times as much: for a forest, a call costs
-    milliseconds whatever the batch). Each episode then acts epsilon-greedily: a random action with probability epsilon,
-    else f's most probable action (so only the episodes that act greedily this step are sent to f). With `sample=True`
-    every episode instead draws its action from f's probabilities and epsilon is not used. `policy=None` acts at random
-    (the warm-up; `commands` may then be None). `scales` are the command's (Settings.scales, needed with a policy), and
-    `watch` adds up the time spent acting and in the environment. Draws from rng: a reset seed per environment
-    (integers), then at each step one rng.random per running episode (with policy None too), or with `sample` one per
-    episode (sampled_actions).
+    """CollectEpisode(d_r, d_h) of Algorithm 1 for len(envs) episodes at once, in lockstep: each environment plays one
+    episode, episode i starting with d_r[i] and d_h[i] of `commands`, two arrays (see sample_commands, one_command).
+    At each step f chooses for every running episode at once (next_actions: epsilon-greedy, or with `sample=True` drawn
+    from f's probabilities, epsilon unused). `policy=None` acts at random (the warm-up; `commands` may then be None).
+    `scales` are the command's (Settings.scales, needed with a policy); `watch` adds up the time acting and in the
+    environment. Draws from rng: a reset seed per environment (integers), then at each step next_actions' draws.
 
     `policy` is anything with predict_proba and classes_ (or predict). With Settings.acting 'model', train passes the
     fitted f itself: step into an action in a debugger and you are in scikit-learn. By default ('fast') it passes
@@ -487,10 +500,7 @@ def collect_episodes(
     After each step the command is updated as in the paper: d_r <- d_r - r (the return still to collect) and d_h <-
     max(d_h - 1, 1) (the horizon never reaches zero, so a late episode still asks for "the rest in one step"). An
     episode ends when the environment says terminated or truncated (time limit); it is not reset, so no step of a next
-    episode leaks in.
-
-    Returns the episodes, in the order of envs, and the number of environment steps taken.
-    """
+    episode leaks in. Returns the episodes, in the order of envs, and the number of environment steps taken."""
     if policy is not None and scales is None:
         raise TypeError("collect_episodes: give scales=(return_scale, horizon_scale), as f was trained with")
     n, watch = len(envs), watch or Stopwatch()
@@ -499,40 +509,26 @@ def collect_episodes(
         raise ValueError(f"commands must be two arrays of {n} values (one per environment), got {d_r.shape}")
     obs = [encode_state(env.observation_space, env.reset(seed=int(rng.integers(2**31)))[0]) for env in envs]
     states, actions, rewards = ([[] for _ in range(n)] for _ in range(3))
-    running = list(range(n))
-    steps = 0
+    running, steps = list(range(n)), 0
     while running:
-        chosen = {}
-        if policy is not None and sample:
-            asked = running
-        else:
-            explore = rng.random(len(running)) < epsilon
-            asked = [i for j, i in enumerate(running) if not explore[j]] if policy is not None else []
-        if asked:
-            X = behaviour_inputs([obs[i] for i in asked], d_r[asked], d_h[asked], scales)
-            with watch("act"):
-                found = sampled_actions(policy, X, rng) if sample else greedy_actions(policy, X)
-                chosen = dict(zip(asked, found, strict=True))
+        chosen = next_actions(policy, running, obs, (d_r, d_h), epsilon, rng, scales, sample, watch)
         with watch("env"):
             still_running = []
             for i in running:
-                env = envs[i]
-                a = int(chosen[i]) if i in chosen else int(env.action_space.sample())
-                next_obs, r, terminated, truncated, _ = env.step(a)
+                a = int(chosen[i]) if i in chosen else int(envs[i].action_space.sample())
+                next_obs, r, terminated, truncated, _ = envs[i].step(a)
                 states[i].append(obs[i])
                 actions[i].append(a)
                 rewards[i].append(float(r))
                 d_r[i] -= r
                 d_h[i] = max(d_h[i] - 1.0, 1.0)
-                obs[i] = encode_state(env.observation_space, next_obs)
+                obs[i] = encode_state(envs[i].observation_space, next_obs)
                 if not (terminated or truncated):
                     still_running.append(i)
             steps += len(running)
             running = still_running
-    found = [
-        Episode(np.array(states[i], dtype=np.float32), np.array(actions[i]), np.array(rewards[i])) for i in range(n)
-    ]
-    return found, steps
+    arrays = zip(states, actions, rewards, strict=True)
+    return [Episode(np.array(s, dtype=np.float32), np.array(a), np.array(r)) for s, a, r in arrays], steps
 
 
 # =========================================================================================
@@ -655,15 +651,28 @@ class Agent:
     buffer: ReplayBuffer | None = None
     table: tuple | None = None
 
+    def __post_init__(self):  # xgboost -> gb, RF -> rf: the name save_agent writes and load_agent looks up in LEARNERS
+        self.settings = dataclasses.replace(self.settings, learner=learner_name(self.settings.learner))
+
 
 CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "desired_horizon", "env_steps", "seconds"]
 
 
-def train(agent: Agent, progress=None) -> Agent:
-    """Algorithm 1: warm-up, then `iterations` times: refit f, sample commands, collect.
+def refit(model, s: Settings, episodes: list[Episode], n_actions: int, rng: np.random.Generator) -> tuple:
+    """UpdateBehaviorFunction of Algorithm 1, once: returns f and its table (X, y, random_state). A learner refit from
+    scratch is made anew, its random_state drawn first (one rng.integers), and fitted on a training_table (its draws);
+    an incremental f, `model`, is stepped on instead (minibatch_steps' draws; no table: None)."""
+    if LEARNERS[s.learner].incremental:
+        return minibatch_steps(model, episodes, s.nn_steps, s.nn_batch, s.scales, rng), None
+    seed = int(rng.integers(2**31))
+    table = (*training_table(episodes, s.scales, rng, s.segments), seed)
+    return fit_table(new_learner(s.learner, n_actions, seed), *table[:2]), table
 
-    Fills in agent.model, agent.policy, agent.table and agent.history as it goes, so an interrupted run (Ctrl-C) holds
-    all learnt so far. `progress(agent)` is called after each iteration.
+
+def train(agent: Agent, progress=None) -> Agent:
+    """Algorithm 1: warm-up, then `iterations` times: refit f, sample commands, collect. Fills in agent.model,
+    agent.policy, agent.table and agent.history as it goes, so an interrupted run (Ctrl-C) holds all learnt so far;
+    `progress(agent)` is called after each iteration.
 
     Each exploratory episode gets its own command (settings.commands == 'episode'), as in the authors' code. Departure:
     their code samples each command from a buffer that already holds the episodes before it; here an iteration's
@@ -675,52 +684,41 @@ def train(agent: Agent, progress=None) -> Agent:
     Draws from rng = default_rng(seed), in this order (a loop that draws the same gets the same curve):
     make_envs(episodes_per_iter), kept for every iteration, then make_envs(warm_up); the warm-up's collect_episodes;
     first_seed = rng.integers(2**31), drawn for every learner (results/ was made so), an incremental f's random_state;
-    then per iteration a refit f's random_state (the same draw), training_table (or minibatch_steps), sample_commands,
-    collect_episodes (their docstrings say what they draw). n_actions: the env's action_space.n; return_mean: the mean
-    of the iteration's episodes' total_return. With acting 'fast', acting_policy(f) acts: the same numbers.
+    then per iteration refit (a refit f's random_state, the same draw, and training_table; or minibatch_steps),
+    sample_commands, collect_episodes. n_actions: the env's action_space.n; return_mean: the mean of the iteration's
+    episodes' total_return. With acting 'fast', acting_policy(f) acts: the same numbers.
     """
     s = resolved(agent.settings)
-    agent.settings = dataclasses.replace(agent.settings, learner=s.learner)  # kept: None stays "the learner's"
-    learner = LEARNERS[s.learner]
     rng, watch, start = np.random.default_rng(s.seed), Stopwatch(), time.perf_counter()
     agent.seconds = watch.seconds
     envs = make_envs(s.env, s.episodes_per_iter, rng, s.max_steps)
-    n_actions = envs[0].action_space.n
     agent.buffer = buffer = ReplayBuffer(s.buffer_size)
     warm_envs = make_envs(s.env, s.warm_up, rng, s.max_steps)
     episodes, steps = collect_episodes(warm_envs, None, None, 1.0, rng, watch=watch)
     agent.env_steps += steps
-    for episode in episodes:
-        buffer.add(episode)
+    buffer.add(*episodes)
 
     # Algorithm 1 starts f with random parameters; only an incremental f keeps them (see Draws)
-    first_seed = int(rng.integers(2**31))
-    model = new_learner(s.learner, n_actions, first_seed) if learner.incremental else None
-    sample = s.exploration == "sample"
+    n_actions, first_seed = envs[0].action_space.n, int(rng.integers(2**31))
+    model = new_learner(s.learner, n_actions, first_seed) if LEARNERS[s.learner].incremental else None
+    shared, sample = s.commands == "iteration", s.exploration == "sample"
     # one BLAS/OpenMP thread (torch's too: imported by now) while training, several times faster on busy cores
     with threadpool_limits(1), sklearn.config_context(skip_parameter_validation=s.learner in PAPER_LEARNERS):
         for iteration in range(1, s.iterations + 1):
-            if not learner.incremental:
-                model = new_learner(s.learner, n_actions, seed := int(rng.integers(2**31)))
             with watch("fit"):
-                if learner.incremental:
-                    model, table = minibatch_steps(model, buffer.episodes, s.nn_steps, s.nn_batch, s.scales, rng), None
-                else:
-                    table = (*training_table(buffer.episodes, s.scales, rng, s.segments), seed)
-                    model = fit_table(model, *table[:2])
+                model, table = refit(model, s, buffer.episodes, n_actions, rng)
                 agent.model, agent.policy, agent.table = model, acting_policy(model, s.acting), table
-            d_r, d_h = sample_commands(buffer, s.last_few, len(envs), rng, shared=s.commands == "iteration")
+            d_r, d_h = sample_commands(buffer, s.last_few, len(envs), rng, shared=shared)
             episodes, steps = collect_episodes(
                 envs, agent.policy, (d_r, d_h), s.epsilon, rng, scales=s.scales, sample=sample, watch=watch
             )
             agent.env_steps += steps
-            for episode in episodes:
-                buffer.add(episode)
-            returns = [e.total_return for e in episodes]
+            buffer.add(*episodes)
             # an iteration's commands and its curve row are kept together, once its episodes are
             # done: interrupted halfway, commands.csv and curve.csv describe the same iterations
             agent.episode_commands += list(zip(d_r.tolist(), d_h.tolist(), strict=True))
-            desired = float(d_r[0] if s.commands == "iteration" else np.mean(d_r))  # [0]: exact; d_h: one for all
+            returns = [e.total_return for e in episodes]
+            desired = float(d_r[0] if shared else np.mean(d_r))  # [0]: exact; d_h: one for all
             row = (iteration, float(np.mean(returns)), float(np.std(returns)), desired, float(d_h[0]), agent.env_steps)
             agent.history.append(dict(zip(CURVE_COLUMNS, (*row, time.perf_counter() - start), strict=True)))
             if progress is not None:
