@@ -1,13 +1,12 @@
 """Upside-Down Reinforcement Learning (UDRL) with interpretable behaviour functions.
 
-A reference implementation, for teaching, of "Upside-Down Reinforcement Learning for More
-Interpretable Optimal Control" (Cardenas-Cartagena, Falzari, Zullich, Sabatelli).
+A reference implementation, for teaching, of "Upside-Down Reinforcement Learning for More Interpretable Optimal
+Control" (Cardenas-Cartagena, Falzari, Zullich, Sabatelli).
 
-UDRL turns reinforcement learning into supervised learning. The agent learns a *behaviour
-function* f(state, desired return d_r, desired horizon d_h) -> action from its own episodes:
-"in this state, to collect d_r reward in d_h steps, do this". Any classifier with
-scikit-learn's API can be f; the paper's point is that a random forest works about as well as
-a neural network and can say which inputs it relied on.
+UDRL turns reinforcement learning into supervised learning. The agent learns a *behaviour function* f(state, desired
+return d_r, desired horizon d_h) -> action from its own episodes: "in this state, to collect d_r reward in d_h steps,
+do this". Any classifier with scikit-learn's API can be f; the paper's point is that a random forest works about as
+well as a neural network and can say which inputs it relied on.
 
 The module reads in the order of the paper's Algorithm 1 (Appendix), then what surrounds it:
 
@@ -98,13 +97,9 @@ def setting(default, help: str, choices=None, metavar=None):
 
 @dataclass
 class Settings:
-    """Everything that defines a run. The defaults are the protocol behind the paper's numbers.
-
-    Each field is also a command-line flag (--episodes-per-iter for episodes_per_iter), with
-    this help text; `check` validates them, for the command line and the Python API alike.
-    Two fields default to None, "the learner's own": `resolved(settings)` gives a run's settings
-    with each filled in (train calls it; call it first in a loop of your own, as algorithm_1 does).
-    """
+    """Everything that defines a run; the defaults are the protocol behind the paper's numbers. Each field is also a
+    command-line flag (--episodes-per-iter for episodes_per_iter) with this help text, validated by `check`. Two default
+    to None, "the learner's own": `resolved` fills them in (train calls it, as must a loop of your own: algorithm_1)."""
 
     env: str = setting("CartPole-v0", "Gymnasium environment id(s), discrete actions; the paper's is v0", metavar="ID")
     learner: str = setting("rf", "behaviour function(s): a name below, or 'all' (the paper's six)", metavar="NAME")
@@ -170,8 +165,8 @@ class Settings:
         return self.return_scale, self.horizon_scale
 
     def check(self) -> Settings:
-        """Raise UdrlError, naming the field and what is accepted, for a value no run can use;
-        changes nothing. (The learner's name is checked by `resolved`, with the registry.)"""
+        """Raise UdrlError, naming the field and what is accepted, for a value no run can use; changes nothing. (The
+        learner's name is checked against the registry by `resolved`, and by Agent.)"""
 
         def refuse(name, accepted, value):
             raise UdrlError(f"--{name.replace('_', '-')} must be {accepted}, got {value!r}")
@@ -208,11 +203,7 @@ class Settings:
 
 @dataclass(eq=False)  # compared by identity: `episode in buffer.episodes` asks "this very episode?"
 class Episode:
-    """One episode: states[t], actions[t] and rewards[t] for t = 0 .. T-1.
-
-    states has shape (T, n_features) and holds copies. If a state were a view of an array that the environment later
-    overwrites, every stored state would become the last one, and nothing would be learnt, without any error.
-    """
+    """One episode: states[t] (copies: see encode_state), actions[t] and rewards[t] for t = 0 .. T-1."""
 
     states: np.ndarray
     actions: np.ndarray
@@ -223,16 +214,13 @@ class Episode:
 
     @functools.cached_property
     def total_return(self) -> float:
-        """Summed once, when first asked: the buffer sorts by it after every episode it adds."""
+        """Summed once, when first asked: the buffer sorts by it whenever episodes are added."""
         return float(self.rewards.sum())
 
 
 class ReplayBuffer:
-    """The memory M of Algorithm 1: it keeps the `capacity` highest-return episodes.
-
-    Not first-in first-out: a new episode enters only if it beats the worst one kept, so the
-    buffer only ever improves. Among equal returns the older episode stays.
-    """
+    """The memory M of Algorithm 1: the `capacity` highest-return episodes, not first-in first-out. A new episode enters
+    only if it beats the worst one kept (on a tie the older stays), so the buffer only ever improves."""
 
     def __init__(self, capacity: int):
         self.capacity = capacity
@@ -259,13 +247,10 @@ class ReplayBuffer:
 def sample_commands(
     buffer: ReplayBuffer, last_few: int, n: int, rng: np.random.Generator, shared: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
-    """SampleCommands(M) of Algorithm 1, for n episodes: arrays d_r and d_h, one per episode.
-
-    Among the `last_few` best episodes in the buffer, d_h is their mean length and d_r is drawn uniformly from [R, R +
-    sigma], R and sigma being the mean and (population) standard deviation of their returns (the paper's R-bar and
-    sigma_R). Asking for a little more than the best episodes achieved is what drives improvement; as the buffer only
-    improves, so do the commands. Each episode draws its own d_r, or with `shared` all n get one draw.
-    """
+    """SampleCommands(M) of Algorithm 1 for n episodes: arrays d_r and d_h. Among the `last_few` best episodes in the
+    buffer, d_h is their mean length and d_r is drawn uniformly from [R, R + sigma], the mean and (population) standard
+    deviation of their returns (the paper's R-bar and sigma_R): asking for a little more than the best achieved drives
+    improvement, and the commands improve with the buffer. One rng.uniform: a d_r per episode, or with `shared` one."""
     best = buffer.best(last_few)
     returns = np.array([e.total_return for e in best])
     d_h = np.full(n, np.mean([len(e) for e in best]))
@@ -288,23 +273,16 @@ class Segment(NamedTuple):
 
 
 def trailing_segment(episode: Episode, rng: np.random.Generator) -> Segment:
-    """One training row from one episode, as Algorithm 1's Train makes it.
-
-    Pick t1 uniformly in {0, ..., T-1} (one rng.integers) and let the segment run to the end. The row: in state s_t1,
-    the agent achieved d_r = r_t1 + ... + r_(T-1) in d_h = T - t1 steps by starting with action a_t1. (The authors' code
-    never picks t1 = T-1; this one does, so that the last, often decisive, action of an episode can be learnt too.)
-    """
+    """One training row, as Algorithm 1's Train makes it: t1 uniform in {0, ..., T-1} (one rng.integers); in state s_t1
+    the agent achieved d_r = r_t1 + ... + r_(T-1) in d_h = T - t1 steps, starting with a_t1. (The authors' code never
+    picks t1 = T-1; this one does, so that an episode's last, often decisive, action is learnt too.)"""
     t1 = int(rng.integers(len(episode)))
     return Segment(episode.states[t1], float(episode.rewards[t1:].sum()), len(episode) - t1, int(episode.actions[t1]))
 
 
 def all_segments(episode: Episode) -> list[Segment]:
-    """Every segment (t1, t2) with 0 <= t1 < t2 <= T as a row: the complete behaviour table.
-
-    This is how the paper's Table 1 is made from the toy MDP of its Figure 1. There are
-    T (T + 1) / 2 rows per episode, so it suits small problems; Algorithm 1 uses trailing
-    segments only (t2 = T), which are the rows that end where the episode ended.
-    """
+    """Every segment (t1, t2), 0 <= t1 < t2 <= T, as a row: the complete behaviour table, as the paper's Table 1 is made
+    from its Figure 1's toy MDP; T (T + 1) / 2 rows, for small problems (Algorithm 1 uses the trailing ones, t2 = T)."""
     T, s, r, a = len(episode), episode.states, episode.rewards, episode.actions
     return [
         Segment(s[t1], float(r[t1:t2].sum()), t2 - t1, int(a[t1])) for t1 in range(T) for t2 in range(t1 + 1, T + 1)
@@ -312,9 +290,8 @@ def all_segments(episode: Episode) -> list[Segment]:
 
 
 def behaviour_inputs(states, d_r, d_h, scales: tuple[float, float]) -> np.ndarray:
-    """f's input rows [state, d_r * return_scale, d_h * horizon_scale], one per state: the one
-    place they are built, for training and for acting alike. The scales bring the command to
-    roughly the range of the state (the protocol's 0.02)."""
+    """f's input rows [state, d_r * return_scale, d_h * horizon_scale], one per state: the one place they are built,
+    for training and acting alike. The scales bring the command to roughly the state's range (the protocol's 0.02)."""
     states = np.asarray(states, dtype=np.float64).reshape(len(d_r), -1)
     return np.column_stack([states, np.asarray(d_r) * scales[0], np.asarray(d_h) * scales[1]])
 
@@ -338,12 +315,9 @@ def training_table(
 
 
 def fit_table(model, X: np.ndarray, y: np.ndarray):
-    """UpdateBehaviorFunction of Algorithm 1 for a learner refit from scratch (every one but
-    the network, as in the authors' code): returns the fitted f.
-
-    Edge case: a table with a single action (possible early, with few episodes) cannot be fit
-    by every classifier (gradient boosting refuses it): a DummyClassifier that predicts it is returned.
-    """
+    """UpdateBehaviorFunction of Algorithm 1 for a learner refit from scratch (every one but the network, as in the
+    authors' code): returns the fitted f. Edge case: a table with a single action (possible early, with few episodes)
+    cannot be fit by every classifier (gradient boosting refuses it): a DummyClassifier that predicts it is returned."""
     if len(np.unique(y)) < 2:
         return DummyClassifier(strategy="most_frequent").fit(X, y)
     return model.fit(X, y)
@@ -369,12 +343,8 @@ DEFAULT_MAX_STEPS = 1000  # the step cap of an environment registered without a 
 
 
 def make_env(env_id: str, max_steps: int | None = None, render_mode: str | None = None) -> gym.Env:
-    """gym.make with the errors a user can cause turned into one-line messages.
-
-    Episodes end at the environment's own time limit, or at `max_steps` if given. An
-    environment registered without a time limit would run forever once the agent learns to
-    stay alive: it is capped at DEFAULT_MAX_STEPS, through Gymnasium's own max_episode_steps.
-    """
+    """gym.make with the errors a user can cause turned into one-line messages. Episodes end at the environment's time
+    limit or `max_steps`; without a limit (an agent that stays alive would run forever), at DEFAULT_MAX_STEPS."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # CartPole-v0 is "out of date"
@@ -398,10 +368,8 @@ def make_env(env_id: str, max_steps: int | None = None, render_mode: str | None 
             "space (e.g. CartPole-v1, Acrobot-v1, LunarLander-v3)"
         )
     if not env.observation_space.is_np_flattenable:
-        raise UdrlError(
-            f"{env_id} has {type(env.observation_space).__name__} observations; accepted: Box, Discrete, "
-            "and Tuple or Dict of them"
-        )
+        kind = type(env.observation_space).__name__
+        raise UdrlError(f"{env_id} has {kind} observations; accepted: Box, Discrete, and Tuple or Dict of them")
     return env
 
 
@@ -414,18 +382,16 @@ def make_envs(env_id: str, n: int, rng: np.random.Generator, max_steps: int | No
 
 
 def encode_state(space: gym.Space, obs) -> np.ndarray:
-    """An observation as a flat float vector, always a fresh copy (gymnasium.spaces.flatten):
-    Box -> flattened, Discrete -> one-hot, Tuple and Dict -> their parts', concatenated."""
+    """An observation as a flat float vector (gymnasium.spaces.flatten: Box -> flattened, Discrete -> one-hot, Tuple and
+    Dict -> their parts', concatenated), always a fresh copy: were it a view of an array the environment later
+    overwrites, every stored state would become the last one, and nothing would be learnt, without any error."""
     return np.asarray(gym.spaces.flatten(space, obs), dtype=np.float32)  # flatten makes a new array
 
 
 def greedy_actions(policy, X: np.ndarray) -> np.ndarray:
-    """argmax of f's probabilities, mapped through classes_ to actions.
-
-    predict_proba's columns follow `classes_`, the actions seen in training: if action 1 never
-    occurred, column 1 is action 2, and reading the column index as the action would silently shift
-    every action after the missing one. Without probabilities, a classifier acts by its predict.
-    """
+    """argmax of f's probabilities, mapped through classes_ to actions. predict_proba's columns follow `classes_`, the
+    actions seen in training: if action 1 never occurred, column 1 is action 2, and reading the column index as the
+    action would silently shift every action after the missing one. Without probabilities, f acts by its predict."""
     if not hasattr(policy, "predict_proba"):  # RidgeClassifier, LinearSVC: the argmax of their own scores
         return policy.predict(X)
     p = policy.predict_proba(X)  # before classes_: an unfitted f raises NotFittedError here
@@ -433,12 +399,9 @@ def greedy_actions(policy, X: np.ndarray) -> np.ndarray:
 
 
 def sampled_actions(policy, X: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """One action per row drawn from f's probabilities, mapped through classes_ (the
-    exploration of the authors' network: no epsilon, the policy's own uncertainty explores).
-
-    Inverse-CDF sampling: the first column whose running sum passes a uniform draw. Rounding
-    can leave the last running sum a hair below 1; a draw above it takes the last column.
-    """
+    """One action per row drawn from f's probabilities (one rng.random each), mapped through classes_: the authors'
+    network explores so, by its own uncertainty, without epsilon. Inverse-CDF: the first column whose running sum passes
+    the draw (rounding can leave the last sum a hair below 1: a draw above it takes the last column)."""
     p = policy.predict_proba(X)
     u = rng.random(len(p))[:, None]
     column = np.minimum((np.cumsum(p, axis=1) < u).sum(axis=1), p.shape[1] - 1)
@@ -464,11 +427,9 @@ def one_command(command: tuple[float, float], n: int) -> tuple[np.ndarray, np.nd
 
 
 def next_actions(policy, running: list, obs: list, commands, epsilon: float, rng, scales, sample: bool, watch) -> dict:
-    """One step's choice of action in collect_episodes: {i: f's action} for the running episodes i that ask f, and
-    all of them in ONE call (once per environment would cost len(running) times as much: for a forest, a call costs
-    milliseconds whatever the batch); an episode left out acts at random. Epsilon-greedy: each running episode explores
-    with probability epsilon (one rng.random each, with policy None too: then none asks f), the others ask f for its
-    most probable action. With `sample` every one asks f and draws from its probabilities (sampled_actions' draws)."""
+    """One step's actions in collect_episodes: {i: f's action} for the running episodes i that ask f, in ONE call (a
+    forest's call costs milliseconds whatever the batch); the others act at random. Epsilon-greedy: one rng.random per
+    running episode (policy None too), those under epsilon explore; with `sample`, all draw from f's probabilities."""
     if policy is not None and sample:
         asked = running
     else:
@@ -486,21 +447,17 @@ def collect_episodes(
     envs, policy, commands, epsilon: float, rng: np.random.Generator, *, scales=None, sample=False, watch=None
 ) -> tuple[list[Episode], int]:
     """CollectEpisode(d_r, d_h) of Algorithm 1 for len(envs) episodes at once, in lockstep: each environment plays one
-    episode, episode i starting with d_r[i] and d_h[i] of `commands`, two arrays (see sample_commands, one_command).
-    At each step f chooses for every running episode at once (next_actions: epsilon-greedy, or with `sample=True` drawn
-    from f's probabilities, epsilon unused). `policy=None` acts at random (the warm-up; `commands` may then be None).
-    `scales` are the command's (Settings.scales, needed with a policy); `watch` adds up the time acting and in the
-    environment. Draws from rng: a reset seed per environment (integers), then at each step next_actions' draws.
-
-    `policy` is anything with predict_proba and classes_ (or predict). With Settings.acting 'model', train passes the
-    fitted f itself: step into an action in a debugger and you are in scikit-learn. By default ('fast') it passes
-    acting_policy's equivalent (section 6), which computes the same probabilities faster: the same curve (test_udrl.py
-    checks it per learner).
+    episode, the i-th starting with d_r[i] and d_h[i] of `commands`, two arrays (sample_commands, one_command), and f
+    acts for all the running ones at once (next_actions: epsilon-greedy, or with `sample` drawn from f's probabilities).
+    `policy` is anything with predict_proba and classes_ (or predict): f, or its faster equivalent (acting_policy);
+    `policy=None` acts at random (the warm-up; `commands` may then be None). `scales`: the command's (Settings.scales,
+    needed with a policy); `watch` adds up the time acting and in the environment. Draws from rng: a reset seed per
+    environment (integers), then at each step next_actions' draws.
 
     After each step the command is updated as in the paper: d_r <- d_r - r (the return still to collect) and d_h <-
-    max(d_h - 1, 1) (the horizon never reaches zero, so a late episode still asks for "the rest in one step"). An
-    episode ends when the environment says terminated or truncated (time limit); it is not reset, so no step of a next
-    episode leaks in. Returns the episodes, in the order of envs, and the number of environment steps taken."""
+    max(d_h - 1, 1) (never zero: a late episode still asks for "the rest in one step"). An episode ends when the
+    environment says terminated or truncated (time limit), and is not reset: no step of a next episode leaks in. Returns
+    the episodes, in the order of envs, and the number of environment steps taken."""
     if policy is not None and scales is None:
         raise TypeError("collect_episodes: give scales=(return_scale, horizon_scale), as f was trained with")
     n, watch = len(envs), watch or Stopwatch()
@@ -525,8 +482,7 @@ def collect_episodes(
                 obs[i] = encode_state(envs[i].observation_space, next_obs)
                 if not (terminated or truncated):
                     still_running.append(i)
-            steps += len(running)
-            running = still_running
+            steps, running = steps + len(running), still_running
     arrays = zip(states, actions, rewards, strict=True)
     return [Episode(np.array(s, dtype=np.float32), np.array(a), np.array(r)) for s, a, r in arrays], steps
 
@@ -537,14 +493,12 @@ def collect_episodes(
 
 
 class Learner(NamedTuple):
-    """A registered behaviour function. `make()` gives an unfitted classifier with scikit-learn's
-    API; `about` is its line in --help; `incremental`: refit anew each iteration (fit_table), or
-    kept and stepped on (minibatch_steps); `defaults`: its values for settings left at None."""
+    """A registered behaviour function."""
 
-    make: object
-    about: str
-    incremental: bool = False
-    defaults: dict | None = None
+    make: object  # make() gives an unfitted classifier with scikit-learn's API
+    about: str  # its line in --help
+    incremental: bool = False  # kept and stepped on (minibatch_steps), or refit anew each iteration (fit_table)
+    defaults: dict | None = None  # its values for settings left at None
 
 
 class Registry(dict):
@@ -558,10 +512,9 @@ class Registry(dict):
             self[name] = learner
 
 
-# The paper's learners that scikit-learn has, with its defaults, as in the paper (100 trees,
-# k = 5). The other two, the network (nn) and SAMME.R AdaBoost (removed from scikit-learn), are
-# udrl's own classes; each is added where it is written, as your own can be (see the README):
-#     udrl.LEARNERS["tree"] = (DecisionTreeClassifier, "a single decision tree")
+# The paper's learners that scikit-learn has, with its defaults, as in the paper (100 trees, k = 5). The other two, the
+# network (nn) and SAMME.R AdaBoost (removed from scikit-learn), are udrl's own classes; each is added where it is
+# written, as your own can be (see the README): udrl.LEARNERS["tree"] = (DecisionTreeClassifier, "a single tree")
 LEARNERS = Registry(rf=Learner(RandomForestClassifier, "random forest"))
 LEARNERS["et"] = Learner(ExtraTreesClassifier, "extremely randomized trees (extra-trees)")
 LEARNERS["gb"] = Learner(GradientBoostingClassifier, "gradient boosting, the paper's 'XGBoost' (alias: xgboost)")
@@ -584,19 +537,17 @@ def learner_name(name: str) -> str:
 
 
 def new_learner(name: str, n_actions: int, random_state: int):
-    """A fresh, unfitted behaviour function: the registry's factory called without arguments, then given
-    `random_state` and `n_actions` where it has such parameters (its get_params). KNN has no random_state (it is
-    deterministic). "XGBoost" in the paper is scikit-learn's GradientBoostingClassifier, not the xgboost package."""
+    """A fresh, unfitted behaviour function: the registry's factory, given `random_state` and `n_actions` where it has
+    them (get_params; not KNN). The paper's "XGBoost" is GradientBoostingClassifier, not the xgboost package."""
     model = LEARNERS[name].make()
     wanted = {"random_state": random_state, "n_actions": n_actions}
     return model.set_params(**{key: value for key, value in wanted.items() if key in model.get_params()})
 
 
 def resolved(settings: Settings) -> Settings:
-    """The settings a run uses (a copy): checked, the learner's name as registered, and each
-    setting left at None given its value: 50 warm-up episodes and epsilon-greedy exploration,
-    or the learner's own (the network: 260 and 'sample', as the authors' code; the paper's text
-    says epsilon-greedy for all). A learner without predict_proba cannot sample: refused."""
+    """The settings a run uses (a copy): checked, the learner's name as registered, and each setting left at None given
+    its value: 50 warm-up episodes and epsilon-greedy exploration, or the learner's own (the network: 260 and 'sample',
+    the authors'; the paper's text says epsilon-greedy for all). A learner without predict_proba cannot sample."""
     s = settings.check()
     name = learner_name(s.learner)
     learner = LEARNERS[name]
@@ -610,8 +561,7 @@ def resolved(settings: Settings) -> Settings:
     return s
 
 
-# What acts for a fitted f, by its class: f itself, unless a faster object with the same
-# probabilities is registered here (udrl's, for forests, AdaBoost and the network).
+# What acts for a fitted f, by its class: f, unless a faster one with the same probabilities is registered here.
 FASTER_POLICIES = {}
 
 
@@ -629,27 +579,18 @@ def acting_policy(model, acting: str = "fast"):
 
 @dataclass
 class Agent:
-    """A behaviour function and how it was made: what `train` fills in and `save_agent` keeps. One made by hand (for
-    evaluate, explain, distill): Agent(settings, model=f, policy=acting_policy(f), buffer=a ReplayBuffer of episodes).
+    """A behaviour function and how it was made: what `train` fills in and `save_agent` keeps. One made by hand
+    (evaluate, explain, distill): Agent(settings, model=f, policy=acting_policy(f), buffer=a ReplayBuffer)."""
 
-    settings: as given, the learner's name as registered (resolved(settings): the values used)
-    model:    the fitted behaviour function (scikit-learn API), None before the first fit
-    policy:   what acts: acting_policy(model, settings.acting)
-    history:  one dict per iteration (see CURVE_COLUMNS)
-    episode_commands: the starting command (d_r, d_h) of every exploratory episode, in order
-    buffer:   the replay buffer as training left it, for inspection (agent.buffer.best(5))
-    table:    the last refit's table and random_state (X, y, r): the agent file keeps it, and f is refit from it
-    """
-
-    settings: Settings
-    model: object = None
-    policy: object = None
-    history: list = field(default_factory=list)
-    episode_commands: list = field(default_factory=list)
-    seconds: dict = field(default_factory=dict)
+    settings: Settings  # as given, the learner's name as registered (resolved(settings): the values used)
+    model: object = None  # the fitted behaviour function (scikit-learn API), None before the first fit
+    policy: object = None  # what acts: acting_policy(model, settings.acting)
+    history: list = field(default_factory=list)  # one dict per iteration (see CURVE_COLUMNS)
+    episode_commands: list = field(default_factory=list)  # the starting (d_r, d_h) of every exploratory episode
+    seconds: dict = field(default_factory=dict)  # training's, per activity (Stopwatch)
     env_steps: int = 0
-    buffer: ReplayBuffer | None = None
-    table: tuple | None = None
+    buffer: ReplayBuffer | None = None  # the replay buffer as training left it, to inspect (agent.buffer.best(5))
+    table: tuple | None = None  # the last refit's (X, y, random_state): the agent file keeps it, and f is refit from it
 
     def __post_init__(self):  # xgboost -> gb, RF -> rf: the name save_agent writes and load_agent looks up in LEARNERS
         self.settings = dataclasses.replace(self.settings, learner=learner_name(self.settings.learner))
@@ -659,9 +600,8 @@ CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "de
 
 
 def refit(model, s: Settings, episodes: list[Episode], n_actions: int, rng: np.random.Generator) -> tuple:
-    """UpdateBehaviorFunction of Algorithm 1, once: returns f and its table (X, y, random_state). A learner refit from
-    scratch is made anew, its random_state drawn first (one rng.integers), and fitted on a training_table (its draws);
-    an incremental f, `model`, is stepped on instead (minibatch_steps' draws; no table: None)."""
+    """UpdateBehaviorFunction of Algorithm 1, once: f and its table (X, y, random_state). f is made anew, its
+    random_state drawn first (one rng.integers), and fit on a training_table; an incremental f is stepped on."""
     if LEARNERS[s.learner].incremental:
         return minibatch_steps(model, episodes, s.nn_steps, s.nn_batch, s.scales, rng), None
     seed = int(rng.integers(2**31))
@@ -670,24 +610,19 @@ def refit(model, s: Settings, episodes: list[Episode], n_actions: int, rng: np.r
 
 
 def train(agent: Agent, progress=None) -> Agent:
-    """Algorithm 1: warm-up, then `iterations` times: refit f, sample commands, collect. Fills in agent.model,
-    agent.policy, agent.table and agent.history as it goes, so an interrupted run (Ctrl-C) holds all learnt so far;
-    `progress(agent)` is called after each iteration.
+    """Algorithm 1: warm-up, then `iterations` times: refit f, sample commands, collect. Fills in agent.model, policy,
+    table and history as it goes (interrupted, Ctrl-C, it holds all learnt so far); calls `progress(agent)` after each.
 
-    Each exploratory episode gets its own command (settings.commands == 'episode'), as in the authors' code. Departure:
-    their code samples each command from a buffer that already holds the episodes before it; here an iteration's
-    episodes run in lockstep (collect_episodes), so all their commands come from the buffer as the iteration starts: one
-    d_h (the best episodes' mean length), a d_r each. With 'iteration', one command is shared by all. scikit-learn's
-    check of a learner's parameters at every fit is skipped for the paper's six (valid, and ~10% of a gb, adaboost or
-    knn refit); any other keeps it, and its messages.
+    Departure: the authors' code samples each command from a buffer that already holds the episodes before it; here an
+    iteration's episodes run in lockstep, so their commands come from the buffer as the iteration starts: one d_h (the
+    best episodes' mean length), a d_r each ('iteration': one command for all). scikit-learn's check of a learner's
+    parameters is skipped for the paper's six (valid; ~10% of a gb, adaboost or knn refit); others keep its messages.
 
     Draws from rng = default_rng(seed), in this order (a loop that draws the same gets the same curve):
     make_envs(episodes_per_iter), kept for every iteration, then make_envs(warm_up); the warm-up's collect_episodes;
     first_seed = rng.integers(2**31), drawn for every learner (results/ was made so), an incremental f's random_state;
-    then per iteration refit (a refit f's random_state, the same draw, and training_table; or minibatch_steps),
-    sample_commands, collect_episodes. n_actions: the env's action_space.n; return_mean: the mean of the iteration's
-    episodes' total_return. With acting 'fast', acting_policy(f) acts: the same numbers.
-    """
+    then per iteration: refit, sample_commands, collect_episodes. n_actions: the env's action_space.n; return_mean: the
+    mean total_return of the iteration's episodes. With acting 'fast', acting_policy(f) acts: the same numbers."""
     s = resolved(agent.settings)
     rng, watch, start = np.random.default_rng(s.seed), Stopwatch(), time.perf_counter()
     agent.seconds = watch.seconds
@@ -714,8 +649,7 @@ def train(agent: Agent, progress=None) -> Agent:
             )
             agent.env_steps += steps
             buffer.add(*episodes)
-            # an iteration's commands and its curve row are kept together, once its episodes are
-            # done: interrupted halfway, commands.csv and curve.csv describe the same iterations
+            # its commands and curve row kept together, its episodes done: commands.csv and curve.csv always agree
             agent.episode_commands += list(zip(d_r.tolist(), d_h.tolist(), strict=True))
             returns = [e.total_return for e in episodes]
             desired = float(d_r[0] if shared else np.mean(d_r))  # [0]: exact; d_h: one for all
@@ -737,12 +671,8 @@ def fixed_command(env_id: str) -> bool:
 
 
 def cut(values: np.ndarray) -> np.ndarray:
-    """Values cut toward zero to whole numbers, as the authors' script does (`astype(int)`).
-
-    Edge case: below 10 in magnitude they are cut to two significant digits instead. Where an
-    episode's return is small (FrozenLake's lies in [0, 1]) whole numbers would turn every
-    d_r the agent was asked for into 0, a command it never saw.
-    """
+    """Values cut toward zero to whole numbers, as the authors' script does (`astype(int)`). Edge case: |value| < 10 is
+    cut to two significant digits (FrozenLake's returns, in [0, 1], would all be 0: a command the agent never saw)."""
     v = np.asarray(values, dtype=np.float64)
     step = np.minimum(1.0, 10.0 ** (np.floor(np.log10(np.maximum(np.abs(v), 1e-9))) - 1))
     return np.round(np.trunc(np.round(v / step, 6)) * step, 9)
@@ -755,18 +685,10 @@ def most_common(values: np.ndarray) -> float:
 
 
 def evaluation_command(agent: Agent) -> tuple[float, float]:
-    """The fixed command (d_r, d_h) of the final evaluation (paper Table 3).
-
-    CartPole: (max steps, max steps), the most the environment can give (200 for v0).
-    Otherwise, from the starting commands of the last exploratory episodes, so that the agent
-    is asked for something it was asked for in training:
-      'script' (default): the rule of the authors' inference script, which produced the paper's
-          Table 3: over the last 100 iterations' episodes (1,500), the most common d_r and,
-          separately, the most common d_h, each cut to a whole number (see `cut`);
-      'text':   the paper's text: the most common command (d_r, d_h), rounded, of the last 100
-          episodes; ties go to the most recent.
-    settings.eval_command, if set, overrides both.
-    """
+    """The fixed command (d_r, d_h) of the final evaluation (paper Table 3): settings.eval_command if set; on CartPole
+    (max steps, max steps), 200 for v0; else one asked in training, by eval_rule: 'script' (the authors' inference
+    script, behind Table 3), the most common d_r and, apart, d_h of the last 100 iterations' episodes, each cut (`cut`);
+    'text' (the paper's text), the most common command, rounded, of the last 100 episodes, the latest on a tie."""
     s = agent.settings
     if s.eval_command is not None:
         return tuple(float(v) for v in s.eval_command)
@@ -778,8 +700,7 @@ def evaluation_command(agent: Agent) -> tuple[float, float]:
         return most_common(cut(recent[:, 0])), most_common(cut(recent[:, 1]))
     recent = [(round(d_r), round(d_h)) for d_r, d_h in agent.episode_commands[-100:]]
     counts = collections.Counter(recent)
-    best = max(counts.values())
-    latest = next(c for c in reversed(recent) if counts[c] == best)
+    latest = max(reversed(recent), key=counts.__getitem__)  # max keeps the first it meets: the latest on a tie
     return float(latest[0]), float(latest[1])
 
 
