@@ -729,9 +729,6 @@ def evaluation_seed(settings: Settings) -> int:
 # 9. The network: the `nn` behaviour function
 # =========================================================================================
 
-# The algorithm ends above. What follows: the paper's two learners that scikit-learn lacks (the network, SAMME.R
-# AdaBoost), faster acting for tree ensembles, then the tooling: importance, rules, saving, runs, grid, command line.
-
 
 @functools.cache  # imported once; each later call, in the acting loop too, is a lookup
 def imported_torch():
@@ -745,9 +742,8 @@ def imported_torch():
 
 
 def checked_table(model, X, y, reset: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """A training table checked as scikit-learn's classifiers check theirs (its 1.6 validate_data, written out for the
-    older releases udrl supports): X numbers, 2-d, finite, dense and not empty, y class labels, one per row; a mistake
-    is a ValueError that says what. `reset` (a fresh fit) records X's n_features_in_; otherwise X must have it."""
+    """A training table checked as scikit-learn checks one (its 1.6 validate_data, written out for older releases): X
+    numbers, 2-d, finite, dense, not empty, y a label per row, else a ValueError; `reset` records n_features_in_."""
     X, y = check_X_y(X, y)
     check_classification_targets(y)
     if reset:
@@ -766,23 +762,20 @@ def checked_inputs(model, X) -> np.ndarray:
 
 
 class TorchBehaviour(ClassifierMixin, BaseEstimator):
-    """The `nn` behaviour function, a scikit-learn classifier (fit, partial_fit, predict_proba). Not refit from
-    scratch: each `partial_fit(X, y)` (what UDRL's loop calls: minibatch_steps) takes ONE Adam step (lr 1e-3,
-    cross-entropy on the logits; the authors' code softmaxes twice) on the minibatch, so the weights carry over.
-
-    Its classes are learnt from y (or partial_fit's first `classes`), unless `n_actions` is given, as UDRL gives it:
-    then classes_ is every action 0 .. n_actions - 1, seen in y or not, one output each. The last two inputs are the
-    command (d_r, d_h). `fit`, for scikit-learn's tools, starts a fresh network and makes `max_iter` passes over X in
-    minibatches of `batch_size`."""
+    """The `nn` behaviour function, a scikit-learn classifier (fit, partial_fit, predict_proba), not refit from scratch:
+    each `partial_fit(X, y)` (minibatch_steps calls it) takes ONE Adam step (lr 1e-3, cross-entropy on the logits; the
+    authors' code softmaxes twice) on the minibatch, the weights carried over. Its classes are learnt from y (or
+    partial_fit's first `classes`) unless `n_actions` is given, as UDRL gives it: then classes_ is every action 0 ..
+    n_actions - 1, seen in y or not, one output each. The last two inputs are the command (d_r, d_h). `fit`, for
+    scikit-learn's tools, starts a fresh network and makes `max_iter` passes over X in minibatches of `batch_size`."""
 
     def __init__(self, n_actions=None, lr=1e-3, max_iter=100, batch_size=256, random_state=0):
         self.n_actions, self.lr, self.max_iter = n_actions, lr, max_iter
         self.batch_size, self.random_state = batch_size, random_state
 
     def partial_fit(self, X, y, classes=None) -> TorchBehaviour:
-        """One Adam step on the minibatch X, y (the first call makes the network). Edge case, for speed: scikit-learn's
-        checks of a table cost a third of a step. A table that cannot fail them, as udrl makes it (plain_table), skips
-        them after the first call; any other goes through them (checked_table) and gets their messages."""
+        """One Adam step on the minibatch (the first call makes the network). Edge case, for speed: tables that cannot
+        fail scikit-learn's checks (plain_table), a third of a step, skip them after the first call."""
         first = not hasattr(self, "net_")
         if first or not self.plain_table(X, y):
             X, y = checked_table(self, X, y, reset=first)
@@ -808,10 +801,9 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         return shapes and bool(np.isfinite(X).all())
 
     def make_network(self) -> None:
-        """The authors' network and its Adam, for n_features_in_ inputs and one output per class: a sigmoid embedding of
-        the state times one of the command (the last two inputs; Srivastava et al. 2019's multiplicative interaction),
-        then three 64-unit ReLU layers and one logit per action; with two inputs or fewer (no UDRL table) the state's
-        alone. Its weights are drawn from torch's random numbers as they stand (partial_fit seeds them first)."""
+        """The authors' network and its Adam: a sigmoid embedding of the state times one of the command (the last two
+        inputs; Srivastava et al. 2019's multiplicative interaction), three 64-unit ReLU layers, a logit per class (two
+        inputs or fewer: the state's alone); weights as torch's random numbers stand (partial_fit seeds them)."""
         torch = imported_torch()
         nn = torch.nn
         n_command = 2 if self.n_features_in_ > 2 else 0
@@ -883,7 +875,6 @@ LEARNERS["nn"] = Learner(
     incremental=True,
     defaults={"warm_up": 260, "exploration": "sample"},  # the authors' code: see Settings, resolved
 )
-# what acts: its classes and its probabilities, without predict_proba's checks
 FASTER_POLICIES[TorchBehaviour] = lambda f: SimpleNamespace(classes_=f.classes_, predict_proba=f.probabilities)
 
 
@@ -893,14 +884,12 @@ FASTER_POLICIES[TorchBehaviour] = lambda f: SimpleNamespace(classes_=f.classes_,
 
 
 class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
-    """AdaBoost as the paper ran it: SAMME.R (Zhu et al. 2009, Algorithm 4) on decision stumps. The authors'
-    scikit-learn (1.5.2) boosted with SAMME.R by default; 1.6 removed it, and SAMME (`adaboost-samme`) learns far less
-    on Acrobot-v1 (results/README.md). This is 1.5.2's arithmetic, step for step: the same probabilities.
-
-    SAMME.R boosts on each stump's class probabilities p(k | x), not its votes. Round m fits a stump to the weighted
-    rows; its contribution at x is h_m(x)_k = (K - 1) (log p_k - mean_j log p_j), and f's score, the mean of the h_m,
-    gives probabilities by a softmax. A row's weight is then multiplied by exp(-lr (K - 1) / K * sum_k y_k log p_k(x)),
-    y coding its class as 1 and the others as -1 / (K - 1): rows the stump found unlikely weigh more next round."""
+    """AdaBoost as the paper ran it: SAMME.R (Zhu et al. 2009, Algorithm 4) on decision stumps, the default of the
+    authors' scikit-learn (1.5.2); 1.6 removed it, and SAMME (`adaboost-samme`) learns far less on Acrobot-v1
+    (results/README.md). This is 1.5.2's arithmetic. SAMME.R boosts on the stumps' class probabilities p(k | x), not
+    votes: round m fits a stump to the weighted rows, contributing h_m(x)_k = (K - 1) (log p_k - mean_j log p_j); the
+    mean of the h_m, f's score, gives probabilities by a softmax. A row's weight is then multiplied by exp(-lr (K - 1) /
+    K * sum_k y_k log p_k(x)), y coding its class as 1, others as -1 / (K - 1): rows it found unlikely weigh more."""
 
     def __init__(self, n_estimators: int = 50, learning_rate: float = 1.0, random_state=None):
         self.n_estimators, self.learning_rate, self.random_state = n_estimators, learning_rate, random_state
@@ -983,16 +972,13 @@ LEARNERS["adaboost-samme"] = Learner(samme_adaboost, "scikit-learn's AdaBoost (S
 
 
 class FlatForest:
-    """A fitted random forest or extra-trees, flattened into NumPy arrays for fast acting. scikit-learn's
-    `predict_proba` makes a Python call per tree, milliseconds for 100 trees however few rows: inside the episode loop
-    that dwarfs the simulator. Here all at once.
-
-    A fitted tree (`tree_`) stores node i as a split, "go left if x[feature[i]] <= threshold[i], else right", with
-    children children_left[i] and children_right[i], or as a leaf (children -1) whose value[i] holds the class fractions
-    of the training samples that ended there. The trees' nodes are concatenated into one array per field, node numbers
-    shifted by where each tree starts, a leaf its own children. Then one step moves every (row, tree) pair one level
-    down at once, a pair at a leaf staying put; after max_depth steps all are at their leaves. The forest's probability
-    is the mean of the trees' leaf values, in scikit-learn's order: equal to its own, not merely close."""
+    """A fitted random forest or extra-trees as flat NumPy arrays, to act fast: scikit-learn's `predict_proba` makes a
+    Python call per tree (milliseconds for 100 trees however few rows: in the episode loop, more than the simulator). A
+    tree (`tree_`) stores node i as a split, "go left if x[feature[i]] <= threshold[i], else right", to children_left[i]
+    or children_right[i], or as a leaf (children -1) whose value[i] holds the class fractions of the training samples
+    that ended there. The trees' nodes are concatenated into one array per field, numbers shifted by where each tree
+    starts, a leaf its own children; each step moves every (row, tree) pair a level down, a pair at a leaf staying put.
+    The mean of the leaves' values, in scikit-learn's order, is the forest's own probability, not merely close."""
 
     def __init__(self, forest):
         trees = [estimator.tree_ for estimator in forest.estimators_]
@@ -1034,9 +1020,8 @@ class FlatForest:
 
 
 class FlatAdaBoost(FlatForest):
-    """A fitted AdaBoost (SAMME) on the same flat arrays (its trees, stumps or deeper). Each tree votes with
-    its weight w for its leaf's class and -w / (K - 1) for the others; the votes over the total weight go
-    through SAMME.R's softmax (Zhu et al. 2009, eq. 15) as scikit-learn does: the same probabilities."""
+    """A fitted AdaBoost (SAMME), flattened: each tree votes its weight w for its leaf's class, -w / (K - 1) for the
+    others; the votes over the total weight go through SAMME.R's softmax (Zhu et al. 2009, eq. 15): the same numbers."""
 
     def __init__(self, model: AdaBoostClassifier):
         super().__init__(model)
@@ -1082,8 +1067,6 @@ FASTER_POLICIES.update(TREE_ENSEMBLES)
 # 12. Why did it act, and does it obey?
 # =========================================================================================
 
-# Every file udrl writes goes through write_files (or write_atomically, for one).
-
 
 def csv_text(header: list[str], rows) -> str:
     """A CSV file's text: the header, then the rows."""
@@ -1098,16 +1081,15 @@ def read_json(path: Path):
 
 
 def write_atomically(path: Path, data: str | bytes) -> None:
-    """Write a temporary file, then rename it: a reader (or a resumed grid) never sees half a file."""
+    """One file through write_files, as every file udrl writes: a reader (or a resumed grid) never sees half of it."""
     write_files({path: data})
 
 
 def write_files(files: dict) -> None:
-    """Write each file (path -> text or bytes) under a fresh temporary name beside it (created anew, so never through a
-    link already there), flushed to the disk, then rename them one by one, in order. No reader sees half a file, two
-    writers never share a temporary file; a crash between two renames can leave some files new and the rest old, so
-    the last (a run's result.json) is what marks the set done. Edge case, a full disk: every temporary file is removed,
-    the files they were to replace are left as they were, and the user gets one line that names the file (UdrlError)."""
+    """Write each file (path -> text or bytes) under a fresh temporary name beside it (created anew: never through a
+    link there), flushed to the disk, then rename them in order: no reader sees half a file, two writers never collide.
+    A crash between renames can leave some files new, so the last (a run's result.json) marks the set done. Edge case, a
+    full disk: the temporary files are removed, the old files kept, one line names the file (UdrlError)."""
     temporaries = {}
     try:
         for path, data in files.items():
@@ -1169,10 +1151,9 @@ def ensemble_trees(model) -> list:
 
 
 def path_drops(tree, X: np.ndarray) -> np.ndarray:
-    """Per row of X, the impurity drops along its decision path in one tree, (rows, features): each split node n on the
-    row's path credits its feature with impurity(n) - impurity(c), c the child the row enters; a leaf credits nothing.
-    As a product: decision_path(X) is the 0/1 matrix "row visits node"; `credit` puts, at each non-root node c, the
-    drop from c's parent in the column of the parent's split feature."""
+    """Per row of X, the impurity drops along its decision path in one tree, (rows, features): each split n on the path
+    credits its feature with impurity(n) - impurity(c), c the child the row enters; as a product of decision_path(X),
+    "row visits node", and `credit`: at each non-root node, the drop from its parent, in the parent's feature."""
     t = tree.tree_
     splits = np.flatnonzero(t.children_left != -1)
     parent = np.full(t.node_count, -1)
@@ -1184,14 +1165,11 @@ def path_drops(tree, X: np.ndarray) -> np.ndarray:
 
 
 def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-state feature importance of a tree ensemble: which inputs f used for each row of X. Returned: the mean and
-    standard deviation over its trees (ensemble_trees) of the row's path drops (path_drops), each (rows, features).
-
-    Averaged over a tree's own training samples, weighted as the tree saw them, the path drops are exactly that tree's
-    mean decrease in impurity (scikit-learn's feature_importances_ before normalisation): this is MDI "for one state".
-    Drops can be negative: a child can be less pure than its parent. The paper (Figures 4-6) sums the drops over trees:
-    the same ranking. The impurity is, for gradient boosting, the regression trees' MSE of the gradients; for AdaBoost,
-    the stumps' Gini."""
+    """Per-state feature importance of a tree ensemble, which inputs f used for each row of X: the mean and standard
+    deviation over its trees (ensemble_trees) of the row's path drops (path_drops), each (rows, features). Averaged over
+    a tree's training samples, weighted as it saw them, they are its mean decrease in impurity (feature_importances_
+    unnormalised): MDI "for one state". Drops can be negative (a child less pure than its parent). The paper (Figures
+    4-6) sums them over trees: the same ranking. Impurity: gradient boosting's MSE of the gradients, AdaBoost's Gini."""
     drops = np.stack([path_drops(tree, X) for tree in ensemble_trees(model)])
     return drops.mean(axis=0), drops.std(axis=0)
 
@@ -1202,9 +1180,8 @@ def returns_to_go(episode: Episode) -> np.ndarray:
 
 
 def held_out_table(agent: Agent, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """A UDRL table that f was not trained on: fresh epsilon-greedy episodes with the evaluation command, every trailing
-    segment of each (state, return-to-go, steps-to-go) labelled with the action taken. Epsilon-greedy for every learner,
-    nn included, so that every learner's importances are measured on the same kind of table."""
+    """A UDRL table f was not trained on: every trailing segment (state, return-to-go, steps-to-go; the action taken) of
+    fresh epsilon-greedy episodes with the evaluation command, nn's too: all learners on one kind of table."""
     found = greedy_episodes(agent, evaluation_command(agent), episodes, seed, epsilon=agent.settings.epsilon)
     rows = [Segment(e.states[t], g, len(e) - t, e.actions[t]) for e in found for t, g in enumerate(returns_to_go(e))]
     return behaviour_table(rows, agent.settings.scales)
@@ -1230,10 +1207,9 @@ def command_sweep(agent: Agent, returns, horizon, episodes: int = 20, seed: int 
 
 
 def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray]:
-    """The commands obedience is measured with: n desired returns spread evenly from the 5th to the 95th percentile of
-    the returns to go at the steps of the agent's buffer (f's own training rows' d_r), each with the median steps left
-    at the nearest 5% of those steps by return to go. So it means the same on every environment: commands in the range
-    f learnt from, with the horizons such returns took (CartPole: the return itself; Acrobot: its negative)."""
+    """The commands obedience is measured with: n desired returns evenly from the 5th to the 95th percentile of the
+    returns to go in the agent's buffer (f's training d_r), each with the median steps left at the nearest 5% of them by
+    return to go: commands in the range f learnt from, with the horizons such returns took, on any environment."""
     to_go = [returns_to_go(e) for e in agent.buffer.episodes]
     R, H = np.concatenate(to_go), np.concatenate([np.arange(len(r), 0, -1) for r in to_go]).astype(float)
     returns = np.linspace(*np.percentile(R, [5, 95]), n)
@@ -1250,9 +1226,8 @@ def obedience_error(agent: Agent, commands, episodes: int = 20, seed: int = 0) -
 
 
 def explain(agent: Agent, out: Path) -> str:
-    """--explain: play one greedy evaluation episode and write, for each step, the state, the action and each input's
-    per-state importance to out/importance.csv (tree ensembles), and each input's permutation importance to
-    out/permutation.csv (every learner). Returns the global rankings, for a person to read."""
+    """--explain: each step of a greedy evaluation episode, its state, action and inputs' per-state importance, to
+    out/importance.csv (trees); each input's permutation importance to out/permutation.csv. Returns the rankings."""
     s, command = agent.settings, evaluation_command(agent)
     (episode,) = greedy_episodes(agent, command, 1, evaluation_seed(s) + 1)  # episodes apart from the evaluation's
     X = episode_inputs(episode, command, s.scales)
@@ -1300,20 +1275,18 @@ def teacher_actions(agent: Agent, X: np.ndarray) -> np.ndarray:
 
 
 def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: int = 20, seed: int = 0):
-    """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger); any learner will do.
+    """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger); any learner will do. Round 0
+    lets the agent play `episodes_per_round` greedy episodes; then each round fits a tree on every state seen so far,
+    labelled with the agent's greedy action there, and the tree plays as many episodes, whose states the agent labels:
+    DAgger (Ross et al. 2011) teaches a student what to do in the states it reaches, not only in the teacher's. Half the
+    episodes use the evaluation command, half the (d_r, d_h) of a trailing segment of a random buffered episode: the
+    command is part of what the tree learns (an agent without a buffer gets the evaluation one).
 
-    Round 0 lets the agent play `episodes_per_round` greedy episodes. Then each round fits a tree on every state seen so
-    far, labelled with the agent's greedy action there; the tree plays as many episodes itself, and the agent labels the
-    states it visited. So DAgger (Ross et al. 2011) teaches a student what to do in the states it reaches itself, not
-    only in the teacher's. Half the episodes are played with the evaluation command, half with commands from the
-    agent's training, the (d_r, d_h) of a trailing segment of a random episode in its buffer: the command is part of
-    what the tree learns (an agent without a buffer, a hand-written policy, gets the evaluation command throughout).
-
-    Returned is the round's tree whose own evaluation-command episodes scored best, as VIPER chooses (Bastani et al.
-    2018); on a tie, the later one, which learnt from more states. These episodes are seeded by `seed`, not as the final
-    evaluation (the agent's seed + 1): the choice is not made on the episodes it is measured on. The trees are
-    unweighted (VIPER weights states by Q-values; UDRL has none), fitted on unscaled inputs: the thresholds read in the
-    environment's units, the command in reward and steps. Act with it through rules_agent(tree, agent)."""
+    Returned: the round's tree whose own evaluation-command episodes scored best, as VIPER chooses (Bastani et al.
+    2018), the later on a tie (it learnt from more states); these episodes are seeded by `seed`, not as the final
+    evaluation (seed + 1): the choice is not made on the episodes it is measured on. The trees are unweighted (VIPER
+    weights states by Q-values; UDRL has none) and read unscaled inputs: thresholds in the environment's units, the
+    command in reward and steps. Act with it through rules_agent(tree, agent)."""
     rng, s, n = np.random.default_rng(seed), agent.settings, episodes_per_round
     envs = make_envs(s.env, n, rng, s.max_steps)
     n_eval = math.ceil(n / 2) if agent.buffer is not None and len(agent.buffer) else n  # with the evaluation command
@@ -1343,9 +1316,8 @@ def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: i
 
 
 def merged_rules(tree) -> tuple:
-    """A fitted decision tree as nested rules: ("leaf", action: its training labels' majority, as predict) or ("split",
-    feature, threshold, below, above), below meaning x[feature] <= threshold. A split whose two sides end in the same
-    action becomes that leaf (from the leaves up): no decision changes, and a depth-3 tree reads as its few rules."""
+    """A fitted decision tree as nested rules: ("leaf", action, as predict) or ("split", feature, threshold, below,
+    above), below: x[feature] <= threshold. A split whose sides end in one action is that leaf (same decisions)."""
     t = tree.tree_
 
     def node(i):
@@ -1452,12 +1424,11 @@ RULES_TOLERANCE = 0.05  # rules "keep" the agent's return and obedience within 5
 
 
 def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0, **distilling) -> tuple[list, list]:
-    """Distil the agent at each depth and measure the rules. Each is played greedily with the agent's evaluation command
-    and episode seeds (`episodes`, default eval_episodes), so its return compares like with like with the agent's. Its
-    agreement with the agent is measured on the states the rules visit and on those the agent visits. Its obedience
-    error is the agent's yardstick (obedience_error, 20 episodes for each of obedience_commands, or `episodes` if fewer,
-    the same for the rules and for the agent; an agent without a buffer has none: NaN). Returns one row per depth
-    (RULES_COLUMNS) and the trees. `distilling` goes to distill (rounds, episodes_per_round)."""
+    """Distil the agent at each depth and measure the rules, played greedily with the agent's evaluation command and
+    episode seeds (`episodes`, default eval_episodes): their return, their agreement with the agent on the states they
+    visit and on the agent's, their obedience error, the agent's yardstick (obedience_error, 20 episodes per
+    obedience_commands, or `episodes` if fewer, for both; NaN without a buffer). Returns one row per depth
+    (RULES_COLUMNS), and the trees; `distilling` goes to distill."""
     s, command, n = agent.settings, evaluation_command(agent), episodes or agent.settings.eval_episodes
     agents_own = greedy_episodes(agent, command, n, evaluation_seed(s))
     on_agents = np.concatenate([episode_inputs(e, command, UNSCALED) for e in agents_own])
@@ -1494,9 +1465,8 @@ def keeps_command(row: dict) -> bool:
 
 
 def chosen_index(rows: list[dict]) -> int:
-    """The index in `rows` (rules_table's) of the smallest depth whose rules keep both the
-    agent's return and its obedience (keeps_return and keeps_command). If none does, the best
-    there is: of the depths that keep the return the one that obeys best, else the largest."""
+    """The index in `rows` (rules_table's) of the smallest depth whose rules keep the agent's return and its obedience
+    (keeps_return, keeps_command); if none, of those that keep the return, the one that obeys best; else the largest."""
     by_depth = [int(k) for k in np.argsort([r["depth"] for r in rows])]
     for k in by_depth:
         if keeps_return(rows[k]) and keeps_command(rows[k]):
@@ -1510,16 +1480,15 @@ def rules_summary(agent: Agent, tree, row: dict) -> str:
     s, rules = agent.settings, merged_rules(tree)
     head = f"{s.env} / {s.learner} / seed {s.seed} as a tree of depth {row['depth']} ({row['leaves']} leaves, "
     head += f"{len(rule_paths(rules))} after merging): return {row['return_mean']:.2f} +- {row['return_std']:.2f} "
-    head += f"(the agent: {row['agent_return_mean']:.2f}); "
-    head += f"takes the agent's action in {100 * row['agreement_on_rules_states']:.1f}% of its own states "
-    head += f"and {100 * row['agreement_on_agent_states']:.1f}% of the agent's"
+    on_own, on_agents = 100 * row["agreement_on_rules_states"], 100 * row["agreement_on_agent_states"]  # percent
+    head += f"(the agent: {row['agent_return_mean']:.2f}); takes the agent's action in {on_own:.1f}% of its own states "
+    head += f"and {on_agents:.1f}% of the agent's"
     if not math.isnan(row["agent_obedience_error"]):
         head += f"; asked for other returns, misses by {row['obedience_error']:.1f} on average "
         head += f"(the agent: {row['agent_obedience_error']:.1f})"
     if row["return_mean"] > row["agent_return_mean"]:
-        slips = 100 - 100 * row["agreement_on_agent_states"]
         head += "\nthe rules return more than their agent: a leaf acts the same way on every state in it, and "
-        head += f"the agent's slips are where the two disagree ({slips:.1f}% of its states)"
+        head += f"the agent's slips are where the two disagree ({100 - on_agents:.1f}% of its states)"
     if not (keeps_return(row) and keeps_command(row)):
         head += f"\nno depth keeps both the agent's return and its obedience (within {RULES_TOLERANCE:.0%}): "
         head += "these rules come nearest"
