@@ -2936,3 +2936,25 @@ def test_benchmark_rules_distilled_from_rf_on_cartpole_and_acrobot():
             f"obedience error {chosen['obedience_error']:.1f} (agent {chosen['agent_obedience_error']:.1f}), "
             f"keeps both: {udrl.keeps_return(chosen) and udrl.keeps_command(chosen)}"
         )
+
+
+# --- Sections 1-13 shorter, with the same behaviour ---------------------------------------
+
+
+def test_an_agent_names_its_learner_as_registered_when_made_and_keeps_the_settings_left_at_none():
+    agent = udrl.Agent(udrl.Settings(learner="XGBoost"))
+    assert agent.settings.learner == "gb" and agent.settings.warm_up is None and agent.settings.exploration is None
+    assert dataclasses.replace(agent, model=None).settings == agent.settings
+    with pytest.raises(udrl.UdrlError, match="unknown learner 'svm'"):
+        udrl.Agent(udrl.Settings(learner="svm"))
+
+
+def test_a_buffer_given_episodes_together_keeps_what_it_keeps_given_them_one_by_one():
+    rng = np.random.default_rng(0)
+    episodes = [episode(rng.integers(0, 3, size=int(rng.integers(1, 6))).tolist()) for _ in range(40)]
+    one_by_one, together = udrl.ReplayBuffer(7), udrl.ReplayBuffer(7)
+    for e in episodes:
+        one_by_one.add(e)
+    together.add(*episodes[:15])
+    together.add(*episodes[15:])
+    assert [id(e) for e in together.episodes] == [id(e) for e in one_by_one.episodes]
