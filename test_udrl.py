@@ -2936,3 +2936,101 @@ def test_benchmark_rules_distilled_from_rf_on_cartpole_and_acrobot():
             f"obedience error {chosen['obedience_error']:.1f} (agent {chosen['agent_obedience_error']:.1f}), "
             f"keeps both: {udrl.keeps_return(chosen) and udrl.keeps_command(chosen)}"
         )
+
+
+# --- Where does it fail: the start map ----------------------------------------------------
+
+
+def constant_agent(env_id: str, action: int) -> "udrl.Agent":
+    """An agent that takes `action` whatever it sees: a tree fitted on one row (it reads unscaled inputs, as rules).
+    Its episodes end at 60 steps (max_steps): Acrobot's time limit comes soon."""
+    n_inputs = gym.spaces.flatdim(udrl.make_env(env_id).observation_space) + 2
+    tree = DecisionTreeClassifier().fit(np.zeros((1, n_inputs)), [action])
+    settings = udrl.Settings(env=env_id, eval_command=(-60.0, 60.0), return_scale=1.0, horizon_scale=1.0, max_steps=60)
+    return udrl.Agent(settings, model=tree, policy=tree)
+
+
+@pytest.mark.parametrize(("env_id", "failure"), [("CartPole-v0", "pole angle"), ("Acrobot-v1", "limit")])
+def test_start_map_of_a_constant_policy_fails_from_every_start_and_its_printed_counts_are_the_csvs_rows(
+    env_id, failure, tmp_path, monkeypatch
+):
+    monkeypatch.setattr(udrl, "MAP_POINTS", 2)  # 2 ** 4 = 16 starts a box
+    agent = constant_agent(env_id, 0)  # CartPole: always push left; Acrobot: always torque -1
+    lines = udrl.map_and_report(agent, agent.model, tmp_path, quiet=True)  # the same tree mapped as "its rules" too
+    with (tmp_path / "map.csv").open(encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    success = "limit" if env_id.startswith("CartPole") else "line"
+    assert {r["ended"] for r in rows} == {failure} and len(rows) == 2 * 2 * 16
+    for line in lines[:-1]:  # "reset box (+-0.05 each input), the agent: 0 of 16 starts reach the limit (failed: ...)"
+        box, policy, reached, total = re.fullmatch(
+            r"(.+) \(.+\), (.+): (\d+) of (\d+) starts reach the \w+.*", line
+        ).groups()
+        mine = [r for r in rows if (r["box"], r["policy"]) == (box, policy)]
+        assert int(total) == len(mine) == 16 and int(reached) == sum(r["ended"] == success for r in mine) == 0
+        assert f"(failed: {failure} 16)" in line
+    assert {(r["box"], r["policy"]) for r in rows} == {
+        (b, p) for b in ("reset box", "4x box") for p in ("the agent", "the depth-0 rules")
+    }
+    from PIL import Image
+
+    assert Image.open(tmp_path / "map.png").size == (1280, 720)  # two policies side by side, on a slide
+
+
+@pytest.mark.parametrize("name", ["CartPole-v0-rf-seed42", "Acrobot-v1-rf-seed44"])
+def test_a_start_equal_to_resets_state_plays_the_agents_own_episode_from_that_reset_step_for_step(name):
+    agent = udrl.load_agent(HERE / "results" / "agents" / name / "agent.zip", quiet=True)
+    env_id = agent.settings.env
+    rng = np.random.default_rng(3)  # greedy_episodes(seed=3): make_envs draws one integer, then the reset's seed
+    rng.integers(2**31)
+    seed = int(rng.integers(2**31))
+    (own,) = udrl.greedy_episodes(agent, udrl.evaluation_command(agent), 1, seed=3)
+    env = udrl.make_env(env_id)
+    observation, _ = env.reset(seed=seed)
+    state = env.unwrapped.state.astype(np.float64)
+    starts, episodes, ended = udrl.start_map(agent, (state, state + 0.01), 2)  # the grid's first start: the state
+    assert np.array_equal(starts[0], state) and np.array_equal(episodes[0].states[0], observation)
+    for key in ("states", "actions", "rewards"):
+        assert np.array_equal(getattr(episodes[0], key), getattr(own, key))
+    ends = ["limit"] if len(own) == gym.spec(env_id).max_episode_steps else ["pole angle", "cart position", "line"]
+    assert ended[0] in ends
+
+
+def test_the_maps_figure_fits_a_slide_1280_px_wide_with_no_text_under_12_pt():
+    from matplotlib.text import Text
+
+    agent, box = constant_agent("CartPole-v0", 1), (np.full(4, -0.05), np.full(4, 0.05))
+    maps = {("reset box", "the agent"): udrl.start_map(agent, box, 2)}
+    fig = udrl.map_figure("CartPole-v0", maps, 200)
+    assert fig.get_figwidth() * fig.dpi <= 1280 and fig.get_figheight() * fig.dpi <= 720
+    sizes = [t.get_fontsize() for t in fig.findobj(Text) if t.get_text()]
+    assert len(sizes) > 10 and min(sizes) >= 12
+
+
+def test_map_refuses_an_environment_whose_start_state_cannot_be_set_in_one_line_before_training(capsys):
+    assert udrl.main(["--env", "LunarLander-v3", "--map"]) == 2
+    said = capsys.readouterr().err
+    assert said.count("\n") == 1 and "LunarLander-v3's start state cannot be set" in said
+    with pytest.raises(udrl.UdrlError, match="start state cannot be set"):
+        udrl.start_map(udrl.Agent(udrl.Settings(env="MountainCar-v0")), (np.zeros(2), np.ones(2)), 2)
+    assert udrl.main(["--load", str(COMMITTED_AGENTS[0]), str(COMMITTED_AGENTS[1]), "--map"]) == 2
+    assert udrl.main(["--seeds", "2", "--map", "--out", "unused"]) == 2
+    assert "--map inspect one agent" in capsys.readouterr().err.split("\n")[0]
+
+
+def test_map_with_load_and_rules_maps_the_chosen_rules_beside_the_agent_and_a_run_maps_its_agent(
+    tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setattr(udrl, "MAP_POINTS", 2)
+    rules = constant_agent("CartPole-v0", 1).model  # as if --rules chose it: distilling is tested in its own tests
+    monkeypatch.setattr(udrl, "distill_and_report", lambda agent, depths, out, quiet: ([], rules))
+    path = HERE / "results" / "agents" / "CartPole-v0-rf-seed42" / "agent.zip"
+    argv = ["--load", str(path), "--eval-episodes", "2", "--rules", "2", "--map", "--out", str(tmp_path / "load")]
+    assert udrl.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "4x box (+-0.2 each input), the depth-0 rules: 0 of 16 starts reach the limit" in printed
+    with (tmp_path / "load" / "map.csv").open(encoding="utf-8") as f:
+        assert {r["policy"] for r in csv.DictReader(f)} == {"the agent", "the depth-0 rules"}
+    udrl.run_one(tiny(iterations=1, eval_episodes=1), None, quiet=False, mapped=True)  # without --out: no files
+    printed = capsys.readouterr().out
+    assert "reset box (+-0.05 each input), the agent: " in printed and "rules" not in printed.split("reset box")[-1]
+    assert "mapped 2 x 16 starts in " in printed and "wrote" not in printed

@@ -25,6 +25,7 @@ The module reads in the order of the paper's Algorithm 1 (Appendix), then what s
    11. Acting faster                 forests' probabilities without a Python call per tree
    12. Why did it act?               per-state importance, and does the agent obey its command
    13. The policy in a few rules     any agent distilled into one small decision tree (DAgger)
+   14. Where does it fail            the agent and its rules played from every start of a grid (--map)
    14. Saving and loading            one file per trained agent
    15. One run, start to finish      train, evaluate, report, write the run's files
    16. The comparison               the paper's grid, and the authors' cross-evaluation (Table 4)
@@ -1611,9 +1612,9 @@ def rules_summary(agent: Agent, tree, row: dict) -> str:
     return f"{head}\n{rules_text(rules, names, actions)}\nthe command enters through: {enters}"
 
 
-def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> list[dict]:
+def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> tuple[list[dict], object]:
     """--rules: distil at each depth; print the rules of the smallest depth that keeps the agent's return and its
-    obedience (chosen_index), then one line per depth; with `out`, written to out/rules.txt and out/rules.csv."""
+    obedience (chosen_index), then one line per depth; with `out`, out/rules.txt and .csv. Returns rows, chosen tree."""
     rows, trees = rules_table(agent, depths)
     k = chosen_index(rows)
     text = rules_summary(agent, trees[k], rows[k])
@@ -1626,7 +1627,119 @@ def distill_and_report(agent: Agent, depths, out: Path | None, quiet: bool) -> l
         write_atomically(out / "rules.csv", csv_text(RULES_COLUMNS, ([r[c] for c in RULES_COLUMNS] for r in rows)))
     if not quiet:
         print(text + "\n\n" + "\n".join(line.format(**r) for r in rows))
-    return rows
+    return rows, trees[k]
+
+
+# =========================================================================================
+# 14. Where does it fail: the start map
+# =========================================================================================
+
+START_STATES = {  # set through unwrapped.state: its inputs, reset's box (+- each), the two inputs mapped, a good end
+    "CartPole": (("x", "x_dot", "theta", "theta_dot"), 0.05, (2, 3), "limit"),
+    "Acrobot": (("theta1", "theta2", "theta1_dot", "theta2_dot"), 0.1, (0, 1), "line"),
+}
+MAP_POINTS = 5  # --map's grid: this many values of each input, 5 ** 4 = 625 starts a box
+
+
+def start_state(env_id: str) -> tuple:
+    """START_STATES' entry for env_id, or UdrlError: no other environment's start state can be set so."""
+    if env_id.split("-")[0] not in START_STATES:
+        raise UdrlError(f"--map: {env_id}'s start state cannot be set (CartPole's and Acrobot's can: unwrapped.state)")
+    return START_STATES[env_id.split("-")[0]]
+
+
+class StartAt(gym.Wrapper):
+    """The environment, put by each reset into the start state `start` (its unwrapped.state, of the dtype reset gave
+    it), observed as documented (no public call recomputes an observation: reset's options bound all four inputs alike,
+    Acrobot's _get_ob is private). `ended`: CartPole's "pole angle" or "cart position", Acrobot's "line", or "limit"."""
+
+    def __init__(self, env: gym.Env, start: np.ndarray):
+        super().__init__(env)
+        self.start, self.ended, self.cartpole = start, None, start_state(env.spec.id)[3] == "limit"
+
+    def reset(self, **kwargs):
+        info, env = self.env.reset(**kwargs)[1], self.unwrapped
+        s = env.state = np.asarray(self.start, dtype=env.state.dtype)
+        angles = [f(angle) for angle in s[:2] for f in (np.cos, np.sin)]  # Acrobot's: cos and sin of each angle
+        return np.array(s if self.cartpole else [*angles, *s[2:]], dtype=np.float32), info  # CartPole's: the state
+
+    def step(self, action):
+        found, env = self.env.step(action), self.unwrapped
+        if found[2] and self.cartpole:  # it fails at one of its two limits
+            self.ended = "cart position" if abs(env.state[0]) > env.x_threshold else "pole angle"
+        elif found[2] or found[3]:
+            self.ended = "line" if found[2] else "limit"
+        return found
+
+
+def start_map(agent: Agent, box, points: int) -> tuple[np.ndarray, list[Episode], list[str]]:
+    """Where does the policy fail? The agent (or rules_agent(tree, agent)) played greedily with its evaluation command
+    from every start of a regular grid over `box`, (low, high): `points` values of each input, evenly from low to high;
+    all in lockstep, one batched call per step (collect_episodes; each start replaces the state that the reset seed it
+    draws from default_rng(0) gave). Returns the starts (a row each), their episodes and what ended each (StartAt)."""
+    s, axes = agent.settings, [np.linspace(low, high, points) for low, high in zip(*box, strict=True)]
+    start_state(s.env)
+    starts, rng = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes)), np.random.default_rng(0)
+    envs = [StartAt(env, x) for env, x in zip(make_envs(s.env, len(starts), rng, s.max_steps), starts, strict=True)]
+    command = one_command(evaluation_command(agent), len(envs))
+    found, _ = collect_episodes(envs, agent.policy, command, 0.0, rng, scales=s.scales)
+    for env in envs:
+        env.close()
+    return starts, found, [env.ended for env in envs]
+
+
+def map_figure(env_id: str, maps: dict, limit: int):
+    """map.png: a panel per box (rows) and policy (columns) of `maps` ((box, policy) -> start_map's, box by box), over
+    the two inputs START_STATES maps; a cell's colour: its worst episode's length (the lowest return over the other two
+    inputs), its number: how many of its starts fail. For a slide of 1280 x 720 px: 640 x 360 a panel, text >= 12 pt."""
+    import matplotlib.figure  # a bare Figure: no pyplot
+    import matplotlib.patheffects
+
+    names, _, (i, j), success = start_state(env_id)
+    n_boxes, n_policies = (len(set(keys)) for keys in zip(*maps, strict=True))
+    others = " and ".join(name for k, name in enumerate(names) if k not in (i, j))
+    outline = [matplotlib.patheffects.withStroke(linewidth=3, foreground="black")]  # white digits on any colour
+    with matplotlib.rc_context({"font.size": 13, "axes.titlesize": 13}):
+        fig = matplotlib.figure.Figure(figsize=(6.4 * n_policies, 3.6 * n_boxes), dpi=100, layout="constrained")
+        axes = fig.subplots(n_boxes, n_policies, squeeze=False)
+        for ax, ((box, policy), (starts, episodes, ended)) in zip(axes.flat, maps.items(), strict=True):
+            xs, ys, returns = np.unique(starts[:, i]), np.unique(starts[:, j]), [e.total_return for e in episodes]
+            cells = np.array([[np.flatnonzero((starts[:, i] == x) & (starts[:, j] == y)) for x in xs] for y in ys])
+            worst = np.array([[min(cell, key=returns.__getitem__) for cell in row] for row in cells])  # rows: y
+            image = ax.pcolormesh(xs, ys, np.array([len(e) for e in episodes])[worst], vmin=0, vmax=limit)
+            for (y, x), n in np.ndenumerate((np.array(ended) != success)[cells].sum(axis=2)):
+                ax.text(xs[x], ys[y], n or "", ha="center", va="center", color="white", path_effects=outline)
+            title = f"{policy}, {box}: {ended.count(success)} of {len(ended)} reach the {success}"
+            ax.set(xlabel=names[i], ylabel=names[j], title=title)
+        label = f"{env_id}: steps of each cell's worst start\nover {others}; its number: of its starts, those failed"
+        fig.colorbar(image, ax=axes, label=label)
+        fig.draw_without_rendering()  # every text made now, at these sizes
+    return fig
+
+
+def map_and_report(agent: Agent, tree, out: Path | None, quiet: bool) -> list[str]:
+    """--map: the agent, and `tree`'s rules if given (those --rules chose), mapped over the reset box and one 4x wider
+    (start_map); prints a line per box and policy and the seconds taken, unless `quiet`; with `out`, out/map.csv (a row
+    per start and policy) and out/map.png (map_figure). Returns the lines."""
+    s, started, maps, lines, policies = agent.settings, time.perf_counter(), {}, [], {"the agent": agent}
+    names, width, _, success = start_state(s.env)
+    policies |= {f"the depth-{tree.get_depth()} rules": rules_agent(tree, agent)} if tree is not None else {}
+    for box_name, w in (("reset box", width), ("4x box", 4 * width)):
+        for name, policy in policies.items():
+            starts, _, ended = maps[box_name, name] = start_map(policy, (np.full(4, -w), np.full(4, w)), MAP_POINTS)
+            failed = ", ".join(f"{why} {n}" for why, n in collections.Counter(ended).items() if why != success)
+            lines.append(f"{box_name} (+-{w:g} each input), {name}: {ended.count(success)} of {len(starts)} starts")
+            lines[-1] += f" reach the {success}" + f" (failed: {failed})" * bool(failed)
+    lines.append(f"mapped {len(maps)} x {len(starts)} starts in {time.perf_counter() - started:.1f} s")
+    if out is not None:
+        rows = [[*k, *x, e.total_return, len(e), y] for k, m in maps.items() for x, e, y in zip(*m, strict=True)]
+        png, header = io.BytesIO(), ["box", "policy", *names, "return", "length", "ended"]
+        map_figure(s.env, maps, s.max_steps or gym.spec(s.env).max_episode_steps).savefig(png, format="png")
+        write_files({out / "map.csv": csv_text(header, rows), out / "map.png": png.getvalue()})
+        lines[-1] += f"; wrote {out}/map.csv and map.png"
+    if not quiet:
+        print("\n".join(lines), flush=True)
+    return lines
 
 
 # =========================================================================================
@@ -2065,12 +2178,12 @@ def named_as_registered(settings: Settings) -> Settings:
 
 
 def run_one(
-    settings: Settings, out: Path | None, quiet: bool, save_model: bool = True, explained=False, rules=None
+    settings: Settings, out: Path | None, quiet: bool, save_model=True, explained=False, rules=None, mapped=False
 ) -> dict:
     """Train, evaluate and report one (env, learner, seed); with `out`, write its files (see write_run; if `explained`,
-    the importances: see explain; with `rules`, a list of depths, the rules: see distill_and_report). Returns the
-    result. Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`, the files so far are written
-    (a finished training's agent too) and named, then the interrupt goes on."""
+    the importances: see explain; with `rules`, a list of depths, the rules: see distill_and_report; `mapped`: see
+    map_and_report). Returns the result. Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`,
+    the files so far are written (a finished training's agent too) and named, then the interrupt goes on."""
     out = None if out is None else Path(out)  # a str will do
     if explained and out is None:
         raise UdrlError("explaining writes importance.csv and permutation.csv: give `out`, a folder for them")
@@ -2102,7 +2215,7 @@ def run_one(
         print(report(result), flush=True)  # before the files: a full disk still shows what the run found
     if out is not None:
         write_run(agent, out, result, save_model)
-    return report_and_inspect(result, agent, out, explained, quiet, rules)
+    return report_and_inspect(result, agent, out, explained, quiet, rules, mapped)
 
 
 def evaluate_saved(path: Path | str, grader: Settings, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> tuple:
@@ -2174,15 +2287,17 @@ def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, li
     return 2 if any(r["refused"] for r in rows) else 0
 
 
-def report_and_inspect(result: dict, agent: Agent, out: Path | None, explained: bool, quiet: bool, rules=None) -> dict:
+def report_and_inspect(result: dict, agent: Agent, out, explained: bool, quiet: bool, rules=None, mapped=False) -> dict:
     """What follows an evaluation and its report: if `explained`, explain the agent into out (see explain); with
-    `rules` (depths), distil it (see distill_and_report). Returns the result."""
+    `rules` (depths), distil it (see distill_and_report); if `mapped`, map it and those rules (map_and_report)."""
     say = print if not quiet else lambda *args, **kwargs: None  # print, or nothing when quiet
     if explained:
         say(explain(agent, out))
     if rules:
         say(f"distilling into trees of depth {', '.join(map(str, rules))} ...", file=sys.stderr, flush=True)
-        distill_and_report(agent, rules, out, quiet)
+        tree = distill_and_report(agent, rules, out, quiet)[1]
+    if mapped:
+        map_and_report(agent, tree if rules else None, out, quiet)
     return result
 
 
@@ -2745,6 +2860,12 @@ def build_parser() -> argparse.ArgumentParser:
     rules = "distil the agent into a decision tree per depth (e.g. 1,2,3,4); print the rules of the smallest that keeps"
     rules += " its return (within 5%%) and obedience (error <= agent's + 5%% of it); with --out, DIR/rules.txt, .csv"
     parser.add_argument("--rules", type=depths, metavar="DEPTH[,DEPTH...]", help=rules)
+    where = "from which starts does it fail? The agent (and the rules --rules chose) played from a grid of 625 starts "
+    where += (
+        "over the reset box and over one 4x wider (CartPole, Acrobot); with --out, DIR/map.csv and map.png. A grid "
+    )
+    where += "is evidence, not a proof: a failing start can lie between its points"
+    parser.add_argument("--map", action="store_true", help=where)
     grid_about = "Several --env or --learner values, 'all' learners, or --seeds run every combination, each in "
     grid_about += "DIR/<env>/<learner>/seed<k>/, then write DIR/summary.csv, summary.md, <env>.csv, <env>.png."
     grid = parser.add_argument_group("the comparison grid", grid_about)
@@ -2782,10 +2903,12 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.explain and args.out is None:
             raise UdrlError("--explain needs --out DIR for its importance.csv and permutation.csv")
+        if args.map and args.load is None:
+            start_state(args.env[0])  # an environment whose start state cannot be set: refused before training
         if args.out is not None:
             check_out(args.out)
         if args.load is not None:
-            kept = ("eval_command", "eval_episodes", "eval_rule", "seed", "load", "out", "explain", "quiet", "rules")
+            kept = "eval_command eval_episodes eval_rule seed load out explain quiet rules map".split()
             changed = [k for k, v in vars(args).items() if v != parser.get_default(k) and k != "max_agent_mb"]
             given = ["--" + k.replace("_", "-") for k in changed if k not in kept]  # would change the agent
             if given:
@@ -2793,8 +2916,8 @@ def main(argv: list[str] | None = None) -> int:
             own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule)
             grader = Settings(**own, eval_command=args.eval_command).check()
             if len(args.load) > 1 or args.load[0].is_dir():
-                if args.explain or args.rules:
-                    raise UdrlError("--explain and --rules inspect one agent: give --load one file")
+                if args.explain or args.rules or args.map:
+                    raise UdrlError("--explain, --rules and --map inspect one agent: give --load one file")
                 found = [f for p in args.load for f in (sorted(p.rglob("*.zip")) if p.is_dir() else [p])]
                 if not found:
                     raise UdrlError(f"--load: no agent files (*.zip) in {', '.join(map(str, args.load))}")
@@ -2804,7 +2927,7 @@ def main(argv: list[str] | None = None) -> int:
             agent, result = evaluate_saved(args.load[0], grader, args.quiet, args.max_agent_mb)
             if args.out is not None:
                 write_atomically(args.out / "result.json", json.dumps(result, indent=1) + "\n")
-            report_and_inspect(result, agent, args.out, args.explain, args.quiet, args.rules)
+            report_and_inspect(result, agent, args.out, args.explain, args.quiet, args.rules, args.map)
             return 0
         every = any(name.lower() == "all" for name in args.learner)
         if every and len(args.learner) > 1:
@@ -2818,12 +2941,13 @@ def main(argv: list[str] | None = None) -> int:
             if args.scheduler is not None or args.jobs > 1:
                 flag = "--scheduler sends" if args.scheduler is not None else "--jobs runs"
                 raise UdrlError(f"{flag} a grid's runs side by side: give --seeds N (or several --env or --learner)")
-            run_one(settings, args.out, args.quiet, explained=args.explain, rules=args.rules)
+            run_one(settings, args.out, args.quiet, explained=args.explain, rules=args.rules, mapped=args.map)
             return 0
         if args.out is None:
             raise UdrlError("a grid (several envs, learners or --seeds) needs --out DIR for its runs")
-        if args.explain:
-            raise UdrlError("--explain explains one run: give one --env and one --learner, without --seeds")
+        if args.explain or args.map:
+            flag = "--explain explains" if args.explain else "--map maps"
+            raise UdrlError(f"{flag} one run: give one --env and one --learner, without --seeds")
         seeds = range(settings.seed, settings.seed + (args.seeds or 1))
         run_grid(settings, args.env, learners, seeds, args.out, args.jobs, args.quiet, args.scheduler, args.rules)
     except UdrlError as e:
