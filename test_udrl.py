@@ -2944,7 +2944,8 @@ def test_benchmark_rules_distilled_from_rf_on_cartpole_and_acrobot():
 def constant_agent(env_id: str, action: int) -> "udrl.Agent":
     """An agent that takes `action` whatever it sees: a tree fitted on one row (it reads unscaled inputs, as rules).
     Its episodes end at 60 steps (max_steps): Acrobot's time limit comes soon."""
-    n_inputs = gym.spaces.flatdim(udrl.make_env(env_id).observation_space) + 2
+    with contextlib.closing(udrl.make_env(env_id)) as env:
+        n_inputs = gym.spaces.flatdim(env.observation_space) + 2
     tree = DecisionTreeClassifier().fit(np.zeros((1, n_inputs)), [action])
     settings = udrl.Settings(env=env_id, eval_command=(-60.0, 60.0), return_scale=1.0, horizon_scale=1.0, max_steps=60)
     return udrl.Agent(settings, model=tree, policy=tree)
@@ -2984,9 +2985,9 @@ def test_a_start_equal_to_resets_state_plays_the_agents_own_episode_from_that_re
     rng.integers(2**31)
     seed = int(rng.integers(2**31))
     (own,) = udrl.greedy_episodes(agent, udrl.evaluation_command(agent), 1, seed=3)
-    env = udrl.make_env(env_id)
-    observation, _ = env.reset(seed=seed)
-    state = env.unwrapped.state.astype(np.float64)
+    with contextlib.closing(udrl.make_env(env_id)) as env:
+        observation, _ = env.reset(seed=seed)
+        state = env.unwrapped.state.astype(np.float64)
     starts, episodes, ended = udrl.start_map(agent, (state, state + 0.01), 2)  # the grid's first start: the state
     assert np.array_equal(starts[0], state) and np.array_equal(episodes[0].states[0], observation)
     for key in ("states", "actions", "rewards"):
@@ -3006,15 +3007,16 @@ def test_the_maps_figure_fits_a_slide_1280_px_wide_with_no_text_under_12_pt():
     assert len(sizes) > 10 and min(sizes) >= 12
 
 
-def test_map_refuses_an_environment_whose_start_state_cannot_be_set_in_one_line_before_training(capsys):
+def test_map_refuses_an_environment_whose_start_state_cannot_be_set_in_one_line_before_training(tmp_path, capsys):
     assert udrl.main(["--env", "LunarLander-v3", "--map"]) == 2
     said = capsys.readouterr().err
     assert said.count("\n") == 1 and "LunarLander-v3's start state cannot be set" in said
     with pytest.raises(udrl.UdrlError, match="start state cannot be set"):
         udrl.start_map(udrl.Agent(udrl.Settings(env="MountainCar-v0")), (np.zeros(2), np.ones(2)), 2)
     assert udrl.main(["--load", str(COMMITTED_AGENTS[0]), str(COMMITTED_AGENTS[1]), "--map"]) == 2
-    assert udrl.main(["--seeds", "2", "--map", "--out", "unused"]) == 2
-    assert "--map inspect one agent" in capsys.readouterr().err.split("\n")[0]
+    assert udrl.main(["--seeds", "2", "--map", "--out", str(tmp_path)]) == 2
+    several, grid = capsys.readouterr().err.splitlines()
+    assert "--map inspect one agent: give --load one file" in several and "--map maps one run" in grid
 
 
 def test_map_with_load_and_rules_maps_the_chosen_rules_beside_the_agent_and_a_run_maps_its_agent(
