@@ -1646,11 +1646,9 @@ def save_agent(agent: Agent, path: Path | str) -> None:
 
 
 def agent_bytes(agent: Agent) -> bytes:
-    """The agent as a zip of JSON and .npy arrays, nothing that runs when read: agent.json (format, versions, settings,
-    history, commands, times), the buffer (buffer/*.npy, best episode first) and f as data: a refit learner's last table
-    (table/*.npy, as fit_table received it) and random_state, which load_agent fits again (the same f on the same
-    library versions), or the network's weights (not Adam's: it is not trained further). An incremental learner of your
-    own is saved without its f."""
+    """The agent as a zip of agent.json (format, versions, settings, history, commands, times), the buffer
+    (buffer/*.npy, best episode first) and f as data: a refit learner's last table and random_state (table/*.npy),
+    which load_agent fits again, or the network's weights (not Adam's). An incremental learner of yours: no f."""
     a, f, arrays = agent, agent.model, {}
     meta = dict(format=AGENT_FORMAT, versions=library_versions(), settings=dataclasses.asdict(a.settings))
     meta.update(history=a.history, commands=a.episode_commands, seconds=a.seconds, env_steps=a.env_steps)
@@ -1676,10 +1674,9 @@ def agent_bytes(agent: Agent) -> bytes:
 
 def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> Agent:
     """Read a file written by save_agent, as a file from anyone, and fit its f again. Nothing in it is imported or run:
-    all is checked first (agent_members, checked_meta, buffer_from, the table), the environment made without the
-    file's folder on sys.path; then the learner registered under its name is fitted on the table as train fitted it, or
-    the network given its weights. UdrlError, one line, for a file that is missing, not a file, malformed, larger than
-    a real agent of its settings or `limit_mb` inflated, or whose learner is not registered here. Under another
+    all is checked first (agent_members, checked_meta, buffer_from, the table; at most `limit_mb` inflated), the
+    environment made without the file's folder on sys.path; then the learner registered under its name is fitted on
+    the table as train fitted it, or the network given its weights. Any problem is one line (UdrlError). Under another
     scikit-learn the refit f may differ: a note says so, unless `quiet`."""
     path = Path(path)
 
@@ -1730,11 +1727,9 @@ def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LI
                 raise refused(f"its learner cannot be fitted on its table ({type(e).__name__}: {shown(e)})") from None
             agent.table = (X, y, fit["random_state"])
         agent.policy = acting_policy(agent.model, s.acting)
-    if fit and meta["versions"]["scikit-learn"] != sklearn.__version__ and not quiet:
-        saved = f"{shown(path, 200)} was saved with scikit-learn {meta['versions']['scikit-learn']}"
-        print(
-            f"note: {saved}, this is {sklearn.__version__}: its f is fitted again here and may differ", file=sys.stderr
-        )
+    if fit and (saved := meta["versions"]["scikit-learn"]) != sklearn.__version__ and not quiet:
+        changed = f"{shown(path, 200)} was saved with scikit-learn {saved}, this is {sklearn.__version__}"
+        print(f"note: {changed}: its f is fitted again here and may differ", file=sys.stderr)
     return agent
 
 
@@ -1761,11 +1756,10 @@ REMAKE = "make it again with the command that made it (the same seed makes the s
 
 
 def agent_members(path: Path, limit: int, refused) -> dict:
-    """An agent file's members (name -> bytes), read as a file from anyone may be: a regular file (a folder, device,
-    FIFO or socket is not read from), at most `limit` bytes, a zip from its first byte (no script or pickle in front),
-    its directory at most AGENT_MEMBERS entries (counted before zipfile parses it), each member a name save_agent
-    writes, once, stored or deflated (zipfile inflates other methods without bound), not encrypted, not a link, at most
-    `limit` bytes inflated together, and each read once and no further than its declared size (then its CRC checked)."""
+    """An agent file's members (name -> bytes), read as a file from anyone may be: each check below refuses before more
+    is read (a FIFO or a device opened but not read; the zip's directory counted before zipfile parses it; zipfile
+    inflates methods other than deflate without bound), and each member is read once, no further than its declared
+    size, and then its CRC checked. `limit`: the bytes read, and inflated, at most."""
     try:  # non-blocking: a FIFO opens at once, and is then refused unread
         handle = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
     except OSError as e:
@@ -1788,29 +1782,25 @@ def agent_members(path: Path, limit: int, refused) -> dict:
         raise refused(f"it is not a saved udrl agent (expected an {AGENT_FILE} written by --out)")
     if int.from_bytes(end[10:12], "little") > AGENT_MEMBERS or int.from_bytes(end[12:16], "little") > 2**16:
         raise refused("its zip directory is longer than an agent file's")
-    damaged = (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError, OSError, RuntimeError)
-    try:
+    try:  # a refusal below is a UdrlError, not one of these
         z = zipfile.ZipFile(io.BytesIO(data))
-    except damaged as e:
-        raise refused(f"it is a damaged zip ({type(e).__name__})") from None
-    infos, names = z.infolist(), z.namelist()
-    if {"model.skops", "model.pt", "buffer.npz"} & set(names):
-        raise refused(f"it was written by an older udrl (format 3); {REMAKE}")
-    if len(infos) > AGENT_MEMBERS or len(set(names)) < len(names):
-        raise refused("its zip directory is longer than an agent file's, or names a member twice")
-    if not all(re.fullmatch(MEMBER_NAME, name) for name in names):
-        raise refused(f"its members are not udrl's ({shown(', '.join(names))})")
-    for i in infos:  # a link (as unzip would make it) or a folder is no member save_agent writes
-        if i.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or i.flag_bits & 1:
-            raise refused(f"{i.filename} is encrypted or compressed as udrl does not (stored or deflated)")
-        if stat.S_IFMT(i.external_attr >> 16) not in (0, stat.S_IFREG):
-            raise refused(f"{i.filename} is a link or a folder, not a file's data")
-    sizes = {info.filename: info.file_size for info in infos}
-    if sum(sizes.values()) > limit or sizes.get("agent.json", 0) > limit // 8:
-        raise refused(f"its members add up to more than {most} inflated, agent.json to an eighth (--max-agent-mb)")
-    try:
+        infos, names = z.infolist(), z.namelist()
+        if {"model.skops", "model.pt", "buffer.npz"} & set(names):
+            raise refused(f"it was written by an older udrl (format 3); {REMAKE}")
+        if len(infos) > AGENT_MEMBERS or len(set(names)) < len(names):
+            raise refused("its zip directory is longer than an agent file's, or names a member twice")
+        if not all(re.fullmatch(MEMBER_NAME, name) for name in names):
+            raise refused(f"its members are not udrl's ({shown(', '.join(names))})")
+        for i in infos:  # a link (as unzip would make it) or a folder is no member save_agent writes
+            if i.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or i.flag_bits & 1:
+                raise refused(f"{i.filename} is encrypted or compressed as udrl does not (stored or deflated)")
+            if stat.S_IFMT(i.external_attr >> 16) not in (0, stat.S_IFREG):
+                raise refused(f"{i.filename} is a link or a folder, not a file's data")
+        sizes = {info.filename: info.file_size for info in infos}
+        if sum(sizes.values()) > limit or sizes.get("agent.json", 0) > limit // 8:
+            raise refused(f"its members add up to more than {most} inflated, agent.json to an eighth (--max-agent-mb)")
         return {info.filename: z.open(info).read(info.file_size) for info in infos}
-    except damaged as e:
+    except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, ValueError, OSError, RuntimeError) as e:
         raise refused(f"it is a damaged zip ({type(e).__name__})") from None
 
 
@@ -1824,9 +1814,8 @@ def json_number(text: str):
 
 def checked_meta(data: bytes | None, refused) -> dict:
     """agent.json, read and checked: the keys save_agent writes and only those, numbers finite and of their kind (a bool
-    is no number; see json_number; NaN refused), settings as a run checks them, an environment that Gymnasium has
-    registered (no "module:" prefix, which would import that module), versions that look like versions, one curve row
-    per iteration and episodes_per_iter commands per row, each finite with a horizon of 1 or more."""
+    is no number; see json_number), settings as a run checks them, an environment Gymnasium has registered (no
+    "module:" prefix: it would import that module), versions that look like versions, a curve row per iteration."""
     try:  # NaN and Infinity through json_number too: refused
         meta = json.loads(data, parse_constant=json_number, parse_int=json_number, parse_float=json_number)
     except (TypeError, ValueError, RecursionError):
@@ -1887,9 +1876,8 @@ def array_from(files: dict, name: str, kinds: str, shape: tuple, refused, dtype)
 
 
 def buffer_from(files: dict, settings: Settings, shape: tuple, refused) -> ReplayBuffer:
-    """The replay buffer again (None if the file has none), best episode first, checked against `shape`, (n_state,
-    n_actions, steps, episodes): at most `episodes` episodes of 1 to `steps` steps, states of n_state finite numbers,
-    the environment's actions, rewards of at most 1e9 in size."""
+    """The replay buffer again (None if the file has none), best episode first, checked against `shape` (n_state,
+    n_actions, steps, episodes): at most `episodes` episodes of 1 to `steps` steps, finite states, rewards up to 1e9."""
     n_state, n_actions, steps, episodes = shape
     if not any(name.startswith("buffer/") for name in files):
         return None
@@ -1910,7 +1898,7 @@ def buffer_from(files: dict, settings: Settings, shape: tuple, refused) -> Repla
 
 def network_from(network: dict, files: dict, n_inputs: int, n_actions: int, refused) -> TorchBehaviour:
     """The fitted network again, from its parameters (agent.json's "network") and its weights (network/*.npy), checked:
-    TorchBehaviour's parameters, n_inputs inputs, actions as classes, a finite array for every weight, of its shape."""
+    TorchBehaviour's parameters, n_inputs inputs, actions as classes, a finite array of its shape for every weight."""
     torch = imported_torch()
     try:
         params, classes = network["params"], network["classes"]
