@@ -35,14 +35,17 @@ from __future__ import annotations
 
 import argparse
 import collections
+import concurrent.futures
 import contextlib
 import csv
 import dataclasses
 import errno
 import functools
+import importlib.metadata
 import io
 import json
 import math
+import multiprocessing
 import os
 import platform
 import re
@@ -79,7 +82,7 @@ from sklearn.neighbors import KNeighborsClassifier
 from sklearn.tree import DecisionTreeClassifier
 from sklearn.utils.multiclass import check_classification_targets
 from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
-from threadpoolctl import threadpool_limits
+from threadpoolctl import threadpool_info, threadpool_limits
 
 
 class UdrlError(Exception):
@@ -1932,8 +1935,6 @@ def network_from(network: dict, files: dict, n_inputs: int, n_actions: int, refu
 
 def library_versions() -> dict:
     """Python's version and the libraries' (torch: None where it is not installed), without importing torch."""
-    import importlib.metadata
-
     found = {"numpy": np.__version__, "scikit-learn": sklearn.__version__, "torch": None, "gymnasium": gym.__version__}
     with contextlib.suppress(importlib.metadata.PackageNotFoundError):
         found["torch"] = importlib.metadata.version("torch")
@@ -1941,21 +1942,18 @@ def library_versions() -> dict:
 
 
 def machine() -> dict:
-    """What decides the vector kernels a run's numbers rest on, from the libraries' public APIs:
-    the SIMD extensions numpy found at run time beyond its baseline (show_config), torch's CPU
-    capability, and each BLAS library with its kernels' core type (threadpoolctl). Runs of
-    nn, gb and adaboost can differ between machines where these differ (see the README)."""
-    from threadpoolctl import threadpool_info
-
+    """What decides the vector kernels a run's numbers rest on, from the libraries' public APIs: numpy's SIMD
+    extensions (its baseline and those found at run time), torch's CPU capability, and each BLAS library with its
+    kernels' core type (threadpoolctl). Runs of nn, gb and adaboost can differ where these do (see the README)."""
     simd = np.show_config(mode="dicts")["SIMD Extensions"]
     try:
-        torch = imported_torch()
+        torch_cpu = imported_torch().backends.cpu.get_cpu_capability()
     except UdrlError:  # no PyTorch here
-        torch = None
+        torch_cpu = None
     libraries = [i for i in threadpool_info() if i["user_api"] == "blas"]
     blas = [f"{i['internal_api']} {i.get('architecture') or ''}".strip() for i in libraries]
     simd = [*simd.get("baseline", []), *simd.get("found", [])]
-    return {"numpy_simd": simd, "torch_cpu": torch and torch.backends.cpu.get_cpu_capability(), "blas": blas}
+    return {"numpy_simd": simd, "torch_cpu": torch_cpu, "blas": blas}
 
 
 def dispatch(result: dict) -> str | None:
@@ -1968,18 +1966,13 @@ def limit_threads() -> contextlib.ExitStack:
     """One thread for BLAS and OpenMP, torch's too (threadpoolctl limits those loaded, OMP_NUM_THREADS a torch imported
     later): for the rest of the process (a grid's worker), or as `with limit_threads():` until the block ends, when
     both are put back as they were (main does so: a script that calls it keeps its threads)."""
-    saved = os.environ.get("OMP_NUM_THREADS")
-
-    def put_back():
-        if saved is None:
-            os.environ.pop("OMP_NUM_THREADS", None)
-        else:
-            os.environ["OMP_NUM_THREADS"] = saved
-
+    saved, stack = os.environ.get("OMP_NUM_THREADS"), contextlib.ExitStack()
     os.environ["OMP_NUM_THREADS"] = "1"
-    stack = contextlib.ExitStack()
     stack.enter_context(threadpool_limits(1))
-    stack.callback(put_back)
+    if saved is None:
+        stack.callback(os.environ.pop, "OMP_NUM_THREADS", None)
+    else:
+        stack.callback(os.environ.update, OMP_NUM_THREADS=saved)
     return stack
 
 
@@ -1992,9 +1985,8 @@ class ProgressLine:
     """train's `progress`: prints `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`,
     rewritten in place on a terminal ("\\r" and padding: old Windows consoles print ANSI codes), else one line per 10%
     of the run (logs, notebooks). The rate and ETA are the pace of the last fifth of the iterations so far (at least 5).
-    Edge case: an iteration costs as long as its episodes, which grow as the agent learns (CartPole) or shrink
-    (Acrobot). Where the newer half of that fifth took 10% more (or fewer) steps than the older, no past pace tells the
-    rest, and the line says so: "ETA 2m36s or more (episodes are lengthening)"."""
+    Edge case: episodes grow as the agent learns (CartPole) or shrink (Acrobot), and an iteration's cost with them:
+    where the newer half of that fifth took 10% more (or fewer) steps, the line says so ("ETA 2m36s or more (...)")."""
 
     def __init__(self, stream=None):
         self.stream = stream  # None: sys.stderr as it is at each call (redirect_stderr sees it)
@@ -2027,17 +2019,16 @@ class ProgressLine:
 
 
 def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: bool = True) -> list[Path]:
-    """A run's files, as far as it got: curve.csv (one row per iteration), commands.csv (the
-    starting command of every exploratory episode, from which any evaluation rule can be
-    recomputed), agent.zip (once f is fitted) and result.json (once evaluated). Returns them."""
+    """A run's files, as far as it got: curve.csv (one row per iteration), commands.csv (the starting command of every
+    exploratory episode, from which any evaluation rule can be recomputed), agent.zip (once f is fitted) and
+    result.json (once evaluated). Returns them."""
     per_iteration = agent.settings.episodes_per_iter
     commands = ([k, k // per_iteration + 1, d_r, d_h] for k, (d_r, d_h) in enumerate(agent.episode_commands))
     files = {"curve.csv": csv_text(CURVE_COLUMNS, ([row[c] for c in CURVE_COLUMNS] for row in agent.history))}
     files["commands.csv"] = csv_text(["episode", "iteration", "desired_return", "desired_horizon"], commands)
     if result is not None:
         files["result.json"] = json.dumps(result, indent=1) + "\n"  # last: a run is done once it is there
-    saved = save_model and agent.model is not None
-    if saved:
+    if saved := save_model and agent.model is not None:
         files = {AGENT_FILE: agent_bytes(agent), **files}
     out.mkdir(parents=True, exist_ok=True)
     write_files({out / name: data for name, data in files.items()})
@@ -2047,8 +2038,7 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
 
 
 def named_as_registered(settings: Settings) -> Settings:
-    """The settings as given (those left at None stay None, as result.json keeps them), checked
-    as a run checks them (resolved), with the learner's name as registered (xgboost: gb)."""
+    """The settings as given (None stays None, as result.json keeps it), checked, the learner named as registered."""
     return dataclasses.replace(settings, learner=resolved(settings).learner)
 
 
@@ -2073,12 +2063,10 @@ def run_one(
         command = evaluation_command(agent)
         returns = evaluate(agent, command, settings.eval_episodes, evaluation_seed(settings))
     except KeyboardInterrupt:
-        where = f"{len(agent.history)} of {settings.iterations} iterations"
-        if out is None:
-            print(f"\ninterrupted after {where} (use --out DIR to keep runs)", file=sys.stderr)
-        else:
-            written = ", ".join(str(p) for p in write_run(agent, out, save_model=save_model))
-            print(f"\ninterrupted after {where}; wrote {written}", file=sys.stderr)
+        kept = " (use --out DIR to keep runs)"
+        if out is not None:
+            kept = "; wrote " + ", ".join(str(p) for p in write_run(agent, out, save_model=save_model))
+        print(f"\ninterrupted after {len(agent.history)} of {settings.iterations} iterations{kept}", file=sys.stderr)
         raise
     result = dict(**evaluation_summary(settings, command, returns), settings=dataclasses.asdict(settings))
     seconds = {f"{k}_seconds": agent.seconds.get(k, 0.0) for k in ("fit", "act", "env")}
@@ -2094,11 +2082,10 @@ def run_one(
 
 
 def evaluate_saved(path: Path | str, grader: Settings, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> tuple:
-    """--load, run_one's twin for a saved agent: load it (load_agent), evaluate it, print the report unless `quiet`.
-    Returns the agent and the result.
-    The grade is the grader's: the evaluation takes the `grader` settings' episodes, seed (episodes seeded seed + 1),
-    command rule and command (on CartPole its fixed command; elsewhere see graded_command) and the environment's own
-    time limit; of the file, only what it learnt (f, its buffer and its training's commands)."""
+    """--load, run_one's twin for a saved agent: load it (load_agent), evaluate it, print the report unless `quiet`;
+    returns the agent and the result. The grade is the grader's: the `grader` settings' episodes, seed (episodes
+    seeded seed + 1), command rule and command (see graded_command) and the environment's own time limit; of the file,
+    only what it learnt (f, its buffer and its training's commands)."""
     with contextlib.redirect_stderr(io.StringIO()) as notes:  # load_agent's note, printed once all is checked
         agent, g = load_agent(path, quiet, limit_mb), grader
     trained_with = agent.settings.seed
@@ -2213,10 +2200,9 @@ def cross_file(out: Path, settings: Settings) -> Path:
 
 def grid_run(settings: Settings, out: Path, rules=None, learner=None) -> tuple[Settings, dict | None]:
     """One (env, learner, seed) of the grid, as a task in a worker process: one thread, quiet, its agent kept. A lock on
-    the run's folder keeps two grids on one --out from running the same run twice; the one that finds it taken leaves it
-    to the other (result None). With `rules` (depths), the agent is also distilled (rules.txt, rules.csv): a finished
-    run without them is distilled from its agent.zip, or trained again (the same agent) without one. `learner` is its
-    registry entry: a worker knows a learner registered (or registered again) at run time, homework's, only so."""
+    its folder keeps two grids on one --out from running it twice: the second leaves it (result None).
+    With `rules` (depths), the agent is also distilled: a finished run without rules from its agent.zip (else trained
+    again, the same). `learner`, its registry entry: how a worker knows a learner registered at run time (homework)."""
     limit_threads()
     if learner is not None:
         LEARNERS[settings.learner] = learner
@@ -2251,29 +2237,25 @@ def stored_result(path: Path, quiet: bool = True) -> dict | None:
 
 
 def check_same_settings(result: dict, settings: Settings, path: Path) -> None:
-    """A kept run must have been made with the grid's settings, or the summaries would mix
-    two protocols. A setting that an older result.json lacks is taken to be its default."""
-    now = json.loads(json.dumps(dataclasses.asdict(settings)))  # tuples as JSON lists, as stored
-    defaults = json.loads(json.dumps(dataclasses.asdict(Settings())))
+    """A kept run must have been made with the grid's settings, or the summaries would mix two protocols. A setting
+    that an older result.json lacks is taken to be its default."""
+    now, defaults = (json.loads(json.dumps(dataclasses.asdict(s))) for s in (settings, Settings()))  # tuples as lists
     for name, value in now.items():
         if (stored := result["settings"].get(name, defaults[name])) != value:
-            raise UdrlError(
-                f"{path} was made with --{name.replace('_', '-')} {stored}, this grid has {value}: "
-                "resume with the same settings, or give another --out"
-            )
+            again = "resume with the same settings, or give another --out"
+            raise UdrlError(f"{path} was made with --{name.replace('_', '-')} {stored}, this grid has {value}: {again}")
 
 
 def cross_evaluated(runs: list[Settings]) -> bool:
-    """Does a cell (one env and learner, several seeds) get the authors' cross-evaluation?
-    Where its seeds have commands of their own: not CartPole, no --eval-command."""
+    """Does a cell (one env and learner, several seeds) get the authors' cross-evaluation? Where its seeds have
+    commands of their own: not CartPole, no --eval-command."""
     return len(runs) > 1 and runs[0].eval_command is None and not fixed_command(runs[0].env)
 
 
 def cross_pairs(agent: Agent | Path, commands: dict, learner: tuple | None = None) -> list[dict]:
     """The authors' inference for Acrobot and LunarLander, one agent's share: the agent with every seed's evaluation
-    command (`commands`: seed -> command; 5 x 5 pairs a cell), eval_episodes greedy episodes each, seeded as its own
-    evaluation, so its pair with its own command repeats its run's evaluation exactly. `agent` may be its agent.zip:
-    a grid runs it so, as a task, with `learner` (name, registry entry) registered first (see grid_run)."""
+    command (`commands`: seed -> command), eval_episodes greedy episodes each, seeded as its own evaluation, so its own
+    command repeats its run's evaluation. `agent` may be its agent.zip, as a grid's task, `learner` registered first."""
     if learner is not None:
         LEARNERS[learner[0]] = learner[1]
     if isinstance(agent, Path):
@@ -2284,10 +2266,9 @@ def cross_pairs(agent: Agent | Path, commands: dict, learner: tuple | None = Non
 
 
 def runs_to_do(cells: dict, out: Path, rules, quiet: bool) -> tuple[list[Settings], int]:
-    """The runs of `cells` (env, learner -> its runs) that a grid does, and how many of them only lack their rules:
-    a run without a result.json (or with a corrupt one: stored_result), a kept run whose agent.zip is gone while its
-    cell awaits its cross-evaluation, and with `rules` a kept run without rules.csv. A kept run made with other
-    settings is refused (check_same_settings)."""
+    """The runs of `cells` (env, learner -> its runs) that a grid does, and how many only lack their rules: a run
+    without a result.json (or a corrupt one), a kept run whose agent.zip is gone (a fresh clone) while its cell awaits
+    its cross-evaluation, and with `rules` a kept run without rules.csv. A kept run of other settings is refused."""
     todo, to_distil = [], 0
     for runs in cells.values():
         awaits_cross = cross_evaluated(runs) and not cross_file(out, runs[0]).exists()
@@ -2314,12 +2295,8 @@ def importable(learner: Learner) -> bool:
 
 def grid_executor(jobs: int, scheduler: str | None, learners=(), quiet=False) -> tuple:
     """Where a grid's tasks run: (executor, Dask client or None, where, for a person to read). With `scheduler`, the
-    cluster's (Client.get_executor; Dask gives a lost worker's task to another); else a pool of `jobs` processes here,
-    started afresh as on Windows and macOS (spawn), or for one job this process (InProcess). Edge case: a learner of
-    `learners` that no worker can import (see importable) runs the grid here, one run at a time, as a note says."""
-    import concurrent.futures
-    import multiprocessing
-
+    cluster's (Dask gives a lost worker's task to another); else `jobs` processes here, started afresh as on Windows
+    (spawn), or for one job this process (InProcess); and here, as a note says, if no worker can import a learner."""
     for name in (n for n in learners if jobs > 1 and scheduler is None and not importable(LEARNERS[n])):
         if not quiet:
             print(f"note: learner {name!r} is a lambda, a local function or defined in a notebook, which worker "
@@ -2333,76 +2310,23 @@ def grid_executor(jobs: int, scheduler: str | None, learners=(), quiet=False) ->
     return client.get_executor(pure=False), client, f"on the cluster at {scheduler} ({len(client.nthreads())} workers)"
 
 
-def run_grid(
-    base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None
-) -> None:
+def run_grid(base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None):
     """Every (env, learner, seed), as tasks of one executor (grid_executor: `jobs` worker processes, or with `scheduler`
-    that Dask cluster's workers, `out` a folder they all see), then the summaries; with `rules`, each agent distilled
-    too (see grid_run). Each run keeps its agent.zip. As soon as a cell's seeds are all trained, and where it has one
-    (see cross_evaluated), its cross-evaluation runs (one task per agent, cross_pairs, its commands read from the runs'
-    result.json) and is written: from then on the cell needs its agents no more, and its files hold all that the
-    summaries read. Resumable (see runs_to_do): a run whose result.json exists is kept and skipped, so an interrupted
-    grid continues where it stopped; a run cut off half-way starts over. A kept run whose agent.zip is gone (a fresh
-    clone: agents are not committed) is trained again, deterministically the same, if its cell awaits its
-    cross-evaluation."""
-    import concurrent.futures
-
-    out, cells = (
-        Path(out),
-        {(env, learner): [] for env in envs for learner in learners},
-    )  # each cell's runs, a seed each
-    for (env, learner), runs in cells.items():
-        runs += [named_as_registered(dataclasses.replace(base, env=env, learner=learner, seed=k)) for k in seeds]
+    that Dask cluster's workers, `out` a folder they all see; see grid_tasks), then the summaries; with `rules`, each
+    agent distilled too (see grid_run). Resumable (see runs_to_do): a run whose result.json exists is kept, so an
+    interrupted grid continues where it stopped; a run cut off half-way starts over."""
+    out, cells = Path(out), collections.defaultdict(list)  # (env, learner) -> its runs, a seed each
+    for s in (dataclasses.replace(base, env=e, learner=n, seed=k) for e in envs for n in learners for k in seeds):
+        cells[s.env, s.learner].append(named_as_registered(s))
     todo, to_distil = runs_to_do(cells, out, rules, quiet)
-    left = collections.Counter((s.env, s.learner) for s in todo)  # each cell's runs still to finish
-    total = sum(map(len, cells.values()))
     executor, client, where = grid_executor(jobs, scheduler, learners, quiet)
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
+    total = sum(map(len, cells.values()))
     kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
     say(f"grid: {total} runs, {kept} already on disk, {len(todo) - to_distil} to go{distil}, {where}")
-    tasks, crossing, start, queue = {}, {}, time.perf_counter(), list(todo)  # tasks: task -> its run, or None
-    running = lambda: sum(s is not None for s in tasks.values())  # noqa: E731 (the runs submitted, not yet done)
-
-    def submit_runs():  # `jobs` runs at a time here (each a process's), all at once to a cluster
-        while queue and (client or running() < jobs):
-            s = queue.pop(0)
-            tasks[executor.submit(grid_run, s, out, rules, LEARNERS[s.learner])] = s
-
-    def cross_evaluate_when_ready(cell):
-        runs = cells[cell]
-        if left[cell] == 0 and cross_evaluated(runs) and not cross_file(out, runs[0]).exists():
-            commands = {s.seed: read_json(run_dir(out, s) / "result.json")["eval_command"] for s in runs}
-            agents = [run_dir(out, s) / AGENT_FILE for s in runs]
-            learner = (runs[0].learner, LEARNERS[runs[0].learner])
-            crossing[cell] = [executor.submit(cross_pairs, agent, commands, learner) for agent in agents]
-            tasks.update(dict.fromkeys(crossing[cell]))
-
+    tasks = {}  # task -> its run (None: a cross-evaluation's), while not done
     try:
-        for cell in cells:
-            cross_evaluate_when_ready(cell)
-        submit_runs()
-        while tasks:
-            finished, _ = concurrent.futures.wait(tasks, return_when=concurrent.futures.FIRST_COMPLETED)
-            for task in finished:
-                if tasks.pop(task) is None:
-                    continue
-                settings, result = task.result()
-                if result is None:
-                    say(f"skipped {run_dir(out, settings)}: another grid is running it")
-                    continue
-                left[settings.env, settings.learner] -= 1
-                done = len(todo) - len(queue) - running()
-                eta = format_seconds((time.perf_counter() - start) / done * (len(todo) - done))
-                last = f"{result['env']} {result['learner']} seed {result['seed']} -> {result['eval_mean']:.2f}"
-                took = format_seconds(result["total_seconds"])
-                say(f"runs {total - len(todo) + done}/{total} | last: {last} in {took} | ETA {eta}")
-                cross_evaluate_when_ready((settings.env, settings.learner))
-            for (env, learner), pairs in list(crossing.items()):
-                if all(task.done() for task in pairs):
-                    found = [pair for task in crossing.pop((env, learner)) for pair in task.result()]
-                    write_atomically(cross_file(out, cells[env, learner][0]), json.dumps({"pairs": found}) + "\n")
-                    say(f"cross-evaluated {env} {learner}: {len(pairs)} agents x {len(pairs)} commands")
-            submit_runs()
+        grid_tasks(cells, todo, out, executor, tasks, None if client else jobs, rules, say)
     except Exception as e:  # a cluster's failure is one line; UdrlError and Ctrl-C (not an Exception) as they are
         if client is None or isinstance(e, UdrlError):
             raise
@@ -2417,15 +2341,59 @@ def run_grid(
     say(f"wrote {out}/summary.csv, summary.md, and per environment <env>.csv and <env>.png")
 
 
-class InProcess:
+def grid_tasks(cells: dict, todo: list, out: Path, executor, tasks: dict, jobs: int | None, rules, say) -> None:
+    """run_grid's tasks, submitted to `executor` and awaited: the runs `todo`, `jobs` at a time (None: all at once),
+    and as soon as a cell's runs are done, its cross-evaluation where it has one (cross_evaluated): a task per agent
+    (cross_pairs), written to cross.json once all are done; from then on the cell needs its agents no more."""
+    left = collections.Counter((s.env, s.learner) for s in todo)  # each cell's runs still to finish
+    total, crossing, start, queue = sum(map(len, cells.values())), {}, time.perf_counter(), list(todo)
+    running = lambda: sum(s is not None for s in tasks.values())  # noqa: E731 (the runs submitted, not yet done)
+
+    def submit_runs():  # `jobs` runs at a time here (each a process's), all at once to a cluster
+        while queue and (jobs is None or running() < jobs):
+            s = queue.pop(0)
+            tasks[executor.submit(grid_run, s, out, rules, LEARNERS[s.learner])] = s
+
+    def cross_evaluate_when_ready(cell):
+        runs = cells[cell]
+        if left[cell] == 0 and cross_evaluated(runs) and not cross_file(out, runs[0]).exists():
+            commands = {s.seed: read_json(run_dir(out, s) / "result.json")["eval_command"] for s in runs}
+            agents = [run_dir(out, s) / AGENT_FILE for s in runs]
+            learner = (runs[0].learner, LEARNERS[runs[0].learner])
+            crossing[cell] = [executor.submit(cross_pairs, agent, commands, learner) for agent in agents]
+            tasks.update(dict.fromkeys(crossing[cell]))
+
+    for cell in cells:
+        cross_evaluate_when_ready(cell)
+    submit_runs()
+    while tasks:
+        finished, _ = concurrent.futures.wait(tasks, return_when=concurrent.futures.FIRST_COMPLETED)
+        for task in finished:
+            if tasks.pop(task) is None:
+                continue
+            settings, result = task.result()
+            if result is None:
+                say(f"skipped {run_dir(out, settings)}: another grid is running it")
+                continue
+            left[settings.env, settings.learner] -= 1
+            done = len(todo) - len(queue) - running()
+            eta = format_seconds((time.perf_counter() - start) / done * (len(todo) - done))
+            last = f"{result['env']} {result['learner']} seed {result['seed']} -> {result['eval_mean']:.2f}"
+            took = format_seconds(result["total_seconds"])
+            say(f"runs {total - len(todo) + done}/{total} | last: {last} in {took} | ETA {eta}")
+            cross_evaluate_when_ready((settings.env, settings.learner))
+        for (env, learner), pairs in list(crossing.items()):
+            if all(task.done() for task in pairs):
+                found = [pair for task in crossing.pop((env, learner)) for pair in task.result()]
+                write_atomically(cross_file(out, cells[env, learner][0]), json.dumps({"pairs": found}) + "\n")
+                say(f"cross-evaluated {env} {learner}: {len(pairs)} agents x {len(pairs)} commands")
+        submit_runs()
+
+
+class InProcess(concurrent.futures.Executor):
     """A grid's executor for --jobs 1: each task runs here, when it is submitted (Ctrl-C reaches it)."""
 
-    def shutdown(self, wait: bool = True) -> None:
-        pass
-
     def submit(self, fn, /, *args):
-        import concurrent.futures
-
         task = concurrent.futures.Future()
         try:
             task.set_result(fn(*args))
@@ -2451,51 +2419,47 @@ def dask_client(address: str):
         client = Client(address, timeout=f"{min(CLUSTER_TIMEOUT, 10)}s")
     except (OSError, TimeoutError, ValueError) as e:
         raise UdrlError(f"--scheduler: no Dask scheduler answers at {address!r} ({e})") from None
-    same = "install the same requirements.txt on every machine"
     try:
-        try:
-            client.wait_for_workers(1, timeout=CLUSTER_TIMEOUT)
-        except TimeoutError:
-            raise UdrlError(
-                f"--scheduler: no worker joined the cluster at {address} within {CLUSTER_TIMEOUT} s: "
-                f"start `dask worker {address}` on the lab's machines"
-            ) from None
-        # load=False: each imports it when it first needs it (a reload could replace live classes)
-        client.upload_file(str(Path(__file__).resolve()), load=False)
-        try:  # udrl's own versions, from udrl imported on the scheduler and on every worker
-            found = {"the scheduler": client.run_on_scheduler(library_versions)}
-            found.update({f"worker {w}": v for w, v in client.run(library_versions).items()})
-        except Exception as e:
-            raise UdrlError(
-                f"--scheduler: the cluster at {address} cannot run udrl ({type(e).__name__}: {e}); {same}"
-            ) from None
-        minor = lambda versions: {**versions, "python": versions["python"].rsplit(".", 1)[0]}  # noqa: E731
-        for where, versions in found.items():  # 3.11.7 and 3.11.9 pickle alike
-            for name, version in minor(library_versions()).items():
-                if (theirs := minor(versions).get(name)) != version:
-                    raise UdrlError(f"--scheduler: {where} has {name} {theirs}, this machine {version}: {same}")
-    except UdrlError:
+        client.wait_for_workers(1, timeout=CLUSTER_TIMEOUT)
+    except TimeoutError:
         client.close()
-        raise
+        start = f"start `dask worker {address}` on the lab's machines"
+        raise UdrlError(
+            f"--scheduler: no worker joined the cluster at {address} within {CLUSTER_TIMEOUT} s: {start}"
+        ) from None
+    same = "install the same requirements.txt on every machine"
+    try:  # load=False: each imports it when it first needs it (a reload could replace live classes)
+        client.upload_file(str(Path(__file__).resolve()), load=False)
+        found = {"the scheduler": client.run_on_scheduler(library_versions)}  # udrl's own, imported there
+        found.update({f"worker {w}": v for w, v in client.run(library_versions).items()})
+    except Exception as e:
+        client.close()
+        raise UdrlError(
+            f"--scheduler: the cluster at {address} cannot run udrl ({type(e).__name__}: {e}); {same}"
+        ) from None
+    minor = lambda versions: {**versions, "python": versions["python"].rsplit(".", 1)[0]}  # noqa: E731
+    for where, versions in found.items():  # 3.11.7 and 3.11.9 pickle alike
+        for name, version in minor(library_versions()).items():
+            if (theirs := minor(versions).get(name)) != version:
+                client.close()
+                raise UdrlError(f"--scheduler: {where} has {name} {theirs}, this machine {version}: {same}")
     return client
 
 
 # The summaries, from the runs on disk: the paper's numbers, the authors' statistic, the tables and curves.
 
-# The paper's Table 4, mean +- std of 100 greedy episodes, in PAPER_LEARNERS' order (its LunarLander is v2,
+# The paper's Table 4 as printed: env -> learner -> (mean, std) of 100 greedy episodes (its LunarLander is v2,
 # removed from Gymnasium 1.x; v3 is the same task with bug fixes).
-TABLE4_AS_PRINTED = {  # the means, then the stds
-    "CartPole-v0": ((199.93, 188.25, 181.56, 168.61, 199.27, 85.11), (0.255, 13.82, 31.63, 31.02, 4.06, 50.3)),
-    "Acrobot-v1": ((-75.0, -100.05, -100.0, -109.0, -100.0, -160.5), (15.36, 62.8, 93.72, 63.7, 34.71, 36.66)),
-    "LunarLander-v3": (
-        (-157.04, -54.74, -127.79, -108.26, -76.96, -128.47),
-        (71.26, 96.22, 49.19, 80.71, 89.69, 47.49),
-    ),
+# fmt: off
+PAPER_TABLE4 = {
+    "CartPole-v0": dict(nn=(199.93, 0.255), rf=(188.25, 13.82), et=(181.56, 31.63), adaboost=(168.61, 31.02),
+                        gb=(199.27, 4.06), knn=(85.11, 50.3)),
+    "Acrobot-v1": dict(nn=(-75.0, 15.36), rf=(-100.05, 62.8), et=(-100.0, 93.72), adaboost=(-109.0, 63.7),
+                       gb=(-100.0, 34.71), knn=(-160.5, 36.66)),
+    "LunarLander-v3": dict(nn=(-157.04, 71.26), rf=(-54.74, 96.22), et=(-127.79, 49.19), adaboost=(-108.26, 80.71),
+                           gb=(-76.96, 89.69), knn=(-128.47, 47.49)),
 }
-PAPER_TABLE4 = {  # env -> learner -> (mean, std)
-    env: dict(zip(PAPER_LEARNERS, zip(means, stds, strict=True), strict=True))
-    for env, (means, stds) in TABLE4_AS_PRINTED.items()
-}
+# fmt: on
 
 
 def authors_score(returns) -> float:
@@ -2509,14 +2473,9 @@ def authors_score(returns) -> float:
 
 
 def summarize(out: Path, quiet: bool = False) -> None:
-    """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/, cross.json):
-
-    summary.csv   per (env, learner): the evaluation pooled over all seeds' episodes, each
-                  seed's mean, the authors' statistic (see summary_row) and the paper's value
-    summary.md    the three side by side (see summary_table), and how many cells reach the paper
-    <env>.csv     per iteration, each learner's training return, mean and std over seeds
-    <env>.png     those training curves (the paper's Figure 3)
-    """
+    """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/, cross.json): summary.csv (a row per
+    env and learner: summary_row), summary.md (summary_table), and per environment <env>.csv and <env>.png, each
+    learner's training return per iteration, mean and std over seeds (the paper's Figure 3)."""
     runs = stored_runs(out, quiet)
     machines = collections.Counter(dispatch(r) for found in runs.values() for r, _ in found)
     machines.pop(None, None)  # runs made before machines were recorded
@@ -2565,10 +2524,8 @@ def stored_runs(out: Path, quiet: bool = False) -> dict:
 
 def summary_row(out: Path, env: str, learner: str, found: list) -> dict:
     """One (env, learner)'s line of summary.csv, from its runs (stored_runs) and cross.json. Its authors' statistic is
-    the one behind the paper's Table 4, computed as the authors' scripts do. With a cross-evaluation (Acrobot,
-    LunarLander): the median +- std of the pair the authors' script reports, of all (agent, command) pairs the best by
-    authors_score (best of 25, which favours the reporter; its command is Table 3's). Otherwise (CartPole): the median
-    of the seeds' mean evaluations."""
+    the paper's Table 4's, as the authors' scripts compute it: with a cross-evaluation, the median +- std of the best
+    (agent, command) pair by authors_score (best of 25, which favours the reporter); else the median of seed means."""
     results = sorted((r for r, _ in found), key=lambda r: r["seed"])
     returns, cross = np.concatenate([r["eval_returns"] for r in results]), out / env / learner / "cross.json"
     row = dict(env=env, learner=learner, seeds=" ".join(str(r["seed"]) for r in results))
@@ -2773,27 +2730,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.out is not None:
             check_out(args.out)
         if args.load is not None:
-            kept = ("eval_command", "eval_episodes", "eval_rule", "seed", "load", "out", "explain", "quiet", "rules")
-            changed = [k for k, v in vars(args).items() if v != parser.get_default(k) and k != "max_agent_mb"]
-            given = ["--" + k.replace("_", "-") for k in changed if k not in kept]  # would change the agent
-            if given:
-                raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
-            own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule)
-            grader = Settings(**own, eval_command=args.eval_command).check()
-            if len(args.load) > 1 or args.load[0].is_dir():
-                if args.explain or args.rules:
-                    raise UdrlError("--explain and --rules inspect one agent: give --load one file")
-                found = [f for p in args.load for f in (sorted(p.rglob("*.zip")) if p.is_dir() else [p])]
-                if not found:
-                    raise UdrlError(f"--load: no agent files (*.zip) in {', '.join(map(str, args.load))}")
-                return grade(found, grader, args.out, args.quiet, args.max_agent_mb)
-            if args.out is not None:  # a result.json there is an older one: never left beside a refused file
-                (args.out / "result.json").unlink(missing_ok=True)
-            agent, result = evaluate_saved(args.load[0], grader, args.quiet, args.max_agent_mb)
-            if args.out is not None:
-                write_atomically(args.out / "result.json", json.dumps(result, indent=1) + "\n")
-            report_and_inspect(result, agent, args.out, args.explain, args.quiet, args.rules)
-            return 0
+            return load_command(args, parser)
         every = any(name.lower() == "all" for name in args.learner)
         if every and len(args.learner) > 1:
             raise UdrlError("--learner all means the paper's six: give it alone, or name the learners to run")
@@ -2814,6 +2751,7 @@ def main(argv: list[str] | None = None) -> int:
             raise UdrlError("--explain explains one run: give one --env and one --learner, without --seeds")
         seeds = range(settings.seed, settings.seed + (args.seeds or 1))
         run_grid(settings, args.env, learners, seeds, args.out, args.jobs, args.quiet, args.scheduler, args.rules)
+        return 0
     except UdrlError as e:
         print(f"udrl.py: error: {e}", file=sys.stderr)
         return 2
@@ -2826,6 +2764,31 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         threads.close()
+
+
+def load_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """main's --load: one file evaluated (evaluate_saved), or several graded (grade); a flag that would change one's
+    agent is refused: its evaluation takes only --seed, --eval-episodes, --eval-rule and --eval-command from here."""
+    kept = ("eval_command", "eval_episodes", "eval_rule", "seed", "load", "out", "explain", "quiet", "rules")
+    changed = [k for k, v in vars(args).items() if v != parser.get_default(k) and k != "max_agent_mb"]
+    given = ["--" + k.replace("_", "-") for k in changed if k not in kept]  # would change the agent
+    if given:
+        raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
+    own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule)
+    grader = Settings(**own, eval_command=args.eval_command).check()
+    if len(args.load) > 1 or args.load[0].is_dir():
+        if args.explain or args.rules:
+            raise UdrlError("--explain and --rules inspect one agent: give --load one file")
+        found = [f for p in args.load for f in (sorted(p.rglob("*.zip")) if p.is_dir() else [p])]
+        if not found:
+            raise UdrlError(f"--load: no agent files (*.zip) in {', '.join(map(str, args.load))}")
+        return grade(found, grader, args.out, args.quiet, args.max_agent_mb)
+    if args.out is not None:  # a result.json there is an older one: never left beside a refused file
+        (args.out / "result.json").unlink(missing_ok=True)
+    agent, result = evaluate_saved(args.load[0], grader, args.quiet, args.max_agent_mb)
+    if args.out is not None:
+        write_atomically(args.out / "result.json", json.dumps(result, indent=1) + "\n")
+    report_and_inspect(result, agent, args.out, args.explain, args.quiet, args.rules)
     return 0
 
 
