@@ -2936,3 +2936,46 @@ def test_benchmark_rules_distilled_from_rf_on_cartpole_and_acrobot():
             f"obedience error {chosen['obedience_error']:.1f} (agent {chosen['agent_obedience_error']:.1f}), "
             f"keeps both: {udrl.keeps_return(chosen) and udrl.keeps_command(chosen)}"
         )
+
+
+# --- One run per --out at a time, and no .lock left behind -------------------------------
+
+HOLD_LOCK = "import sys, filelock; held = filelock.FileLock(sys.argv[1]); held.acquire(); print('held'); input()"
+
+
+def test_a_run_or_load_into_an_out_another_run_is_writing_is_one_line_and_a_killed_ones_lock_blocks_nothing(tmp_path):
+    out, run = tmp_path / "run", ["--env", "CartPole-v0", "--learner", "knn", *TINY_FLAGS]
+    assert run_main(*run, "--out", str(out)).returncode == 0
+    first = {p.name: p.read_bytes() for p in out.iterdir()}  # the first run's files, as it wrote them
+    holder = subprocess.Popen(  # the first run, still writing: it holds out's lock
+        [sys.executable, "-c", HOLD_LOCK, str(out / ".lock")], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline() == "held\n"
+        for flags in ([*run, "--seed", "7"], ["--load", str(out / "agent.zip"), "--eval-episodes", "2"]):
+            done = run_main(*flags, "--out", str(out))
+            said = f"udrl.py: error: --out {out}: another run is writing there (it holds {out / '.lock'}); wait for it"
+            assert done.returncode == 2 and done.stderr.count("\n") == 1 and done.stderr.startswith(said), done.stderr
+            assert {p.name: p.read_bytes() for p in out.iterdir() if p.name != ".lock"} == first  # nothing overwritten
+    finally:
+        holder.kill()  # killed outright: the system releases its lock, its file stays
+        holder.wait()
+    assert (out / ".lock").exists()
+    assert run_main(*run, "--seed", "7", "--out", str(out)).returncode == 0
+    assert json.loads(read(out / "result.json"))["seed"] == 7 and not (out / ".lock").exists()
+
+
+def test_no_lock_file_is_left_under_out_after_a_run_a_grid_a_refused_load_an_error_or_ctrl_c(tmp_path, monkeypatch):
+    run = ["--env", "CartPole-v0", "--learner", "knn", *TINY_FLAGS]
+    assert run_main(*run, "--out", str(tmp_path / "run")).returncode == 0
+    assert run_main(*PORTABLE_GRID, "--jobs", "1", "--out", str(tmp_path / "grid")).returncode == 0
+    (tmp_path / "bad.zip").write_bytes(b"not a zip")
+    assert run_main("--load", str(tmp_path / "bad.zip"), "--out", str(tmp_path / "load")).returncode == 2
+    for name, failure in (("error", RuntimeError("a bug")), ("ctrl-c", KeyboardInterrupt())):
+        monkeypatch.setattr(udrl, "evaluate", lambda *args, failure=failure: (_ for _ in ()).throw(failure))
+        with contextlib.suppress(RuntimeError):
+            run_main(*run, "--out", str(tmp_path / name))
+        with contextlib.suppress(RuntimeError):  # a grid of one process: its runs fail here
+            run_main(*PORTABLE_GRID, "--jobs", "1", "--out", str(tmp_path / f"{name}-grid"))
+    assert (tmp_path / "grid/CartPole-v0/knn/seed43/result.json").exists() and (tmp_path / "ctrl-c/curve.csv").exists()
+    assert not list(tmp_path.rglob(".lock"))

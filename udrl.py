@@ -68,7 +68,7 @@ import scipy.sparse
 import scipy.special
 import sklearn
 import sklearn.utils
-from filelock import FileLock, Timeout
+from filelock import FileLock, Timeout, UnixFileLock
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.dummy import DummyClassifier
 from sklearn.ensemble import (
@@ -2018,6 +2018,30 @@ class ProgressLine:
         return line
 
 
+@contextlib.contextmanager
+def run_lock(folder: Path):
+    """One run at a time writes in `folder`: while the block runs, folder/.lock is held, then removed and released; the
+    block is given False, and nothing held, if another process holds it. The lock is the system's (flock; on Windows,
+    LockFileEx): it ends with its process, however that ends, and a killed one leaves only the file, for the next run to
+    take. The file is removed while still held, so a run that opened it just before finds, once it has locked it, that
+    it is gone, and filelock tries again. What remains: where that cannot be seen (NFS renames a removed open file; on
+    Windows filelock removes it after releasing), a run that opens the file in the very instant the one before ends
+    can hold it beside a run that makes it anew."""
+    lock = FileLock(folder / ".lock")
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        if isinstance(lock, UnixFileLock):  # Windows' lock, and the soft one where flock is missing, remove their own
+            with contextlib.suppress(OSError):
+                os.remove(folder / ".lock")
+        lock.release()
+
+
 def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: bool = True) -> list[Path]:
     """A run's files, as far as it got: curve.csv (one row per iteration), commands.csv (the starting command of every
     exploratory episode, from which any evaluation rule can be recomputed), agent.zip (once f is fitted) and
@@ -2199,8 +2223,8 @@ def cross_file(out: Path, settings: Settings) -> Path:
 
 
 def grid_run(settings: Settings, out: Path, rules=None, learner=None) -> tuple[Settings, dict | None]:
-    """One (env, learner, seed) of the grid, as a task in a worker process: one thread, quiet, its agent kept. A lock on
-    its folder keeps two grids on one --out from running it twice: the second leaves it (result None).
+    """One (env, learner, seed) of the grid, as a task in a worker process: one thread, quiet, its agent kept. Its
+    folder's lock (run_lock) keeps two grids on one --out from running it twice: the second leaves it (result None).
     With `rules` (depths), the agent is also distilled: a finished run without rules from its agent.zip (else trained
     again, the same). `learner`, its registry entry: how a worker knows a learner registered at run time (homework)."""
     limit_threads()
@@ -2208,11 +2232,9 @@ def grid_run(settings: Settings, out: Path, rules=None, learner=None) -> tuple[S
         LEARNERS[settings.learner] = learner
     run = run_dir(out, settings)
     run.mkdir(parents=True, exist_ok=True)
-    try:  # the system's lock (flock; on Windows, msvcrt): released when the process ends, however
-        held = FileLock(run / ".lock").acquire(timeout=0)
-    except Timeout:
-        return settings, None
-    with held:
+    with run_lock(run) as held:
+        if not held:
+            return settings, None
         for stale in run.glob("*.tmp"):  # an attempt that died half-way (a killed worker, a power cut)
             stale.unlink()
         kept = stored_result(run / "result.json")
@@ -2673,7 +2695,7 @@ def build_parser() -> argparse.ArgumentParser:
             nargs="+" if several else 2 if kind.startswith("tuple") else None,
             type={"int": int, "float": float}.get(kind, float if kind.startswith("tuple") else str),
         )
-    out = "write curve.csv, commands.csv, result.json and agent.zip here"
+    out = "write curve.csv, commands.csv, result.json and agent.zip here (one run at a time)"
     parser.add_argument("--out", type=Path, metavar="DIR", help=out)
     load = "evaluate saved agents, anyone's: an agent.zip, several, or a folder of them (then one line each, a table, "
     load += "DIR/grades.csv with --out, exit status 2 if any was refused). Each is checked, nothing in it run, and its "
@@ -2712,11 +2734,18 @@ def check_out(out: Path) -> None:
         raise UdrlError(f"--out {out}: cannot write there ({e.strerror})") from None
 
 
+def hold_out(out: Path | None, held: contextlib.ExitStack) -> None:
+    """--out of one run or of --load, held until `held` closes (see run_lock): one line if another run writes there."""
+    if out is not None and not held.enter_context(run_lock(out)):
+        wait = "wait for it to end, or give another --out"
+        raise UdrlError(f"--out {out}: another run is writing there (it holds {out / '.lock'}); {wait}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """The command line; returns the exit status (2 for a user's mistake, 130 for Ctrl-C)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    threads = limit_threads()  # put back when main returns: a script that calls it keeps its own
+    held = limit_threads()  # put back when main returns (a script that calls it keeps its own), and --out's lock
     try:
         if args.rules and args.quiet and args.out is None:
             raise UdrlError("--rules with --quiet prints no rules: give --out DIR for rules.txt, or drop --quiet")
@@ -2730,7 +2759,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.out is not None:
             check_out(args.out)
         if args.load is not None:
-            return load_command(args, parser)
+            return load_command(args, parser, held)
         every = any(name.lower() == "all" for name in args.learner)
         if every and len(args.learner) > 1:
             raise UdrlError("--learner all means the paper's six: give it alone, or name the learners to run")
@@ -2743,6 +2772,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.scheduler is not None or args.jobs > 1:
                 flag = "--scheduler sends" if args.scheduler is not None else "--jobs runs"
                 raise UdrlError(f"{flag} a grid's runs side by side: give --seeds N (or several --env or --learner)")
+            hold_out(args.out, held)
             run_one(settings, args.out, args.quiet, explained=args.explain, rules=args.rules)
             return 0
         if args.out is None:
@@ -2763,10 +2793,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"udrl.py: error: the disk is full: {e.filename or 'a file'} could not be written", file=sys.stderr)
         return 2
     finally:
-        threads.close()
+        held.close()
 
 
-def load_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+def load_command(args: argparse.Namespace, parser: argparse.ArgumentParser, held: contextlib.ExitStack) -> int:
     """main's --load: one file evaluated (evaluate_saved), or several graded (grade); a flag that would change one's
     agent is refused: its evaluation takes only --seed, --eval-episodes, --eval-rule and --eval-command from here."""
     kept = ("eval_command", "eval_episodes", "eval_rule", "seed", "load", "out", "explain", "quiet", "rules")
@@ -2776,6 +2806,7 @@ def load_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
         raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
     own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule)
     grader = Settings(**own, eval_command=args.eval_command).check()
+    hold_out(args.out, held)
     if len(args.load) > 1 or args.load[0].is_dir():
         if args.explain or args.rules:
             raise UdrlError("--explain and --rules inspect one agent: give --load one file")
