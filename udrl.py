@@ -101,9 +101,8 @@ def setting(default, help: str, choices=None, metavar=None):
 
 @dataclass
 class Settings:
-    """Everything that defines a run; the defaults are the protocol behind the paper's numbers. Each field is also a
-    command-line flag (--episodes-per-iter for episodes_per_iter) with this help text, validated by `check`. Two default
-    to None, "the learner's own": `resolved` fills them in (train calls it, as must a loop of your own: algorithm_1)."""
+    """Everything that defines a run (defaults: the paper's protocol), each field a command-line flag too (--warm-up for
+    warm_up); one at None is the learner's own, which `resolved` fills in (train calls it, as must your own loop)."""
 
     env: str = setting("CartPole-v0", "Gymnasium environment id(s), discrete actions; the paper's is v0", metavar="ID")
     learner: str = setting("rf", "behaviour function(s): a name below, or 'all' (the paper's six)", metavar="NAME")
@@ -169,8 +168,7 @@ class Settings:
         return self.return_scale, self.horizon_scale
 
     def check(self) -> Settings:
-        """Raise UdrlError, naming the field and what is accepted, for a value no run can use; changes nothing. (The
-        learner's name is checked against the registry by `resolved`, and by Agent.)"""
+        """Raise UdrlError, naming the field and what it accepts, for a value no run can use (the learner: resolved)."""
 
         def refuse(name, accepted, value):
             raise UdrlError(f"--{name.replace('_', '-')} must be {accepted}, got {value!r}")
@@ -251,10 +249,9 @@ class ReplayBuffer:
 def sample_commands(
     buffer: ReplayBuffer, last_few: int, n: int, rng: np.random.Generator, shared: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
-    """SampleCommands(M) of Algorithm 1 for n episodes: arrays d_r and d_h. Among the `last_few` best episodes in the
-    buffer, d_h is their mean length and d_r is drawn uniformly from [R, R + sigma], the mean and (population) standard
-    deviation of their returns (the paper's R-bar and sigma_R): asking for a little more than the best achieved drives
-    improvement, and the commands improve with the buffer. One rng.uniform: a d_r per episode, or with `shared` one."""
+    """SampleCommands(M) of Algorithm 1 for n episodes: among the `last_few` best episodes in the buffer, d_h is their
+    mean length, d_r uniform in [R, R + sigma], the mean and standard deviation of their returns: asking for a little
+    more than the best achieved drives improvement. One rng.uniform: a d_r per episode, or with `shared` one."""
     best = buffer.best(last_few)
     returns = np.array([e.total_return for e in best])
     d_h = np.full(n, np.mean([len(e) for e in best]))
@@ -309,28 +306,22 @@ def behaviour_table(rows: list[Segment], scales: tuple[float, float]) -> tuple[n
 def training_table(
     episodes: list[Episode], scales: tuple[float, float], rng: np.random.Generator, segments: str = "trailing"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Train(episodes) of Algorithm 1: one trailing segment per episode, drawn in the episodes' order
-    (the buffer's, best first), or every segment of every episode (segments='all', no draw)."""
+    """Train(episodes) of Algorithm 1: a trailing segment of each episode, drawn in their order, or all (no draw)."""
     if segments == "all":
-        rows = [row for e in episodes for row in all_segments(e)]
-    else:
-        rows = [trailing_segment(e, rng) for e in episodes]
-    return behaviour_table(rows, scales)
+        return behaviour_table([row for e in episodes for row in all_segments(e)], scales)
+    return behaviour_table([trailing_segment(e, rng) for e in episodes], scales)
 
 
 def fit_table(model, X: np.ndarray, y: np.ndarray):
-    """UpdateBehaviorFunction of Algorithm 1 for a learner refit from scratch (every one but the network, as in the
-    authors' code): returns the fitted f. Edge case: a table with a single action (possible early, with few episodes)
-    cannot be fit by every classifier (gradient boosting refuses it): a DummyClassifier that predicts it is returned."""
-    if len(np.unique(y)) < 2:
+    """UpdateBehaviorFunction of Algorithm 1 for a learner refit from scratch (all but nn, as the authors'): f, fit."""
+    if len(np.unique(y)) < 2:  # possible early, with few episodes; not every classifier fits it (gradient boosting)
         return DummyClassifier(strategy="most_frequent").fit(X, y)
     return model.fit(X, y)
 
 
 def minibatch_steps(model, episodes: list[Episode], steps: int, batch: int, scales, rng: np.random.Generator):
-    """UpdateBehaviorFunction for an incremental learner (the network), returning f: it keeps its weights
-    and takes `steps` partial_fit steps, each on `batch` episodes drawn without replacement (rng.choice)
-    with one trailing segment each (the authors' protocol; fewer while fewer episodes are kept)."""
+    """UpdateBehaviorFunction for an incremental f (the network), returned: `steps` partial_fit steps, weights kept, on
+    `batch` episodes each (all, while fewer kept), drawn without replacement (rng.choice), a trailing segment each."""
     batch = min(batch, len(episodes))
     for _ in range(steps):
         picked = rng.choice(len(episodes), size=batch, replace=False)
@@ -386,9 +377,8 @@ def make_envs(env_id: str, n: int, rng: np.random.Generator, max_steps: int | No
 
 
 def encode_state(space: gym.Space, obs) -> np.ndarray:
-    """An observation as a flat float vector (gymnasium.spaces.flatten: Box -> flattened, Discrete -> one-hot, Tuple and
-    Dict -> their parts', concatenated), always a fresh copy: were it a view of an array the environment later
-    overwrites, every stored state would become the last one, and nothing would be learnt, without any error."""
+    """An observation as a flat float vector (gymnasium.spaces.flatten), always a copy: were it a view of an array the
+    environment overwrites, every stored state would be the last one, and nothing learnt, without an error."""
     return np.asarray(gym.spaces.flatten(space, obs), dtype=np.float32)  # flatten makes a new array
 
 
@@ -454,14 +444,9 @@ def collect_episodes(
     episode, the i-th starting with d_r[i] and d_h[i] of `commands`, two arrays (sample_commands, one_command), and f
     acts for all the running ones at once (next_actions: epsilon-greedy, or with `sample` drawn from f's probabilities).
     `policy` is anything with predict_proba and classes_ (or predict): f, or its faster equivalent (acting_policy);
-    `policy=None` acts at random (the warm-up; `commands` may then be None). `scales`: the command's (Settings.scales,
-    needed with a policy); `watch` adds up the time acting and in the environment. Draws from rng: a reset seed per
-    environment (integers), then at each step next_actions' draws.
-
-    After each step the command is updated as in the paper: d_r <- d_r - r (the return still to collect) and d_h <-
-    max(d_h - 1, 1) (never zero: a late episode still asks for "the rest in one step"). An episode ends when the
-    environment says terminated or truncated (time limit), and is not reset: no step of a next episode leaks in. Returns
-    the episodes, in the order of envs, and the number of environment steps taken."""
+    `policy=None` acts at random (the warm-up; `commands` may then be None). Draws from rng: a reset seed per
+    environment (integers), then at each step next_actions' draws. Returns the episodes, in the order of envs, and the
+    number of environment steps taken (`watch`: the seconds acting and stepping)."""
     if policy is not None and scales is None:
         raise TypeError("collect_episodes: give scales=(return_scale, horizon_scale), as f was trained with")
     n, watch = len(envs), watch or Stopwatch()
@@ -481,10 +466,10 @@ def collect_episodes(
                 states[i].append(obs[i])
                 actions[i].append(a)
                 rewards[i].append(float(r))
-                d_r[i] -= r
-                d_h[i] = max(d_h[i] - 1.0, 1.0)
+                d_r[i] -= r  # the return still to collect
+                d_h[i] = max(d_h[i] - 1.0, 1.0)  # never zero: a late episode still asks for "the rest in one step"
                 obs[i] = encode_state(envs[i].observation_space, next_obs)
-                if not (terminated or truncated):
+                if not (terminated or truncated):  # an episode ended is not reset: no step of a next one leaks in
                     still_running.append(i)
             steps, running = steps + len(running), still_running
     arrays = zip(states, actions, rewards, strict=True)
@@ -541,27 +526,23 @@ def learner_name(name: str) -> str:
 
 
 def new_learner(name: str, n_actions: int, random_state: int):
-    """A fresh, unfitted behaviour function: the registry's factory, given `random_state` and `n_actions` where it has
-    them (get_params; not KNN). The paper's "XGBoost" is GradientBoostingClassifier, not the xgboost package."""
+    """A fresh, unfitted f from the registry, given `random_state` and `n_actions` if it has them (not KNN)."""
     model = LEARNERS[name].make()
     wanted = {"random_state": random_state, "n_actions": n_actions}
     return model.set_params(**{key: value for key, value in wanted.items() if key in model.get_params()})
 
 
 def resolved(settings: Settings) -> Settings:
-    """The settings a run uses (a copy): checked, the learner's name as registered, and each setting left at None given
-    its value: 50 warm-up episodes and epsilon-greedy exploration, or the learner's own (the network: 260 and 'sample',
-    the authors'; the paper's text says epsilon-greedy for all). A learner without predict_proba cannot sample."""
+    """The settings a run uses (a copy): checked, the learner's name as registered, each at None given its value: 50
+    warm-up episodes and 'epsilon', or the learner's own (nn: 260 and 'sample', the authors'; the paper: epsilon)."""
     s = settings.check()
     name = learner_name(s.learner)
     learner = LEARNERS[name]
     own = {"warm_up": 50, "exploration": "epsilon", **(learner.defaults or {})}
     s = dataclasses.replace(s, learner=name, **{k: v for k, v in own.items() if getattr(s, k) is None})
-    if s.exploration == "sample" and not hasattr(learner.make(), "predict_proba"):
-        raise UdrlError(
-            f"--exploration sample draws actions from f's probabilities, and {type(learner.make()).__name__} "
-            "has no predict_proba: use --exploration epsilon"
-        )
+    if s.exploration == "sample" and not hasattr(model := learner.make(), "predict_proba"):
+        problem = f"draws actions from f's probabilities, and {type(model).__name__} has no predict_proba"
+        raise UdrlError(f"--exploration sample {problem}: use --exploration epsilon")
     return s
 
 
@@ -619,21 +600,18 @@ def train(agent: Agent, progress=None) -> Agent:
 
     Departure: the authors' code samples each command from a buffer that already holds the episodes before it; here an
     iteration's episodes run in lockstep, so their commands come from the buffer as the iteration starts: one d_h (the
-    best episodes' mean length), a d_r each ('iteration': one command for all). scikit-learn's check of a learner's
-    parameters is skipped for the paper's six (valid; ~10% of a gb, adaboost or knn refit); others keep its messages.
+    best episodes' mean length), a d_r each ('iteration': one command for all).
 
     Draws from rng = default_rng(seed), in this order (a loop that draws the same gets the same curve):
     make_envs(episodes_per_iter), kept for every iteration, then make_envs(warm_up); the warm-up's collect_episodes;
     first_seed = rng.integers(2**31), drawn for every learner (results/ was made so), an incremental f's random_state;
-    then per iteration: refit, sample_commands, collect_episodes. n_actions: the env's action_space.n; return_mean: the
-    mean total_return of the iteration's episodes. With acting 'fast', acting_policy(f) acts: the same numbers."""
+    then per iteration: refit, sample_commands, collect_episodes."""
     s = resolved(agent.settings)
     rng, watch, start = np.random.default_rng(s.seed), Stopwatch(), time.perf_counter()
     agent.seconds = watch.seconds
     envs = make_envs(s.env, s.episodes_per_iter, rng, s.max_steps)
     agent.buffer = buffer = ReplayBuffer(s.buffer_size)
-    warm_envs = make_envs(s.env, s.warm_up, rng, s.max_steps)
-    episodes, steps = collect_episodes(warm_envs, None, None, 1.0, rng, watch=watch)
+    episodes, steps = collect_episodes(make_envs(s.env, s.warm_up, rng, s.max_steps), None, None, 1.0, rng, watch=watch)
     agent.env_steps += steps
     buffer.add(*episodes)
 
@@ -641,7 +619,8 @@ def train(agent: Agent, progress=None) -> Agent:
     n_actions, first_seed = envs[0].action_space.n, int(rng.integers(2**31))
     model = new_learner(s.learner, n_actions, first_seed) if LEARNERS[s.learner].incremental else None
     shared, sample = s.commands == "iteration", s.exploration == "sample"
-    # one BLAS/OpenMP thread (torch's too: imported by now) while training, several times faster on busy cores
+    # one BLAS/OpenMP thread (torch's too: imported by now) while training, several times faster on busy cores; the
+    # paper's six skip scikit-learn's check of their parameters (valid; ~10% of a gb, adaboost or knn refit)
     with threadpool_limits(1), sklearn.config_context(skip_parameter_validation=s.learner in PAPER_LEARNERS):
         for iteration in range(1, s.iterations + 1):
             with watch("fit"):
@@ -689,10 +668,9 @@ def most_common(values: np.ndarray) -> float:
 
 
 def evaluation_command(agent: Agent) -> tuple[float, float]:
-    """The fixed command (d_r, d_h) of the final evaluation (paper Table 3): settings.eval_command if set; on CartPole
-    (max steps, max steps), 200 for v0; else one asked in training, by eval_rule: 'script' (the authors' inference
-    script, behind Table 3), the most common d_r and, apart, d_h of the last 100 iterations' episodes, each cut (`cut`);
-    'text' (the paper's text), the most common command, rounded, of the last 100 episodes, the latest on a tie."""
+    """The fixed command (d_r, d_h) of the final evaluation (paper Table 3): eval_command if set; on CartPole, max steps
+    for both; else one asked in training, by eval_rule: 'script' (the authors'), the most common d_r and, apart, d_h of
+    the last 100 iterations, each `cut`; 'text', the most common command of the last 100 episodes."""
     s = agent.settings
     if s.eval_command is not None:
         return tuple(float(v) for v in s.eval_command)
@@ -709,8 +687,7 @@ def evaluation_command(agent: Agent) -> tuple[float, float]:
 
 
 def greedy_episodes(agent: Agent, command, episodes: int, seed: int, epsilon: float = 0.0) -> list[Episode]:
-    """Greedy episodes with one fixed command (d_r, d_h), in lockstep, drawn from default_rng(seed):
-    the one way udrl plays an agent's episodes (epsilon > 0: epsilon-greedy ones, held_out_table)."""
+    """Episodes with one fixed command (d_r, d_h), in lockstep, from default_rng(seed): greedy, or epsilon-greedy."""
     rng, s = np.random.default_rng(seed), agent.settings
     envs = make_envs(s.env, episodes, rng, s.max_steps)
     found, _ = collect_episodes(envs, agent.policy, one_command(command, episodes), epsilon, rng, scales=s.scales)
@@ -736,8 +713,7 @@ def evaluation_seed(settings: Settings) -> int:
 
 @functools.cache  # imported once; each later call, in the acting loop too, is a lookup
 def imported_torch():
-    """PyTorch, imported when the network is first made or loaded: every other learner runs
-    without it (a machine without a PyTorch wheel, an Intel Mac with Python 3.13)."""
+    """PyTorch, imported when the network is first made or loaded: every other learner runs without it."""
     try:
         import torch
     except ImportError:
@@ -766,12 +742,10 @@ def checked_inputs(model, X) -> np.ndarray:
 
 
 class TorchBehaviour(ClassifierMixin, BaseEstimator):
-    """The `nn` behaviour function, a scikit-learn classifier (fit, partial_fit, predict_proba), not refit from scratch:
-    each `partial_fit(X, y)` (minibatch_steps calls it) takes ONE Adam step (lr 1e-3, cross-entropy on the logits; the
-    authors' code softmaxes twice) on the minibatch, the weights carried over. Its classes are learnt from y (or
-    partial_fit's first `classes`) unless `n_actions` is given, as UDRL gives it: then classes_ is every action 0 ..
-    n_actions - 1, seen in y or not, one output each. The last two inputs are the command (d_r, d_h). `fit`, for
-    scikit-learn's tools, starts a fresh network and makes `max_iter` passes over X in minibatches of `batch_size`."""
+    """The `nn` behaviour function, a scikit-learn classifier, not refit from scratch: each `partial_fit(X, y)` takes
+    ONE Adam step (lr 1e-3, cross-entropy on the logits; the authors' code softmaxes twice), the weights carried over.
+    Its classes are learnt from y (or partial_fit's first `classes`) unless `n_actions` is given, as UDRL gives it:
+    every action 0 .. n_actions - 1. `fit` (scikit-learn's tools) makes `max_iter` passes over X on a new network."""
 
     def __init__(self, n_actions=None, lr=1e-3, max_iter=100, batch_size=256, random_state=0):
         self.n_actions, self.lr, self.max_iter = n_actions, lr, max_iter
@@ -798,8 +772,7 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         return self.adam_step(X, y)
 
     def plain_table(self, X, y) -> bool:
-        """Is X, y a table that scikit-learn's checks would pass as it is: a finite 2-d float64 array with
-        n_features_in_ columns, not empty, and one whole-number label per row (see partial_fit)?"""
+        """Would scikit-learn's checks pass the table X, y as it is (see partial_fit)?"""
         arrays = type(X) is np.ndarray and type(y) is np.ndarray and X.dtype == np.float64 and y.dtype.kind in "iu"
         shapes = arrays and X.ndim == 2 and X.shape[1] == self.n_features_in_ and y.shape == (len(X),) and len(X) > 0
         return shapes and bool(np.isfinite(X).all())
@@ -857,8 +830,7 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         return self.probabilities(checked_inputs(self, X))
 
     def probabilities(self, X: np.ndarray) -> np.ndarray:
-        """predict_proba without its checks of X: what acts (FASTER_POLICIES; a third faster a step). Edge case: X with
-        NaN or infinite values goes through predict_proba's checks, which refuse it."""
+        """What acts (FASTER_POLICIES): predict_proba without its checks (a third of a step) unless X has NaN or inf."""
         if not np.isfinite(X).all():
             return self.predict_proba(X)
         torch = imported_torch()
@@ -942,15 +914,13 @@ class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
 
 
 def samme_r_contribution(p: np.ndarray) -> np.ndarray:
-    """One stump's h(x)_k = (K - 1) (log p_k - mean_j log p_j), from its class probabilities p
-    (rows, K), clipped at the smallest float above 0 as scikit-learn 1.5.2 clips them."""
+    """A stump's h(x)_k = (K - 1) (log p_k - mean_j log p_j) from its probabilities p (rows, K), clipped as in 1.5.2."""
     log_p, K = np.log(np.clip(p, np.finfo(np.float64).eps, None)), p.shape[1]
     return (K - 1) * (log_p - (1 / K) * log_p.sum(axis=1, keepdims=True))
 
 
 def samme_r_probabilities(score: np.ndarray) -> np.ndarray:
-    """SAMME.R's score -> class probabilities, as scikit-learn 1.5.2: a softmax of score / (K - 1),
-    and for two classes of +- half the difference of the two scores (one class: probability 1)."""
+    """SAMME.R's score -> probabilities (scikit-learn 1.5.2's): softmax(score / (K - 1)); 2 classes: +- half the gap."""
     if score.shape[1] == 2:
         margin = score[:, 1] - score[:, 0]
         return scipy.special.softmax(np.column_stack([-margin, margin]) / 2, axis=1)
@@ -958,8 +928,7 @@ def samme_r_probabilities(score: np.ndarray) -> np.ndarray:
 
 
 def samme_adaboost() -> AdaBoostClassifier:
-    """scikit-learn's AdaBoost with SAMME: its default from scikit-learn 1.6 on; before 1.6 the
-    default was SAMME.R (the paper's), so it is asked for by name there."""
+    """scikit-learn's AdaBoost with SAMME, its default from 1.6 on (before, the default was SAMME.R: asked by name)."""
     model = AdaBoostClassifier()
     return model.set_params(algorithm="SAMME") if model.get_params().get("algorithm") == "SAMME.R" else model
 
@@ -977,12 +946,11 @@ LEARNERS["adaboost-samme"] = Learner(samme_adaboost, "scikit-learn's AdaBoost (S
 
 class FlatForest:
     """A fitted random forest or extra-trees as flat NumPy arrays, to act fast: scikit-learn's `predict_proba` makes a
-    Python call per tree (milliseconds for 100 trees however few rows: in the episode loop, more than the simulator). A
-    tree (`tree_`) stores node i as a split, "go left if x[feature[i]] <= threshold[i], else right", to children_left[i]
-    or children_right[i], or as a leaf (children -1) whose value[i] holds the class fractions of the training samples
-    that ended there. The trees' nodes are concatenated into one array per field, numbers shifted by where each tree
-    starts, a leaf its own children; each step moves every (row, tree) pair a level down, a pair at a leaf staying put.
-    The mean of the leaves' values, in scikit-learn's order, is the forest's own probability, not merely close."""
+    Python call per tree (milliseconds for 100 trees, more than the simulator's step). A tree (`tree_`) stores node i as
+    a split, "go left if x[feature[i]] <= threshold[i], else right", to children_left[i] or children_right[i], or as a
+    leaf (children -1) whose value[i] holds the class fractions of the training samples that ended there. The trees'
+    nodes are concatenated into one array per field, shifted by where each tree starts, a leaf its own children; each
+    step moves every (row, tree) pair a level down. The leaves' mean value is the forest's own probability."""
 
     def __init__(self, forest):
         trees = [estimator.tree_ for estimator in forest.estimators_]
@@ -1040,8 +1008,7 @@ class FlatAdaBoost(FlatForest):
 
 
 class FlatSAMMER(FlatForest):
-    """A fitted SAMMERAdaBoost on the same flat arrays: each stump leaf's value is its contribution
-    h_k = (K - 1) (log p_k - mean_j log p_j), computed once, so the forest's mean is f's score."""
+    """A fitted SAMMERAdaBoost, flattened: a leaf holds its contribution h_k (computed once); their mean: f's score."""
 
     def __init__(self, model: SAMMERAdaBoost):
         super().__init__(model)
@@ -1052,8 +1019,7 @@ class FlatSAMMER(FlatForest):
 
 
 def flat_adaboost(model: AdaBoostClassifier):
-    """FlatAdaBoost for SAMME on trees with two classes or more; scikit-learn's own AdaBoost
-    otherwise (one class, SAMME.R before scikit-learn 1.6, or an estimator that is not a tree)."""
+    """FlatAdaBoost for SAMME on trees, 2 classes or more; else the model (one class, SAMME.R before 1.6, no trees)."""
     trees = all(isinstance(e, DecisionTreeClassifier) for e in model.estimators_)
     if trees and len(model.classes_) > 1 and model.get_params().get("algorithm") != "SAMME.R":
         return FlatAdaBoost(model)
@@ -1183,18 +1149,13 @@ def returns_to_go(episode: Episode) -> np.ndarray:
     return np.cumsum(episode.rewards[::-1])[::-1]
 
 
-def held_out_table(agent: Agent, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """A UDRL table f was not trained on: every trailing segment (state, return-to-go, steps-to-go; the action taken) of
-    fresh epsilon-greedy episodes with the evaluation command, nn's too: all learners on one kind of table."""
+def permutation_importances(agent: Agent, episodes: int = 20, repeats: int = 10, seed: int = 0):
+    """Model-agnostic importance for any learner (scikit-learn's permutation_importance): how much f's accuracy drops
+    when one input is shuffled, on a table it was not trained on: every trailing segment (state, return-to-go,
+    steps-to-go; action) of new epsilon-greedy episodes with the evaluation command. Returns (mean, std) per input."""
     found = greedy_episodes(agent, evaluation_command(agent), episodes, seed, epsilon=agent.settings.epsilon)
     rows = [Segment(e.states[t], g, len(e) - t, e.actions[t]) for e in found for t, g in enumerate(returns_to_go(e))]
-    return behaviour_table(rows, agent.settings.scales)
-
-
-def permutation_importances(agent: Agent, episodes: int = 20, repeats: int = 10, seed: int = 0):
-    """Model-agnostic importance for any learner (scikit-learn's permutation_importance): how much f's accuracy on a
-    held-out UDRL table drops when one input is shuffled. Returns (mean, std) over the repeats, one value per input."""
-    X, y = held_out_table(agent, episodes, seed)
+    X, y = behaviour_table(rows, agent.settings.scales)
     found = permutation_importance(agent.model, X, y, scoring="accuracy", n_repeats=repeats, random_state=seed)
     return found.importances_mean, found.importances_std
 
@@ -1223,8 +1184,7 @@ def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray
 
 
 def obedience_error(agent: Agent, commands, episodes: int = 20, seed: int = 0) -> float:
-    """How far what the agent achieves is from what it is asked: the mean over `commands`
-    (desired returns, horizons) of |achieved mean - desired return| (command_sweep)."""
+    """The mean over `commands` (desired returns, horizons) of |achieved mean - desired return| (command_sweep)."""
     swept = command_sweep(agent, *commands, episodes=episodes, seed=seed)
     return float(np.mean([abs(row["achieved_mean"] - row["desired_return"]) for row in swept]))
 
@@ -1283,14 +1243,13 @@ def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: i
     lets the agent play `episodes_per_round` greedy episodes; then each round fits a tree on every state seen so far,
     labelled with the agent's greedy action there, and the tree plays as many episodes, whose states the agent labels:
     DAgger (Ross et al. 2011) teaches a student what to do in the states it reaches, not only in the teacher's. Half the
-    episodes use the evaluation command, half the (d_r, d_h) of a trailing segment of a random buffered episode: the
-    command is part of what the tree learns (an agent without a buffer gets the evaluation one).
+    episodes use the evaluation command, half the (d_r, d_h) of a trailing segment of a random buffered episode (all the
+    evaluation one without a buffer): the command is part of what the tree learns.
 
     Returned: the round's tree whose own evaluation-command episodes scored best, as VIPER chooses (Bastani et al.
-    2018), the later on a tie (it learnt from more states); these episodes are seeded by `seed`, not as the final
-    evaluation (seed + 1): the choice is not made on the episodes it is measured on. The trees are unweighted (VIPER
-    weights states by Q-values; UDRL has none) and read unscaled inputs: thresholds in the environment's units, the
-    command in reward and steps. Act with it through rules_agent(tree, agent)."""
+    2018), the later on a tie (it learnt from more states), on episodes seeded by `seed`, not those it is measured on.
+    The trees are unweighted (VIPER weights states by Q-values; UDRL has none) and read unscaled inputs: thresholds in
+    the environment's units, the command in reward and steps (rules_agent acts with one)."""
     rng, s, n = np.random.default_rng(seed), agent.settings, episodes_per_round
     envs = make_envs(s.env, n, rng, s.max_steps)
     n_eval = math.ceil(n / 2) if agent.buffer is not None and len(agent.buffer) else n  # with the evaluation command
@@ -1351,8 +1310,7 @@ def condition(names: list[str], feature: int, below: bool, threshold: float) -> 
 
 
 def rule_in_force(rules: tuple, x: np.ndarray) -> tuple[list[tuple], int]:
-    """The rule of `rules` (merged_rules) that decides for one unscaled input x, as rule_paths gives it: its conditions
-    and its action. x is compared in float32, as scikit-learn's trees compare it: it decides as the tree."""
+    """The (conditions, action) of rule_paths(rules) deciding for one unscaled x (compared in float32, as the tree)."""
     x = np.asarray(x, dtype=np.float32).astype(np.float64)
     return next((path, a) for path, a in rule_paths(rules) if all((x[f] <= t) == below for f, below, t in path))
 
@@ -1375,8 +1333,7 @@ def rules_text(rules: tuple, names: list[str], actions: list[str]) -> str:
 
 
 def command_entries(rules: tuple, names: list[str]) -> list[str]:
-    """Where the command enters the rules: each split on d_r or d_h (the last two inputs), with
-    the conditions above it, e.g. "d_r <= 4.5 (where theta_dot > -0.048)"."""
+    """Where the command enters the rules: each split on d_r or d_h, e.g. "d_r <= 4.5 (where theta_dot > -0.048)"."""
     found = {}  # each split once, in reading order
     for path, _ in rule_paths(rules):
         for k, (feature, _, threshold) in enumerate(path):
@@ -1429,10 +1386,8 @@ RULES_TOLERANCE = 0.05  # rules "keep" the agent's return and obedience within 5
 
 def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0, **distilling) -> tuple[list, list]:
     """Distil the agent at each depth and measure the rules, played greedily with the agent's evaluation command and
-    episode seeds (`episodes`, default eval_episodes): their return, their agreement with the agent on the states they
-    visit and on the agent's, their obedience error, the agent's yardstick (obedience_error, 20 episodes per
-    obedience_commands, or `episodes` if fewer, for both; NaN without a buffer). Returns one row per depth
-    (RULES_COLUMNS), and the trees; `distilling` goes to distill."""
+    seeds (`episodes` of them, default eval_episodes): their return, agreement with the agent on their states and on
+    its, and obedience error, and the agent's (obedience_error). Returns a row per depth (RULES_COLUMNS), the trees."""
     s, command, n = agent.settings, evaluation_command(agent), episodes or agent.settings.eval_episodes
     agents_own = greedy_episodes(agent, command, n, evaluation_seed(s))
     on_agents = np.concatenate([episode_inputs(e, command, UNSCALED) for e in agents_own])
@@ -1462,8 +1417,7 @@ def keeps_return(row: dict) -> bool:
 
 
 def keeps_command(row: dict) -> bool:
-    """Do the rules obey as the agent does: an obedience error at most the agent's plus
-    RULES_TOLERANCE (5%) of the agent's evaluation return? (No measure, NaN: nothing to keep.)"""
+    """Is the rules' obedience error at most the agent's plus RULES_TOLERANCE of its return (or the agent's NaN)?"""
     allowed = row["agent_obedience_error"] + RULES_TOLERANCE * abs(row["agent_return_mean"])
     return math.isnan(row["agent_obedience_error"]) or row["obedience_error"] <= allowed
 
@@ -1564,10 +1518,9 @@ class StartAt(gym.Wrapper):
 
 
 def start_map(agent: Agent, box, points: int) -> tuple[np.ndarray, list[Episode], list[str]]:
-    """Where does the policy fail? The agent (or rules_agent(tree, agent)) played greedily with its evaluation command
-    from every start of a regular grid over `box`, (low, high): `points` values of each input, evenly from low to high;
-    all in lockstep, one batched call per step (collect_episodes; each start replaces the state that the reset seed it
-    draws from default_rng(0) gave). Returns the starts (a row each), their episodes and what ended each (StartAt)."""
+    """Where does the policy fail? The agent (or a rules_agent) played greedily with its evaluation command from each
+    start of a grid over `box` (low, high), `points` values per input, in lockstep; a start replaces the state that the
+    reset seed drawn from default_rng(0) gave. Returns the starts (rows), their episodes and what ended each."""
     s, axes = agent.settings, [np.linspace(low, high, points) for low, high in zip(*box, strict=True)]
     start_state(s.env)
     starts, rng = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes)), np.random.default_rng(0)
@@ -1609,9 +1562,8 @@ def map_figure(env_id: str, maps: dict, limit: int):
 
 
 def map_and_report(agent: Agent, tree, out: Path | None, quiet: bool) -> list[str]:
-    """--map: the agent, and `tree`'s rules if given (those --rules chose), mapped over the reset box and one 4x wider
-    (start_map); prints a line per box and policy and the seconds taken, unless `quiet`; with `out`, out/map.csv (a row
-    per start and policy) and out/map.png (map_figure). Returns the lines."""
+    """--map: the agent, and `tree`'s rules if given, mapped over the reset box and one 4x wider (start_map): a line per
+    box and policy, printed unless `quiet`; with `out`, out/map.csv (a row per start and policy) and map.png."""
     s, started, maps, lines, policies = agent.settings, time.perf_counter(), {}, [], {"the agent": agent}
     names, width, _, success = start_state(s.env)
     policies |= {f"the depth-{tree.get_depth()} rules": rules_agent(tree, agent)} if tree is not None else {}
