@@ -112,9 +112,7 @@ class Settings:
     warm_up: int | None = setting(None, "random episodes before the first fit (default 50; 260 for nn, as the authors)")
     buffer_size: int = setting(700, "replay buffer: how many highest-return episodes it keeps")
     last_few: int = setting(75, "best episodes in the buffer that commands are sampled from (at most --buffer-size)")
-    epsilon: float = setting(
-        0.2, "probability of a random action while training (0..1); unused with --exploration sample", metavar="P"
-    )
+    epsilon: float = setting(0.2, "chance of a random action in training (0..1; --exploration epsilon)", metavar="P")
     exploration: str | None = setting(
         None,
         "'epsilon' (random action with probability --epsilon) or 'sample' (draw from f's probabilities); "
@@ -143,9 +141,7 @@ class Settings:
         "numbers) or 'model' (f's own predict_proba, slower: to step into it in a debugger)",
         choices=("fast", "model"),
     )
-    max_steps: int | None = setting(
-        None, "cap episodes at N steps (default: the environment's time limit, or 1000 where it has none)"
-    )
+    max_steps: int | None = setting(None, "cap episodes at N steps (default: the environment's time limit, else 1000)")
     eval_episodes: int = setting(100, "greedy episodes in the final evaluation")
     eval_rule: str = setting(
         "script",
@@ -155,9 +151,7 @@ class Settings:
         "100 episodes)",
         choices=("script", "text"),
     )
-    eval_command: tuple[float, float] | None = setting(
-        None, "evaluate with this (d_r, d_h) instead of the rule", metavar=("R", "H")
-    )
+    eval_command: tuple[float, float] | None = setting(None, "use this (d_r, d_h), not --eval-rule", metavar=("R", "H"))
 
     def __post_init__(self):  # a command given as a list (the command line, JSON) is kept as a tuple
         self.eval_command = None if self.eval_command is None else tuple(self.eval_command)
@@ -168,7 +162,7 @@ class Settings:
         return self.return_scale, self.horizon_scale
 
     def check(self) -> Settings:
-        """Raise UdrlError, naming the field and what it accepts, for a value no run can use (the learner: resolved)."""
+        """Raise UdrlError, naming the field and what it accepts, for any value no run can use (learner: resolved)."""
 
         def refuse(name, accepted, value):
             raise UdrlError(f"--{name.replace('_', '-')} must be {accepted}, got {value!r}")
@@ -274,9 +268,8 @@ class Segment(NamedTuple):
 
 
 def trailing_segment(episode: Episode, rng: np.random.Generator) -> Segment:
-    """One training row, as Algorithm 1's Train makes it: t1 uniform in {0, ..., T-1} (one rng.integers); in state s_t1
-    the agent achieved d_r = r_t1 + ... + r_(T-1) in d_h = T - t1 steps, starting with a_t1. (The authors' code never
-    picks t1 = T-1; this one does, so that an episode's last, often decisive, action is learnt too.)"""
+    """One training row as Algorithm 1's Train makes it: t1 uniform in {0, ..., T-1} (one rng.integers), and what
+    followed. The authors' code never picks t1 = T-1, and so never learns an episode's last, often decisive, action."""
     t1 = int(rng.integers(len(episode)))
     return Segment(episode.states[t1], float(episode.rewards[t1:].sum()), len(episode) - t1, int(episode.actions[t1]))
 
@@ -313,7 +306,7 @@ def training_table(
 
 
 def fit_table(model, X: np.ndarray, y: np.ndarray):
-    """UpdateBehaviorFunction of Algorithm 1 for a learner refit from scratch (all but nn, as the authors'): f, fit."""
+    """UpdateBehaviorFunction of Algorithm 1 for a learner refit anew (all but nn, as the authors'): f, fitted."""
     if len(np.unique(y)) < 2:  # possible early, with few episodes; not every classifier fits it (gradient boosting)
         return DummyClassifier(strategy="most_frequent").fit(X, y)
     return model.fit(X, y)
@@ -353,15 +346,10 @@ def make_env(env_id: str, max_steps: int | None = None, render_mode: str | None 
         package = "ale-py" if space == "ALE" else "the package that registers them"
         raise UdrlError(f"{env_id}: no environments are registered under {space!r}: pip install {package}") from None
     except gym.error.Error as e:
-        raise UdrlError(
-            f"unknown environment {env_id!r}: give a registered Gymnasium id with discrete actions, "
-            "e.g. CartPole-v1, Acrobot-v1, LunarLander-v3"
-        ) from e
+        raise UdrlError(f"unknown environment {env_id!r}: give a registered Gymnasium id, e.g. CartPole-v1") from e
     if not isinstance(env.action_space, gym.spaces.Discrete):
-        raise UdrlError(
-            f"{env_id} has {type(env.action_space).__name__} actions; UDRL here needs a Discrete action "
-            "space (e.g. CartPole-v1, Acrobot-v1, LunarLander-v3)"
-        )
+        kind = type(env.action_space).__name__
+        raise UdrlError(f"{env_id} has {kind} actions; UDRL here needs a Discrete action space (e.g. CartPole-v1)")
     if not env.observation_space.is_np_flattenable:
         kind = type(env.observation_space).__name__
         raise UdrlError(f"{env_id} has {kind} observations; accepted: Box, Discrete, and Tuple or Dict of them")
@@ -383,9 +371,8 @@ def encode_state(space: gym.Space, obs) -> np.ndarray:
 
 
 def greedy_actions(policy, X: np.ndarray) -> np.ndarray:
-    """argmax of f's probabilities, mapped through classes_ to actions. predict_proba's columns follow `classes_`, the
-    actions seen in training: if action 1 never occurred, column 1 is action 2, and reading the column index as the
-    action would silently shift every action after the missing one. Without probabilities, f acts by its predict."""
+    """argmax of f's probabilities, mapped through classes_ (the actions seen in training): if action 1 never occurred,
+    column 1 is action 2, and reading a column index as the action would shift every action after the missing one."""
     if not hasattr(policy, "predict_proba"):  # RidgeClassifier, LinearSVC: the argmax of their own scores
         return policy.predict(X)
     p = policy.predict_proba(X)  # before classes_: an unfitted f raises NotFittedError here
@@ -394,11 +381,10 @@ def greedy_actions(policy, X: np.ndarray) -> np.ndarray:
 
 def sampled_actions(policy, X: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """One action per row drawn from f's probabilities (one rng.random each), mapped through classes_: the authors'
-    network explores so, by its own uncertainty, without epsilon. Inverse-CDF: the first column whose running sum passes
-    the draw (rounding can leave the last sum a hair below 1: a draw above it takes the last column)."""
+    network explores so, by its own uncertainty. Inverse-CDF: the first column whose running sum passes the draw."""
     p = policy.predict_proba(X)
     u = rng.random(len(p))[:, None]
-    column = np.minimum((np.cumsum(p, axis=1) < u).sum(axis=1), p.shape[1] - 1)
+    column = np.minimum((np.cumsum(p, axis=1) < u).sum(axis=1), p.shape[1] - 1)  # the last sum may round below 1
     return policy.classes_[column]
 
 
@@ -441,12 +427,11 @@ def collect_episodes(
     envs, policy, commands, epsilon: float, rng: np.random.Generator, *, scales=None, sample=False, watch=None
 ) -> tuple[list[Episode], int]:
     """CollectEpisode(d_r, d_h) of Algorithm 1 for len(envs) episodes at once, in lockstep: each environment plays one
-    episode, the i-th starting with d_r[i] and d_h[i] of `commands`, two arrays (sample_commands, one_command), and f
-    acts for all the running ones at once (next_actions: epsilon-greedy, or with `sample` drawn from f's probabilities).
-    `policy` is anything with predict_proba and classes_ (or predict): f, or its faster equivalent (acting_policy);
-    `policy=None` acts at random (the warm-up; `commands` may then be None). Draws from rng: a reset seed per
-    environment (integers), then at each step next_actions' draws. Returns the episodes, in the order of envs, and the
-    number of environment steps taken (`watch`: the seconds acting and stepping)."""
+    episode, the i-th starting with d_r[i] and d_h[i] of `commands` (sample_commands, one_command), and f acts for all
+    the running ones at once (next_actions: epsilon-greedy, or with `sample` drawn from f's probabilities). `policy` is
+    anything with predict_proba and classes_ (or predict): f, or its faster equivalent (acting_policy); `policy=None`
+    acts at random (the warm-up; `commands` may then be None). Draws from rng: a reset seed per environment, then at
+    each step next_actions'. Returns the episodes, in the order of envs, and the number of steps taken."""
     if policy is not None and scales is None:
         raise TypeError("collect_episodes: give scales=(return_scale, horizon_scale), as f was trained with")
     n, watch = len(envs), watch or Stopwatch()
@@ -454,7 +439,7 @@ def collect_episodes(
     if d_r.shape != (n,) or d_h.shape != (n,):
         raise ValueError(f"commands must be two arrays of {n} values (one per environment), got {d_r.shape}")
     obs = [encode_state(env.observation_space, env.reset(seed=int(rng.integers(2**31)))[0]) for env in envs]
-    states, actions, rewards = ([[] for _ in range(n)] for _ in range(3))
+    taken = [[] for _ in range(n)]  # each episode's steps: (s_t, a_t, r_t)
     running, steps = list(range(n)), 0
     while running:
         chosen = next_actions(policy, running, obs, (d_r, d_h), epsilon, rng, scales, sample, watch)
@@ -463,16 +448,14 @@ def collect_episodes(
             for i in running:
                 a = int(chosen[i]) if i in chosen else int(envs[i].action_space.sample())
                 next_obs, r, terminated, truncated, _ = envs[i].step(a)
-                states[i].append(obs[i])
-                actions[i].append(a)
-                rewards[i].append(float(r))
-                d_r[i] -= r  # the return still to collect
+                taken[i].append((obs[i], a, float(r)))
+                d_r[i] -= r  # as the paper updates it: the return still to collect
                 d_h[i] = max(d_h[i] - 1.0, 1.0)  # never zero: a late episode still asks for "the rest in one step"
                 obs[i] = encode_state(envs[i].observation_space, next_obs)
                 if not (terminated or truncated):  # an episode ended is not reset: no step of a next one leaks in
                     still_running.append(i)
             steps, running = steps + len(running), still_running
-    arrays = zip(states, actions, rewards, strict=True)
+    arrays = (zip(*episode, strict=True) for episode in taken)  # per episode: states, actions, rewards
     return [Episode(np.array(s, dtype=np.float32), np.array(a), np.array(r)) for s, a, r in arrays], steps
 
 
@@ -535,8 +518,7 @@ def new_learner(name: str, n_actions: int, random_state: int):
 def resolved(settings: Settings) -> Settings:
     """The settings a run uses (a copy): checked, the learner's name as registered, each at None given its value: 50
     warm-up episodes and 'epsilon', or the learner's own (nn: 260 and 'sample', the authors'; the paper: epsilon)."""
-    s = settings.check()
-    name = learner_name(s.learner)
+    s, name = settings.check(), learner_name(settings.learner)
     learner = LEARNERS[name]
     own = {"warm_up": 50, "exploration": "epsilon", **(learner.defaults or {})}
     s = dataclasses.replace(s, learner=name, **{k: v for k, v in own.items() if getattr(s, k) is None})
@@ -546,13 +528,11 @@ def resolved(settings: Settings) -> Settings:
     return s
 
 
-# What acts for a fitted f, by its class: f, unless a faster one with the same probabilities is registered here.
-FASTER_POLICIES = {}
+FASTER_POLICIES = {}  # what acts for a fitted f, by its class, if not f: a faster one with the same probabilities
 
 
 def acting_policy(model, acting: str = "fast"):
-    """What acts for the fitted `model`: with acting='fast', the faster equivalent registered for its very class in
-    FASTER_POLICIES, if any (not for a subclass, which may compute otherwise); else the model itself."""
+    """What acts for `model`: with acting='fast', FASTER_POLICIES' faster equivalent for its very class, or `model`."""
     faster = FASTER_POLICIES.get(type(model)) if acting == "fast" else None
     return model if faster is None else faster(model)
 
@@ -585,8 +565,7 @@ CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "de
 
 
 def refit(model, s: Settings, episodes: list[Episode], n_actions: int, rng: np.random.Generator) -> tuple:
-    """UpdateBehaviorFunction of Algorithm 1, once: f and its table (X, y, random_state). f is made anew, its
-    random_state drawn first (one rng.integers), and fit on a training_table; an incremental f is stepped on."""
+    """UpdateBehaviorFunction of Algorithm 1: f and its table (X, y, random_state), the random_state drawn first."""
     if LEARNERS[s.learner].incremental:
         return minibatch_steps(model, episodes, s.nn_steps, s.nn_batch, s.scales, rng), None
     seed = int(rng.integers(2**31))
@@ -598,9 +577,8 @@ def train(agent: Agent, progress=None) -> Agent:
     """Algorithm 1: warm-up, then `iterations` times: refit f, sample commands, collect. Fills in agent.model, policy,
     table and history as it goes (interrupted, Ctrl-C, it holds all learnt so far); calls `progress(agent)` after each.
 
-    Departure: the authors' code samples each command from a buffer that already holds the episodes before it; here an
-    iteration's episodes run in lockstep, so their commands come from the buffer as the iteration starts: one d_h (the
-    best episodes' mean length), a d_r each ('iteration': one command for all).
+    Departure: the authors' code samples each command from a buffer holding the episodes before it; here an iteration's
+    episodes run in lockstep, so their commands come from the buffer as the iteration starts.
 
     Draws from rng = default_rng(seed), in this order (a loop that draws the same gets the same curve):
     make_envs(episodes_per_iter), kept for every iteration, then make_envs(warm_up); the warm-up's collect_episodes;
@@ -752,10 +730,9 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         self.batch_size, self.random_state = batch_size, random_state
 
     def partial_fit(self, X, y, classes=None) -> TorchBehaviour:
-        """One Adam step on the minibatch (the first call makes the network). Edge case, for speed: tables that cannot
-        fail scikit-learn's checks (plain_table), a third of a step, skip them after the first call."""
+        """One Adam step on the minibatch (the first call makes the network); later, a plain table skips the checks."""
         first = not hasattr(self, "net_")
-        if first or not self.plain_table(X, y):
+        if first or not self.plain_table(X, y):  # for speed: the checks take a third of a step
             X, y = checked_table(self, X, y, reset=first)
         if first:
             if classes is None:
@@ -941,8 +918,6 @@ LEARNERS["adaboost-samme"] = Learner(samme_adaboost, "scikit-learn's AdaBoost (S
 # 11. Acting faster: the same probabilities, without scikit-learn's per-call overhead
 # =========================================================================================
 
-# What it saves, measured: results/README.md ("Performance"), and `pytest -m bench -s -k acting`.
-
 
 class FlatForest:
     """A fitted random forest or extra-trees as flat NumPy arrays, to act fast: scikit-learn's `predict_proba` makes a
@@ -950,7 +925,8 @@ class FlatForest:
     a split, "go left if x[feature[i]] <= threshold[i], else right", to children_left[i] or children_right[i], or as a
     leaf (children -1) whose value[i] holds the class fractions of the training samples that ended there. The trees'
     nodes are concatenated into one array per field, shifted by where each tree starts, a leaf its own children; each
-    step moves every (row, tree) pair a level down. The leaves' mean value is the forest's own probability."""
+    step moves every (row, tree) pair a level down. The leaves' mean value is the forest's own probability, not merely
+    close. What it saves: results/README.md ("Performance"), `pytest -m bench -s -k acting`."""
 
     def __init__(self, forest):
         trees = [estimator.tree_ for estimator in forest.estimators_]
@@ -982,8 +958,7 @@ class FlatForest:
         return node
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        """f's probabilities from the leaves the rows of X reach (probabilities). Edge case: NaN or infinite inputs go
-        to the model itself, which decides them (or refuses them) as it does, not as a comparison here would."""
+        """f's probabilities; inputs not all finite go to the model, which decides (or refuses) them as it does."""
         return self.probabilities(self.leaves(X)) if np.isfinite(X).all() else self.model_.predict_proba(X)
 
     def probabilities(self, leaves: np.ndarray) -> np.ndarray:
@@ -1056,10 +1031,9 @@ def write_atomically(path: Path, data: str | bytes) -> None:
 
 
 def write_files(files: dict) -> None:
-    """Write each file (path -> text or bytes) under a fresh temporary name beside it (created anew: never through a
-    link there), flushed to the disk, then rename them in order: no reader sees half a file, two writers never collide.
-    A crash between renames can leave some files new, so the last (a run's result.json) marks the set done. Edge case, a
-    full disk: the temporary files are removed, the old files kept, one line names the file (UdrlError)."""
+    """Write each file (path -> text or bytes) under a fresh temporary name beside it, flushed to the disk, then rename
+    them in order: no reader sees half a file, two writers never collide. A crash between renames can leave some files
+    new, so the last (a run's result.json) marks the set done; an error writing (a full disk: one line) changes none."""
     temporaries = {}
     try:
         for path, data in files.items():
@@ -1101,8 +1075,7 @@ def action_names(env_id: str, n_actions: int) -> list[str]:
 
 
 def episode_inputs(episode: Episode, command: tuple[float, float], scales: tuple[float, float]) -> np.ndarray:
-    """The inputs f was given at each step of an episode played with `command`: the state and the command as updated
-    after every step (d_r minus the rewards so far, d_h counting down to 1), scaled as in training."""
+    """The inputs f was given at each step of an episode played with `command` (updated as in collect_episodes)."""
     collected = np.concatenate([[0.0], np.cumsum(episode.rewards)[:-1]])
     d_h = np.maximum(command[1] - np.arange(len(episode)), 1.0)
     return behaviour_inputs(episode.states, command[0] - collected, d_h, scales)
@@ -1135,11 +1108,11 @@ def path_drops(tree, X: np.ndarray) -> np.ndarray:
 
 
 def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-state feature importance of a tree ensemble, which inputs f used for each row of X: the mean and standard
-    deviation over its trees (ensemble_trees) of the row's path drops (path_drops), each (rows, features). Averaged over
-    a tree's training samples, weighted as it saw them, they are its mean decrease in impurity (feature_importances_
-    unnormalised): MDI "for one state". Drops can be negative (a child less pure than its parent). The paper (Figures
-    4-6) sums them over trees: the same ranking. Impurity: gradient boosting's MSE of the gradients, AdaBoost's Gini."""
+    """Per-state feature importance of a tree ensemble (which inputs f used for each row of X): the mean and standard
+    deviation over its trees (ensemble_trees) of the row's path_drops, each (rows, features). Averaged over a tree's
+    training samples, weighted as it saw them, they are its mean decrease in impurity (feature_importances_
+    unnormalised): MDI "for one state"; negative where a child is less pure than its parent. The paper (Figures 4-6)
+    sums them over trees: the same ranking. Impurity: gradient boosting's MSE of the gradients, AdaBoost's Gini."""
     drops = np.stack([path_drops(tree, X) for tree in ensemble_trees(model)])
     return drops.mean(axis=0), drops.std(axis=0)
 
@@ -1172,9 +1145,8 @@ def command_sweep(agent: Agent, returns, horizon, episodes: int = 20, seed: int 
 
 
 def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray]:
-    """The commands obedience is measured with: n desired returns evenly from the 5th to the 95th percentile of the
-    returns to go in the agent's buffer (f's training d_r), each with the median steps left at the nearest 5% of them by
-    return to go: commands in the range f learnt from, with the horizons such returns took, on any environment."""
+    """The commands obedience is measured with, in the range f learnt from: n desired returns evenly from the 5th to the
+    95th percentile of the buffer's returns to go, each with the median steps left of the nearest 5% by return to go."""
     to_go = [returns_to_go(e) for e in agent.buffer.episodes]
     R, H = np.concatenate(to_go), np.concatenate([np.arange(len(r), 0, -1) for r in to_go]).astype(float)
     returns = np.linspace(*np.percentile(R, [5, 95]), n)
@@ -1227,8 +1199,7 @@ UNSCALED = (1.0, 1.0)  # the command scales of the rules' inputs: d_r in reward,
 
 
 def rules_agent(tree, agent: Agent) -> Agent:
-    """The agent with `tree` as its behaviour function, for evaluate and command_sweep: the tree reads unscaled inputs
-    [state, d_r, d_h], so its settings are the agent's with both command scales 1, its commands and buffer its own."""
+    """The agent acting by `tree`, which reads unscaled inputs: the agent's settings with both command scales 1."""
     settings = dataclasses.replace(agent.settings, return_scale=UNSCALED[0], horizon_scale=UNSCALED[1])
     return dataclasses.replace(agent, settings=settings, model=tree, policy=tree)
 
@@ -1239,17 +1210,17 @@ def teacher_actions(agent: Agent, X: np.ndarray) -> np.ndarray:
 
 
 def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: int = 20, seed: int = 0):
-    """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger); any learner will do. Round 0
-    lets the agent play `episodes_per_round` greedy episodes; then each round fits a tree on every state seen so far,
+    """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger), whatever its learner. Round
+    0: the agent plays `episodes_per_round` greedy episodes; then each round fits a tree on every state seen so far,
     labelled with the agent's greedy action there, and the tree plays as many episodes, whose states the agent labels:
-    DAgger (Ross et al. 2011) teaches a student what to do in the states it reaches, not only in the teacher's. Half the
-    episodes use the evaluation command, half the (d_r, d_h) of a trailing segment of a random buffered episode (all the
+    DAgger (Ross et al. 2011) teaches the student in the states it reaches, not only in the teacher's. Half the episodes
+    use the evaluation command, half the (d_r, d_h) of a trailing segment of a random buffered episode (all the
     evaluation one without a buffer): the command is part of what the tree learns.
 
     Returned: the round's tree whose own evaluation-command episodes scored best, as VIPER chooses (Bastani et al.
-    2018), the later on a tie (it learnt from more states), on episodes seeded by `seed`, not those it is measured on.
-    The trees are unweighted (VIPER weights states by Q-values; UDRL has none) and read unscaled inputs: thresholds in
-    the environment's units, the command in reward and steps (rules_agent acts with one)."""
+    2018), the later on a tie (it learnt from more), on episodes seeded by `seed`, not those it is measured on. The
+    trees are unweighted (VIPER weights states by Q-values; UDRL has none) and read unscaled inputs: thresholds in the
+    environment's units, the command in reward and steps."""
     rng, s, n = np.random.default_rng(seed), agent.settings, episodes_per_round
     envs = make_envs(s.env, n, rng, s.max_steps)
     n_eval = math.ceil(n / 2) if agent.buffer is not None and len(agent.buffer) else n  # with the evaluation command
@@ -1386,8 +1357,8 @@ RULES_TOLERANCE = 0.05  # rules "keep" the agent's return and obedience within 5
 
 def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0, **distilling) -> tuple[list, list]:
     """Distil the agent at each depth and measure the rules, played greedily with the agent's evaluation command and
-    seeds (`episodes` of them, default eval_episodes): their return, agreement with the agent on their states and on
-    its, and obedience error, and the agent's (obedience_error). Returns a row per depth (RULES_COLUMNS), the trees."""
+    seeds (`episodes` of them, default eval_episodes): their return, agreement with the agent (on their states and on
+    its) and obedience error, beside the agent's (obedience_error). Returns rows (RULES_COLUMNS) and trees, by depth."""
     s, command, n = agent.settings, evaluation_command(agent), episodes or agent.settings.eval_episodes
     agents_own = greedy_episodes(agent, command, n, evaluation_seed(s))
     on_agents = np.concatenate([episode_inputs(e, command, UNSCALED) for e in agents_own])
@@ -1417,7 +1388,7 @@ def keeps_return(row: dict) -> bool:
 
 
 def keeps_command(row: dict) -> bool:
-    """Is the rules' obedience error at most the agent's plus RULES_TOLERANCE of its return (or the agent's NaN)?"""
+    """Is the rules' obedience error at most the agent's plus RULES_TOLERANCE of its return? (Unmeasured, NaN: True.)"""
     allowed = row["agent_obedience_error"] + RULES_TOLERANCE * abs(row["agent_return_mean"])
     return math.isnan(row["agent_obedience_error"]) or row["obedience_error"] <= allowed
 
@@ -1426,10 +1397,9 @@ def chosen_index(rows: list[dict]) -> int:
     """The index in `rows` (rules_table's) of the smallest depth whose rules keep the agent's return and its obedience
     (keeps_return, keeps_command); if none, of those that keep the return, the one that obeys best; else the largest."""
     by_depth = [int(k) for k in np.argsort([r["depth"] for r in rows])]
-    for k in by_depth:
-        if keeps_return(rows[k]) and keeps_command(rows[k]):
-            return k
     returning = [k for k in by_depth if keeps_return(rows[k])]
+    if obeying := [k for k in returning if keeps_command(rows[k])]:
+        return obeying[0]
     return min(returning, key=lambda k: rows[k]["obedience_error"]) if returning else by_depth[-1]
 
 
@@ -1494,9 +1464,8 @@ def start_state(env_id: str) -> tuple:
 
 
 class StartAt(gym.Wrapper):
-    """The environment, put by each reset into the start state `start` (its unwrapped.state, of the dtype reset gave
-    it), observed as documented (no public call recomputes an observation: reset's options bound all four inputs alike,
-    Acrobot's _get_ob is private). `ended`: CartPole's "pole angle" or "cart position", Acrobot's "line", or "limit"."""
+    """The environment, put by each reset into the start state `start` (its unwrapped.state), observed as documented (no
+    public call recomputes an observation: reset's options bound all inputs alike; Acrobot's _get_ob is private)."""
 
     def __init__(self, env: gym.Env, start: np.ndarray):
         super().__init__(env)
