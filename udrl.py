@@ -101,9 +101,8 @@ def setting(default, help: str, choices=None, metavar=None):
 
 @dataclass
 class Settings:
-    """Everything that defines a run; the defaults are the protocol behind the paper's numbers. Each field is also a
-    command-line flag (--episodes-per-iter for episodes_per_iter) with this help text, validated by `check`. Two default
-    to None, "the learner's own": `resolved` fills them in (train calls it, as must a loop of your own: algorithm_1)."""
+    """Everything that defines a run (defaults: the paper's protocol), each field a command-line flag too (--warm-up for
+    warm_up); one at None is the learner's own, which `resolved` fills in (train calls it, as must your own loop)."""
 
     env: str = setting("CartPole-v0", "Gymnasium environment id(s), discrete actions; the paper's is v0", metavar="ID")
     learner: str = setting("rf", "behaviour function(s): a name below, or 'all' (the paper's six)", metavar="NAME")
@@ -113,9 +112,7 @@ class Settings:
     warm_up: int | None = setting(None, "random episodes before the first fit (default 50; 260 for nn, as the authors)")
     buffer_size: int = setting(700, "replay buffer: how many highest-return episodes it keeps")
     last_few: int = setting(75, "best episodes in the buffer that commands are sampled from (at most --buffer-size)")
-    epsilon: float = setting(
-        0.2, "probability of a random action while training (0..1); unused with --exploration sample", metavar="P"
-    )
+    epsilon: float = setting(0.2, "chance of a random action in training (0..1; --exploration epsilon)", metavar="P")
     exploration: str | None = setting(
         None,
         "'epsilon' (random action with probability --epsilon) or 'sample' (draw from f's probabilities); "
@@ -144,9 +141,7 @@ class Settings:
         "numbers) or 'model' (f's own predict_proba, slower: to step into it in a debugger)",
         choices=("fast", "model"),
     )
-    max_steps: int | None = setting(
-        None, "cap episodes at N steps (default: the environment's time limit, or 1000 where it has none)"
-    )
+    max_steps: int | None = setting(None, "cap episodes at N steps (default: the environment's time limit, else 1000)")
     eval_episodes: int = setting(100, "greedy episodes in the final evaluation")
     eval_rule: str = setting(
         "script",
@@ -156,9 +151,7 @@ class Settings:
         "100 episodes)",
         choices=("script", "text"),
     )
-    eval_command: tuple[float, float] | None = setting(
-        None, "evaluate with this (d_r, d_h) instead of the rule", metavar=("R", "H")
-    )
+    eval_command: tuple[float, float] | None = setting(None, "use this (d_r, d_h), not --eval-rule", metavar=("R", "H"))
 
     def __post_init__(self):  # a command given as a list (the command line, JSON) is kept as a tuple
         self.eval_command = None if self.eval_command is None else tuple(self.eval_command)
@@ -169,8 +162,7 @@ class Settings:
         return self.return_scale, self.horizon_scale
 
     def check(self) -> Settings:
-        """Raise UdrlError, naming the field and what is accepted, for a value no run can use; changes nothing. (The
-        learner's name is checked against the registry by `resolved`, and by Agent.)"""
+        """Raise UdrlError, naming the field and what it accepts, for any value no run can use (learner: resolved)."""
 
         def refuse(name, accepted, value):
             raise UdrlError(f"--{name.replace('_', '-')} must be {accepted}, got {value!r}")
@@ -251,10 +243,9 @@ class ReplayBuffer:
 def sample_commands(
     buffer: ReplayBuffer, last_few: int, n: int, rng: np.random.Generator, shared: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
-    """SampleCommands(M) of Algorithm 1 for n episodes: arrays d_r and d_h. Among the `last_few` best episodes in the
-    buffer, d_h is their mean length and d_r is drawn uniformly from [R, R + sigma], the mean and (population) standard
-    deviation of their returns (the paper's R-bar and sigma_R): asking for a little more than the best achieved drives
-    improvement, and the commands improve with the buffer. One rng.uniform: a d_r per episode, or with `shared` one."""
+    """SampleCommands(M) of Algorithm 1 for n episodes: among the `last_few` best episodes in the buffer, d_h is their
+    mean length, d_r uniform in [R, R + sigma], the mean and standard deviation of their returns: asking for a little
+    more than the best achieved drives improvement. One rng.uniform: a d_r per episode, or with `shared` one."""
     best = buffer.best(last_few)
     returns = np.array([e.total_return for e in best])
     d_h = np.full(n, np.mean([len(e) for e in best]))
@@ -277,9 +268,8 @@ class Segment(NamedTuple):
 
 
 def trailing_segment(episode: Episode, rng: np.random.Generator) -> Segment:
-    """One training row, as Algorithm 1's Train makes it: t1 uniform in {0, ..., T-1} (one rng.integers); in state s_t1
-    the agent achieved d_r = r_t1 + ... + r_(T-1) in d_h = T - t1 steps, starting with a_t1. (The authors' code never
-    picks t1 = T-1; this one does, so that an episode's last, often decisive, action is learnt too.)"""
+    """One training row as Algorithm 1's Train makes it: t1 uniform in {0, ..., T-1} (one rng.integers), and what
+    followed. The authors' code never picks t1 = T-1, and so never learns an episode's last, often decisive, action."""
     t1 = int(rng.integers(len(episode)))
     return Segment(episode.states[t1], float(episode.rewards[t1:].sum()), len(episode) - t1, int(episode.actions[t1]))
 
@@ -309,28 +299,22 @@ def behaviour_table(rows: list[Segment], scales: tuple[float, float]) -> tuple[n
 def training_table(
     episodes: list[Episode], scales: tuple[float, float], rng: np.random.Generator, segments: str = "trailing"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Train(episodes) of Algorithm 1: one trailing segment per episode, drawn in the episodes' order
-    (the buffer's, best first), or every segment of every episode (segments='all', no draw)."""
+    """Train(episodes) of Algorithm 1: a trailing segment of each episode, drawn in their order, or all (no draw)."""
     if segments == "all":
-        rows = [row for e in episodes for row in all_segments(e)]
-    else:
-        rows = [trailing_segment(e, rng) for e in episodes]
-    return behaviour_table(rows, scales)
+        return behaviour_table([row for e in episodes for row in all_segments(e)], scales)
+    return behaviour_table([trailing_segment(e, rng) for e in episodes], scales)
 
 
 def fit_table(model, X: np.ndarray, y: np.ndarray):
-    """UpdateBehaviorFunction of Algorithm 1 for a learner refit from scratch (every one but the network, as in the
-    authors' code): returns the fitted f. Edge case: a table with a single action (possible early, with few episodes)
-    cannot be fit by every classifier (gradient boosting refuses it): a DummyClassifier that predicts it is returned."""
-    if len(np.unique(y)) < 2:
+    """UpdateBehaviorFunction of Algorithm 1 for a learner refit anew (all but nn, as the authors'): f, fitted."""
+    if len(np.unique(y)) < 2:  # possible early, with few episodes; not every classifier fits it (gradient boosting)
         return DummyClassifier(strategy="most_frequent").fit(X, y)
     return model.fit(X, y)
 
 
 def minibatch_steps(model, episodes: list[Episode], steps: int, batch: int, scales, rng: np.random.Generator):
-    """UpdateBehaviorFunction for an incremental learner (the network), returning f: it keeps its weights
-    and takes `steps` partial_fit steps, each on `batch` episodes drawn without replacement (rng.choice)
-    with one trailing segment each (the authors' protocol; fewer while fewer episodes are kept)."""
+    """UpdateBehaviorFunction for an incremental f (the network), returned: `steps` partial_fit steps, weights kept, on
+    `batch` episodes each (all, while fewer kept), drawn without replacement (rng.choice), a trailing segment each."""
     batch = min(batch, len(episodes))
     for _ in range(steps):
         picked = rng.choice(len(episodes), size=batch, replace=False)
@@ -362,15 +346,10 @@ def make_env(env_id: str, max_steps: int | None = None, render_mode: str | None 
         package = "ale-py" if space == "ALE" else "the package that registers them"
         raise UdrlError(f"{env_id}: no environments are registered under {space!r}: pip install {package}") from None
     except gym.error.Error as e:
-        raise UdrlError(
-            f"unknown environment {env_id!r}: give a registered Gymnasium id with discrete actions, "
-            "e.g. CartPole-v1, Acrobot-v1, LunarLander-v3"
-        ) from e
+        raise UdrlError(f"unknown environment {env_id!r}: give a registered Gymnasium id, e.g. CartPole-v1") from e
     if not isinstance(env.action_space, gym.spaces.Discrete):
-        raise UdrlError(
-            f"{env_id} has {type(env.action_space).__name__} actions; UDRL here needs a Discrete action "
-            "space (e.g. CartPole-v1, Acrobot-v1, LunarLander-v3)"
-        )
+        kind = type(env.action_space).__name__
+        raise UdrlError(f"{env_id} has {kind} actions; UDRL here needs a Discrete action space (e.g. CartPole-v1)")
     if not env.observation_space.is_np_flattenable:
         kind = type(env.observation_space).__name__
         raise UdrlError(f"{env_id} has {kind} observations; accepted: Box, Discrete, and Tuple or Dict of them")
@@ -386,16 +365,14 @@ def make_envs(env_id: str, n: int, rng: np.random.Generator, max_steps: int | No
 
 
 def encode_state(space: gym.Space, obs) -> np.ndarray:
-    """An observation as a flat float vector (gymnasium.spaces.flatten: Box -> flattened, Discrete -> one-hot, Tuple and
-    Dict -> their parts', concatenated), always a fresh copy: were it a view of an array the environment later
-    overwrites, every stored state would become the last one, and nothing would be learnt, without any error."""
+    """An observation as a flat float vector (gymnasium.spaces.flatten), always a copy: were it a view of an array the
+    environment overwrites, every stored state would be the last one, and nothing learnt, without an error."""
     return np.asarray(gym.spaces.flatten(space, obs), dtype=np.float32)  # flatten makes a new array
 
 
 def greedy_actions(policy, X: np.ndarray) -> np.ndarray:
-    """argmax of f's probabilities, mapped through classes_ to actions. predict_proba's columns follow `classes_`, the
-    actions seen in training: if action 1 never occurred, column 1 is action 2, and reading the column index as the
-    action would silently shift every action after the missing one. Without probabilities, f acts by its predict."""
+    """argmax of f's probabilities, mapped through classes_ (the actions seen in training): if action 1 never occurred,
+    column 1 is action 2, and reading a column index as the action would shift every action after the missing one."""
     if not hasattr(policy, "predict_proba"):  # RidgeClassifier, LinearSVC: the argmax of their own scores
         return policy.predict(X)
     p = policy.predict_proba(X)  # before classes_: an unfitted f raises NotFittedError here
@@ -404,11 +381,10 @@ def greedy_actions(policy, X: np.ndarray) -> np.ndarray:
 
 def sampled_actions(policy, X: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """One action per row drawn from f's probabilities (one rng.random each), mapped through classes_: the authors'
-    network explores so, by its own uncertainty, without epsilon. Inverse-CDF: the first column whose running sum passes
-    the draw (rounding can leave the last sum a hair below 1: a draw above it takes the last column)."""
+    network explores so, by its own uncertainty. Inverse-CDF: the first column whose running sum passes the draw."""
     p = policy.predict_proba(X)
     u = rng.random(len(p))[:, None]
-    column = np.minimum((np.cumsum(p, axis=1) < u).sum(axis=1), p.shape[1] - 1)
+    column = np.minimum((np.cumsum(p, axis=1) < u).sum(axis=1), p.shape[1] - 1)  # the last sum may round below 1
     return policy.classes_[column]
 
 
@@ -451,17 +427,11 @@ def collect_episodes(
     envs, policy, commands, epsilon: float, rng: np.random.Generator, *, scales=None, sample=False, watch=None
 ) -> tuple[list[Episode], int]:
     """CollectEpisode(d_r, d_h) of Algorithm 1 for len(envs) episodes at once, in lockstep: each environment plays one
-    episode, the i-th starting with d_r[i] and d_h[i] of `commands`, two arrays (sample_commands, one_command), and f
-    acts for all the running ones at once (next_actions: epsilon-greedy, or with `sample` drawn from f's probabilities).
-    `policy` is anything with predict_proba and classes_ (or predict): f, or its faster equivalent (acting_policy);
-    `policy=None` acts at random (the warm-up; `commands` may then be None). `scales`: the command's (Settings.scales,
-    needed with a policy); `watch` adds up the time acting and in the environment. Draws from rng: a reset seed per
-    environment (integers), then at each step next_actions' draws.
-
-    After each step the command is updated as in the paper: d_r <- d_r - r (the return still to collect) and d_h <-
-    max(d_h - 1, 1) (never zero: a late episode still asks for "the rest in one step"). An episode ends when the
-    environment says terminated or truncated (time limit), and is not reset: no step of a next episode leaks in. Returns
-    the episodes, in the order of envs, and the number of environment steps taken."""
+    episode, the i-th starting with d_r[i] and d_h[i] of `commands` (sample_commands, one_command), and f acts for all
+    the running ones at once (next_actions: epsilon-greedy, or with `sample` drawn from f's probabilities). `policy` is
+    anything with predict_proba and classes_ (or predict): f, or its faster equivalent (acting_policy); `policy=None`
+    acts at random (the warm-up; `commands` may then be None). Draws from rng: a reset seed per environment, then at
+    each step next_actions'. Returns the episodes, in the order of envs, and the number of steps taken."""
     if policy is not None and scales is None:
         raise TypeError("collect_episodes: give scales=(return_scale, horizon_scale), as f was trained with")
     n, watch = len(envs), watch or Stopwatch()
@@ -469,7 +439,7 @@ def collect_episodes(
     if d_r.shape != (n,) or d_h.shape != (n,):
         raise ValueError(f"commands must be two arrays of {n} values (one per environment), got {d_r.shape}")
     obs = [encode_state(env.observation_space, env.reset(seed=int(rng.integers(2**31)))[0]) for env in envs]
-    states, actions, rewards = ([[] for _ in range(n)] for _ in range(3))
+    taken = [[] for _ in range(n)]  # each episode's steps: (s_t, a_t, r_t)
     running, steps = list(range(n)), 0
     while running:
         chosen = next_actions(policy, running, obs, (d_r, d_h), epsilon, rng, scales, sample, watch)
@@ -478,16 +448,14 @@ def collect_episodes(
             for i in running:
                 a = int(chosen[i]) if i in chosen else int(envs[i].action_space.sample())
                 next_obs, r, terminated, truncated, _ = envs[i].step(a)
-                states[i].append(obs[i])
-                actions[i].append(a)
-                rewards[i].append(float(r))
-                d_r[i] -= r
-                d_h[i] = max(d_h[i] - 1.0, 1.0)
+                taken[i].append((obs[i], a, float(r)))
+                d_r[i] -= r  # as the paper updates it: the return still to collect
+                d_h[i] = max(d_h[i] - 1.0, 1.0)  # never zero: a late episode still asks for "the rest in one step"
                 obs[i] = encode_state(envs[i].observation_space, next_obs)
-                if not (terminated or truncated):
+                if not (terminated or truncated):  # an episode ended is not reset: no step of a next one leaks in
                     still_running.append(i)
             steps, running = steps + len(running), still_running
-    arrays = zip(states, actions, rewards, strict=True)
+    arrays = (zip(*episode, strict=True) for episode in taken)  # per episode: states, actions, rewards
     return [Episode(np.array(s, dtype=np.float32), np.array(a), np.array(r)) for s, a, r in arrays], steps
 
 
@@ -541,37 +509,30 @@ def learner_name(name: str) -> str:
 
 
 def new_learner(name: str, n_actions: int, random_state: int):
-    """A fresh, unfitted behaviour function: the registry's factory, given `random_state` and `n_actions` where it has
-    them (get_params; not KNN). The paper's "XGBoost" is GradientBoostingClassifier, not the xgboost package."""
+    """A fresh, unfitted f from the registry, given `random_state` and `n_actions` if it has them (not KNN)."""
     model = LEARNERS[name].make()
     wanted = {"random_state": random_state, "n_actions": n_actions}
     return model.set_params(**{key: value for key, value in wanted.items() if key in model.get_params()})
 
 
 def resolved(settings: Settings) -> Settings:
-    """The settings a run uses (a copy): checked, the learner's name as registered, and each setting left at None given
-    its value: 50 warm-up episodes and epsilon-greedy exploration, or the learner's own (the network: 260 and 'sample',
-    the authors'; the paper's text says epsilon-greedy for all). A learner without predict_proba cannot sample."""
-    s = settings.check()
-    name = learner_name(s.learner)
+    """The settings a run uses (a copy): checked, the learner's name as registered, each at None given its value: 50
+    warm-up episodes and 'epsilon', or the learner's own (nn: 260 and 'sample', the authors'; the paper: epsilon)."""
+    s, name = settings.check(), learner_name(settings.learner)
     learner = LEARNERS[name]
     own = {"warm_up": 50, "exploration": "epsilon", **(learner.defaults or {})}
     s = dataclasses.replace(s, learner=name, **{k: v for k, v in own.items() if getattr(s, k) is None})
-    if s.exploration == "sample" and not hasattr(learner.make(), "predict_proba"):
-        raise UdrlError(
-            f"--exploration sample draws actions from f's probabilities, and {type(learner.make()).__name__} "
-            "has no predict_proba: use --exploration epsilon"
-        )
+    if s.exploration == "sample" and not hasattr(model := learner.make(), "predict_proba"):
+        problem = f"draws actions from f's probabilities, and {type(model).__name__} has no predict_proba"
+        raise UdrlError(f"--exploration sample {problem}: use --exploration epsilon")
     return s
 
 
-# What acts for a fitted f, by its class: f, unless a faster one with the same probabilities is registered here.
-FASTER_POLICIES = {}
+FASTER_POLICIES = {}  # what acts for a fitted f, by its class, if not f: a faster one with the same probabilities
 
 
 def acting_policy(model, acting: str = "fast"):
-    """What acts for the fitted `model`: with acting='fast', the faster equivalent registered for its very class in
-    FASTER_POLICIES, if any (not for a subclass, which may compute otherwise); else the model itself."""
+    """What acts for `model`: with acting='fast', FASTER_POLICIES' faster equivalent for its very class, or `model`."""
     faster = FASTER_POLICIES.get(type(model)) if acting == "fast" else None
     return model if faster is None else faster(model)
 
@@ -604,8 +565,7 @@ CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "de
 
 
 def refit(model, s: Settings, episodes: list[Episode], n_actions: int, rng: np.random.Generator) -> tuple:
-    """UpdateBehaviorFunction of Algorithm 1, once: f and its table (X, y, random_state). f is made anew, its
-    random_state drawn first (one rng.integers), and fit on a training_table; an incremental f is stepped on."""
+    """UpdateBehaviorFunction of Algorithm 1: f and its table (X, y, random_state), the random_state drawn first."""
     if LEARNERS[s.learner].incremental:
         return minibatch_steps(model, episodes, s.nn_steps, s.nn_batch, s.scales, rng), None
     seed = int(rng.integers(2**31))
@@ -617,23 +577,19 @@ def train(agent: Agent, progress=None) -> Agent:
     """Algorithm 1: warm-up, then `iterations` times: refit f, sample commands, collect. Fills in agent.model, policy,
     table and history as it goes (interrupted, Ctrl-C, it holds all learnt so far); calls `progress(agent)` after each.
 
-    Departure: the authors' code samples each command from a buffer that already holds the episodes before it; here an
-    iteration's episodes run in lockstep, so their commands come from the buffer as the iteration starts: one d_h (the
-    best episodes' mean length), a d_r each ('iteration': one command for all). scikit-learn's check of a learner's
-    parameters is skipped for the paper's six (valid; ~10% of a gb, adaboost or knn refit); others keep its messages.
+    Departure: the authors' code samples each command from a buffer holding the episodes before it; here an iteration's
+    episodes run in lockstep, so their commands come from the buffer as the iteration starts.
 
     Draws from rng = default_rng(seed), in this order (a loop that draws the same gets the same curve):
     make_envs(episodes_per_iter), kept for every iteration, then make_envs(warm_up); the warm-up's collect_episodes;
     first_seed = rng.integers(2**31), drawn for every learner (results/ was made so), an incremental f's random_state;
-    then per iteration: refit, sample_commands, collect_episodes. n_actions: the env's action_space.n; return_mean: the
-    mean total_return of the iteration's episodes. With acting 'fast', acting_policy(f) acts: the same numbers."""
+    then per iteration: refit, sample_commands, collect_episodes."""
     s = resolved(agent.settings)
     rng, watch, start = np.random.default_rng(s.seed), Stopwatch(), time.perf_counter()
     agent.seconds = watch.seconds
     envs = make_envs(s.env, s.episodes_per_iter, rng, s.max_steps)
     agent.buffer = buffer = ReplayBuffer(s.buffer_size)
-    warm_envs = make_envs(s.env, s.warm_up, rng, s.max_steps)
-    episodes, steps = collect_episodes(warm_envs, None, None, 1.0, rng, watch=watch)
+    episodes, steps = collect_episodes(make_envs(s.env, s.warm_up, rng, s.max_steps), None, None, 1.0, rng, watch=watch)
     agent.env_steps += steps
     buffer.add(*episodes)
 
@@ -641,7 +597,8 @@ def train(agent: Agent, progress=None) -> Agent:
     n_actions, first_seed = envs[0].action_space.n, int(rng.integers(2**31))
     model = new_learner(s.learner, n_actions, first_seed) if LEARNERS[s.learner].incremental else None
     shared, sample = s.commands == "iteration", s.exploration == "sample"
-    # one BLAS/OpenMP thread (torch's too: imported by now) while training, several times faster on busy cores
+    # one BLAS/OpenMP thread (torch's too: imported by now) while training, several times faster on busy cores; the
+    # paper's six skip scikit-learn's check of their parameters (valid; ~10% of a gb, adaboost or knn refit)
     with threadpool_limits(1), sklearn.config_context(skip_parameter_validation=s.learner in PAPER_LEARNERS):
         for iteration in range(1, s.iterations + 1):
             with watch("fit"):
@@ -689,10 +646,9 @@ def most_common(values: np.ndarray) -> float:
 
 
 def evaluation_command(agent: Agent) -> tuple[float, float]:
-    """The fixed command (d_r, d_h) of the final evaluation (paper Table 3): settings.eval_command if set; on CartPole
-    (max steps, max steps), 200 for v0; else one asked in training, by eval_rule: 'script' (the authors' inference
-    script, behind Table 3), the most common d_r and, apart, d_h of the last 100 iterations' episodes, each cut (`cut`);
-    'text' (the paper's text), the most common command, rounded, of the last 100 episodes, the latest on a tie."""
+    """The fixed command (d_r, d_h) of the final evaluation (paper Table 3): eval_command if set; on CartPole, max steps
+    for both; else one asked in training, by eval_rule: 'script' (the authors'), the most common d_r and, apart, d_h of
+    the last 100 iterations, each `cut`; 'text', the most common command of the last 100 episodes."""
     s = agent.settings
     if s.eval_command is not None:
         return tuple(float(v) for v in s.eval_command)
@@ -709,8 +665,7 @@ def evaluation_command(agent: Agent) -> tuple[float, float]:
 
 
 def greedy_episodes(agent: Agent, command, episodes: int, seed: int, epsilon: float = 0.0) -> list[Episode]:
-    """Greedy episodes with one fixed command (d_r, d_h), in lockstep, drawn from default_rng(seed):
-    the one way udrl plays an agent's episodes (epsilon > 0: epsilon-greedy ones, held_out_table)."""
+    """Episodes with one fixed command (d_r, d_h), in lockstep, from default_rng(seed): greedy, or epsilon-greedy."""
     rng, s = np.random.default_rng(seed), agent.settings
     envs = make_envs(s.env, episodes, rng, s.max_steps)
     found, _ = collect_episodes(envs, agent.policy, one_command(command, episodes), epsilon, rng, scales=s.scales)
@@ -736,8 +691,7 @@ def evaluation_seed(settings: Settings) -> int:
 
 @functools.cache  # imported once; each later call, in the acting loop too, is a lookup
 def imported_torch():
-    """PyTorch, imported when the network is first made or loaded: every other learner runs
-    without it (a machine without a PyTorch wheel, an Intel Mac with Python 3.13)."""
+    """PyTorch, imported when the network is first made or loaded: every other learner runs without it."""
     try:
         import torch
     except ImportError:
@@ -766,22 +720,19 @@ def checked_inputs(model, X) -> np.ndarray:
 
 
 class TorchBehaviour(ClassifierMixin, BaseEstimator):
-    """The `nn` behaviour function, a scikit-learn classifier (fit, partial_fit, predict_proba), not refit from scratch:
-    each `partial_fit(X, y)` (minibatch_steps calls it) takes ONE Adam step (lr 1e-3, cross-entropy on the logits; the
-    authors' code softmaxes twice) on the minibatch, the weights carried over. Its classes are learnt from y (or
-    partial_fit's first `classes`) unless `n_actions` is given, as UDRL gives it: then classes_ is every action 0 ..
-    n_actions - 1, seen in y or not, one output each. The last two inputs are the command (d_r, d_h). `fit`, for
-    scikit-learn's tools, starts a fresh network and makes `max_iter` passes over X in minibatches of `batch_size`."""
+    """The `nn` behaviour function, a scikit-learn classifier, not refit from scratch: each `partial_fit(X, y)` takes
+    ONE Adam step (lr 1e-3, cross-entropy on the logits; the authors' code softmaxes twice), the weights carried over.
+    Its classes are learnt from y (or partial_fit's first `classes`) unless `n_actions` is given, as UDRL gives it:
+    every action 0 .. n_actions - 1. `fit` (scikit-learn's tools) makes `max_iter` passes over X on a new network."""
 
     def __init__(self, n_actions=None, lr=1e-3, max_iter=100, batch_size=256, random_state=0):
         self.n_actions, self.lr, self.max_iter = n_actions, lr, max_iter
         self.batch_size, self.random_state = batch_size, random_state
 
     def partial_fit(self, X, y, classes=None) -> TorchBehaviour:
-        """One Adam step on the minibatch (the first call makes the network). Edge case, for speed: tables that cannot
-        fail scikit-learn's checks (plain_table), a third of a step, skip them after the first call."""
+        """One Adam step on the minibatch (the first call makes the network); later, a plain table skips the checks."""
         first = not hasattr(self, "net_")
-        if first or not self.plain_table(X, y):
+        if first or not self.plain_table(X, y):  # for speed: the checks take a third of a step
             X, y = checked_table(self, X, y, reset=first)
         if first:
             if classes is None:
@@ -798,8 +749,7 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         return self.adam_step(X, y)
 
     def plain_table(self, X, y) -> bool:
-        """Is X, y a table that scikit-learn's checks would pass as it is: a finite 2-d float64 array with
-        n_features_in_ columns, not empty, and one whole-number label per row (see partial_fit)?"""
+        """Would scikit-learn's checks pass the table X, y as it is (see partial_fit)?"""
         arrays = type(X) is np.ndarray and type(y) is np.ndarray and X.dtype == np.float64 and y.dtype.kind in "iu"
         shapes = arrays and X.ndim == 2 and X.shape[1] == self.n_features_in_ and y.shape == (len(X),) and len(X) > 0
         return shapes and bool(np.isfinite(X).all())
@@ -857,8 +807,7 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         return self.probabilities(checked_inputs(self, X))
 
     def probabilities(self, X: np.ndarray) -> np.ndarray:
-        """predict_proba without its checks of X: what acts (FASTER_POLICIES; a third faster a step). Edge case: X with
-        NaN or infinite values goes through predict_proba's checks, which refuse it."""
+        """What acts (FASTER_POLICIES): predict_proba without its checks (a third of a step) unless X has NaN or inf."""
         if not np.isfinite(X).all():
             return self.predict_proba(X)
         torch = imported_torch()
@@ -942,15 +891,13 @@ class SAMMERAdaBoost(ClassifierMixin, BaseEstimator):
 
 
 def samme_r_contribution(p: np.ndarray) -> np.ndarray:
-    """One stump's h(x)_k = (K - 1) (log p_k - mean_j log p_j), from its class probabilities p
-    (rows, K), clipped at the smallest float above 0 as scikit-learn 1.5.2 clips them."""
+    """A stump's h(x)_k = (K - 1) (log p_k - mean_j log p_j) from its probabilities p (rows, K), clipped as in 1.5.2."""
     log_p, K = np.log(np.clip(p, np.finfo(np.float64).eps, None)), p.shape[1]
     return (K - 1) * (log_p - (1 / K) * log_p.sum(axis=1, keepdims=True))
 
 
 def samme_r_probabilities(score: np.ndarray) -> np.ndarray:
-    """SAMME.R's score -> class probabilities, as scikit-learn 1.5.2: a softmax of score / (K - 1),
-    and for two classes of +- half the difference of the two scores (one class: probability 1)."""
+    """SAMME.R's score -> probabilities (scikit-learn 1.5.2's): softmax(score / (K - 1)); 2 classes: +- half the gap."""
     if score.shape[1] == 2:
         margin = score[:, 1] - score[:, 0]
         return scipy.special.softmax(np.column_stack([-margin, margin]) / 2, axis=1)
@@ -958,8 +905,7 @@ def samme_r_probabilities(score: np.ndarray) -> np.ndarray:
 
 
 def samme_adaboost() -> AdaBoostClassifier:
-    """scikit-learn's AdaBoost with SAMME: its default from scikit-learn 1.6 on; before 1.6 the
-    default was SAMME.R (the paper's), so it is asked for by name there."""
+    """scikit-learn's AdaBoost with SAMME, its default from 1.6 on (before, the default was SAMME.R: asked by name)."""
     model = AdaBoostClassifier()
     return model.set_params(algorithm="SAMME") if model.get_params().get("algorithm") == "SAMME.R" else model
 
@@ -972,17 +918,15 @@ LEARNERS["adaboost-samme"] = Learner(samme_adaboost, "scikit-learn's AdaBoost (S
 # 11. Acting faster: the same probabilities, without scikit-learn's per-call overhead
 # =========================================================================================
 
-# What it saves, measured: results/README.md ("Performance"), and `pytest -m bench -s -k acting`.
-
 
 class FlatForest:
     """A fitted random forest or extra-trees as flat NumPy arrays, to act fast: scikit-learn's `predict_proba` makes a
-    Python call per tree (milliseconds for 100 trees however few rows: in the episode loop, more than the simulator). A
-    tree (`tree_`) stores node i as a split, "go left if x[feature[i]] <= threshold[i], else right", to children_left[i]
-    or children_right[i], or as a leaf (children -1) whose value[i] holds the class fractions of the training samples
-    that ended there. The trees' nodes are concatenated into one array per field, numbers shifted by where each tree
-    starts, a leaf its own children; each step moves every (row, tree) pair a level down, a pair at a leaf staying put.
-    The mean of the leaves' values, in scikit-learn's order, is the forest's own probability, not merely close."""
+    Python call per tree (milliseconds for 100 trees, more than the simulator's step). A tree (`tree_`) stores node i as
+    a split, "go left if x[feature[i]] <= threshold[i], else right", to children_left[i] or children_right[i], or as a
+    leaf (children -1) whose value[i] holds the class fractions of the training samples that ended there. The trees'
+    nodes are concatenated into one array per field, shifted by where each tree starts, a leaf its own children; each
+    step moves every (row, tree) pair a level down. The leaves' mean value is the forest's own probability, not merely
+    close. What it saves: results/README.md ("Performance"), `pytest -m bench -s -k acting`."""
 
     def __init__(self, forest):
         trees = [estimator.tree_ for estimator in forest.estimators_]
@@ -1014,8 +958,7 @@ class FlatForest:
         return node
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        """f's probabilities from the leaves the rows of X reach (probabilities). Edge case: NaN or infinite inputs go
-        to the model itself, which decides them (or refuses them) as it does, not as a comparison here would."""
+        """f's probabilities; inputs not all finite go to the model, which decides (or refuses) them as it does."""
         return self.probabilities(self.leaves(X)) if np.isfinite(X).all() else self.model_.predict_proba(X)
 
     def probabilities(self, leaves: np.ndarray) -> np.ndarray:
@@ -1040,8 +983,7 @@ class FlatAdaBoost(FlatForest):
 
 
 class FlatSAMMER(FlatForest):
-    """A fitted SAMMERAdaBoost on the same flat arrays: each stump leaf's value is its contribution
-    h_k = (K - 1) (log p_k - mean_j log p_j), computed once, so the forest's mean is f's score."""
+    """A fitted SAMMERAdaBoost, flattened: a leaf holds its contribution h_k (computed once); their mean: f's score."""
 
     def __init__(self, model: SAMMERAdaBoost):
         super().__init__(model)
@@ -1052,8 +994,7 @@ class FlatSAMMER(FlatForest):
 
 
 def flat_adaboost(model: AdaBoostClassifier):
-    """FlatAdaBoost for SAMME on trees with two classes or more; scikit-learn's own AdaBoost
-    otherwise (one class, SAMME.R before scikit-learn 1.6, or an estimator that is not a tree)."""
+    """FlatAdaBoost for SAMME on trees, 2 classes or more; else the model (one class, SAMME.R before 1.6, no trees)."""
     trees = all(isinstance(e, DecisionTreeClassifier) for e in model.estimators_)
     if trees and len(model.classes_) > 1 and model.get_params().get("algorithm") != "SAMME.R":
         return FlatAdaBoost(model)
@@ -1090,10 +1031,9 @@ def write_atomically(path: Path, data: str | bytes) -> None:
 
 
 def write_files(files: dict) -> None:
-    """Write each file (path -> text or bytes) under a fresh temporary name beside it (created anew: never through a
-    link there), flushed to the disk, then rename them in order: no reader sees half a file, two writers never collide.
-    A crash between renames can leave some files new, so the last (a run's result.json) marks the set done. Edge case, a
-    full disk: the temporary files are removed, the old files kept, one line names the file (UdrlError)."""
+    """Write each file (path -> text or bytes) under a fresh temporary name beside it, flushed to the disk, then rename
+    them in order: no reader sees half a file, two writers never collide. A crash between renames can leave some files
+    new, so the last (a run's result.json) marks the set done; an error writing (a full disk: one line) changes none."""
     temporaries = {}
     try:
         for path, data in files.items():
@@ -1135,8 +1075,7 @@ def action_names(env_id: str, n_actions: int) -> list[str]:
 
 
 def episode_inputs(episode: Episode, command: tuple[float, float], scales: tuple[float, float]) -> np.ndarray:
-    """The inputs f was given at each step of an episode played with `command`: the state and the command as updated
-    after every step (d_r minus the rewards so far, d_h counting down to 1), scaled as in training."""
+    """The inputs f was given at each step of an episode played with `command` (updated as in collect_episodes)."""
     collected = np.concatenate([[0.0], np.cumsum(episode.rewards)[:-1]])
     d_h = np.maximum(command[1] - np.arange(len(episode)), 1.0)
     return behaviour_inputs(episode.states, command[0] - collected, d_h, scales)
@@ -1169,11 +1108,11 @@ def path_drops(tree, X: np.ndarray) -> np.ndarray:
 
 
 def path_importance(model, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-state feature importance of a tree ensemble, which inputs f used for each row of X: the mean and standard
-    deviation over its trees (ensemble_trees) of the row's path drops (path_drops), each (rows, features). Averaged over
-    a tree's training samples, weighted as it saw them, they are its mean decrease in impurity (feature_importances_
-    unnormalised): MDI "for one state". Drops can be negative (a child less pure than its parent). The paper (Figures
-    4-6) sums them over trees: the same ranking. Impurity: gradient boosting's MSE of the gradients, AdaBoost's Gini."""
+    """Per-state feature importance of a tree ensemble (which inputs f used for each row of X): the mean and standard
+    deviation over its trees (ensemble_trees) of the row's path_drops, each (rows, features). Averaged over a tree's
+    training samples, weighted as it saw them, they are its mean decrease in impurity (feature_importances_
+    unnormalised): MDI "for one state"; negative where a child is less pure than its parent. The paper (Figures 4-6)
+    sums them over trees: the same ranking. Impurity: gradient boosting's MSE of the gradients, AdaBoost's Gini."""
     drops = np.stack([path_drops(tree, X) for tree in ensemble_trees(model)])
     return drops.mean(axis=0), drops.std(axis=0)
 
@@ -1183,18 +1122,13 @@ def returns_to_go(episode: Episode) -> np.ndarray:
     return np.cumsum(episode.rewards[::-1])[::-1]
 
 
-def held_out_table(agent: Agent, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """A UDRL table f was not trained on: every trailing segment (state, return-to-go, steps-to-go; the action taken) of
-    fresh epsilon-greedy episodes with the evaluation command, nn's too: all learners on one kind of table."""
+def permutation_importances(agent: Agent, episodes: int = 20, repeats: int = 10, seed: int = 0):
+    """Model-agnostic importance for any learner (scikit-learn's permutation_importance): how much f's accuracy drops
+    when one input is shuffled, on a table it was not trained on: every trailing segment (state, return-to-go,
+    steps-to-go; action) of new epsilon-greedy episodes with the evaluation command. Returns (mean, std) per input."""
     found = greedy_episodes(agent, evaluation_command(agent), episodes, seed, epsilon=agent.settings.epsilon)
     rows = [Segment(e.states[t], g, len(e) - t, e.actions[t]) for e in found for t, g in enumerate(returns_to_go(e))]
-    return behaviour_table(rows, agent.settings.scales)
-
-
-def permutation_importances(agent: Agent, episodes: int = 20, repeats: int = 10, seed: int = 0):
-    """Model-agnostic importance for any learner (scikit-learn's permutation_importance): how much f's accuracy on a
-    held-out UDRL table drops when one input is shuffled. Returns (mean, std) over the repeats, one value per input."""
-    X, y = held_out_table(agent, episodes, seed)
+    X, y = behaviour_table(rows, agent.settings.scales)
     found = permutation_importance(agent.model, X, y, scoring="accuracy", n_repeats=repeats, random_state=seed)
     return found.importances_mean, found.importances_std
 
@@ -1211,9 +1145,8 @@ def command_sweep(agent: Agent, returns, horizon, episodes: int = 20, seed: int 
 
 
 def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray]:
-    """The commands obedience is measured with: n desired returns evenly from the 5th to the 95th percentile of the
-    returns to go in the agent's buffer (f's training d_r), each with the median steps left at the nearest 5% of them by
-    return to go: commands in the range f learnt from, with the horizons such returns took, on any environment."""
+    """The commands obedience is measured with, in the range f learnt from: n desired returns evenly from the 5th to the
+    95th percentile of the buffer's returns to go, each with the median steps left of the nearest 5% by return to go."""
     to_go = [returns_to_go(e) for e in agent.buffer.episodes]
     R, H = np.concatenate(to_go), np.concatenate([np.arange(len(r), 0, -1) for r in to_go]).astype(float)
     returns = np.linspace(*np.percentile(R, [5, 95]), n)
@@ -1223,8 +1156,7 @@ def obedience_commands(agent: Agent, n: int = 7) -> tuple[np.ndarray, np.ndarray
 
 
 def obedience_error(agent: Agent, commands, episodes: int = 20, seed: int = 0) -> float:
-    """How far what the agent achieves is from what it is asked: the mean over `commands`
-    (desired returns, horizons) of |achieved mean - desired return| (command_sweep)."""
+    """The mean over `commands` (desired returns, horizons) of |achieved mean - desired return| (command_sweep)."""
     swept = command_sweep(agent, *commands, episodes=episodes, seed=seed)
     return float(np.mean([abs(row["achieved_mean"] - row["desired_return"]) for row in swept]))
 
@@ -1267,8 +1199,7 @@ UNSCALED = (1.0, 1.0)  # the command scales of the rules' inputs: d_r in reward,
 
 
 def rules_agent(tree, agent: Agent) -> Agent:
-    """The agent with `tree` as its behaviour function, for evaluate and command_sweep: the tree reads unscaled inputs
-    [state, d_r, d_h], so its settings are the agent's with both command scales 1, its commands and buffer its own."""
+    """The agent acting by `tree`, which reads unscaled inputs: the agent's settings with both command scales 1."""
     settings = dataclasses.replace(agent.settings, return_scale=UNSCALED[0], horizon_scale=UNSCALED[1])
     return dataclasses.replace(agent, settings=settings, model=tree, policy=tree)
 
@@ -1279,18 +1210,17 @@ def teacher_actions(agent: Agent, X: np.ndarray) -> np.ndarray:
 
 
 def distill(agent: Agent, depth: int = 3, rounds: int = 8, episodes_per_round: int = 20, seed: int = 0):
-    """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger); any learner will do. Round 0
-    lets the agent play `episodes_per_round` greedy episodes; then each round fits a tree on every state seen so far,
+    """The agent's policy as one decision tree of at most `depth` levels (VIPER's DAgger), whatever its learner. Round
+    0: the agent plays `episodes_per_round` greedy episodes; then each round fits a tree on every state seen so far,
     labelled with the agent's greedy action there, and the tree plays as many episodes, whose states the agent labels:
-    DAgger (Ross et al. 2011) teaches a student what to do in the states it reaches, not only in the teacher's. Half the
-    episodes use the evaluation command, half the (d_r, d_h) of a trailing segment of a random buffered episode: the
-    command is part of what the tree learns (an agent without a buffer gets the evaluation one).
+    DAgger (Ross et al. 2011) teaches the student in the states it reaches, not only in the teacher's. Half the episodes
+    use the evaluation command, half the (d_r, d_h) of a trailing segment of a random buffered episode (all the
+    evaluation one without a buffer): the command is part of what the tree learns.
 
     Returned: the round's tree whose own evaluation-command episodes scored best, as VIPER chooses (Bastani et al.
-    2018), the later on a tie (it learnt from more states); these episodes are seeded by `seed`, not as the final
-    evaluation (seed + 1): the choice is not made on the episodes it is measured on. The trees are unweighted (VIPER
-    weights states by Q-values; UDRL has none) and read unscaled inputs: thresholds in the environment's units, the
-    command in reward and steps. Act with it through rules_agent(tree, agent)."""
+    2018), the later on a tie (it learnt from more), on episodes seeded by `seed`, not those it is measured on. The
+    trees are unweighted (VIPER weights states by Q-values; UDRL has none) and read unscaled inputs: thresholds in the
+    environment's units, the command in reward and steps."""
     rng, s, n = np.random.default_rng(seed), agent.settings, episodes_per_round
     envs = make_envs(s.env, n, rng, s.max_steps)
     n_eval = math.ceil(n / 2) if agent.buffer is not None and len(agent.buffer) else n  # with the evaluation command
@@ -1351,8 +1281,7 @@ def condition(names: list[str], feature: int, below: bool, threshold: float) -> 
 
 
 def rule_in_force(rules: tuple, x: np.ndarray) -> tuple[list[tuple], int]:
-    """The rule of `rules` (merged_rules) that decides for one unscaled input x, as rule_paths gives it: its conditions
-    and its action. x is compared in float32, as scikit-learn's trees compare it: it decides as the tree."""
+    """The (conditions, action) of rule_paths(rules) deciding for one unscaled x (compared in float32, as the tree)."""
     x = np.asarray(x, dtype=np.float32).astype(np.float64)
     return next((path, a) for path, a in rule_paths(rules) if all((x[f] <= t) == below for f, below, t in path))
 
@@ -1375,8 +1304,7 @@ def rules_text(rules: tuple, names: list[str], actions: list[str]) -> str:
 
 
 def command_entries(rules: tuple, names: list[str]) -> list[str]:
-    """Where the command enters the rules: each split on d_r or d_h (the last two inputs), with
-    the conditions above it, e.g. "d_r <= 4.5 (where theta_dot > -0.048)"."""
+    """Where the command enters the rules: each split on d_r or d_h, e.g. "d_r <= 4.5 (where theta_dot > -0.048)"."""
     found = {}  # each split once, in reading order
     for path, _ in rule_paths(rules):
         for k, (feature, _, threshold) in enumerate(path):
@@ -1429,10 +1357,8 @@ RULES_TOLERANCE = 0.05  # rules "keep" the agent's return and obedience within 5
 
 def rules_table(agent: Agent, depths, episodes: int | None = None, seed: int = 0, **distilling) -> tuple[list, list]:
     """Distil the agent at each depth and measure the rules, played greedily with the agent's evaluation command and
-    episode seeds (`episodes`, default eval_episodes): their return, their agreement with the agent on the states they
-    visit and on the agent's, their obedience error, the agent's yardstick (obedience_error, 20 episodes per
-    obedience_commands, or `episodes` if fewer, for both; NaN without a buffer). Returns one row per depth
-    (RULES_COLUMNS), and the trees; `distilling` goes to distill."""
+    seeds (`episodes` of them, default eval_episodes): their return, agreement with the agent (on their states and on
+    its) and obedience error, beside the agent's (obedience_error). Returns rows (RULES_COLUMNS) and trees, by depth."""
     s, command, n = agent.settings, evaluation_command(agent), episodes or agent.settings.eval_episodes
     agents_own = greedy_episodes(agent, command, n, evaluation_seed(s))
     on_agents = np.concatenate([episode_inputs(e, command, UNSCALED) for e in agents_own])
@@ -1462,8 +1388,7 @@ def keeps_return(row: dict) -> bool:
 
 
 def keeps_command(row: dict) -> bool:
-    """Do the rules obey as the agent does: an obedience error at most the agent's plus
-    RULES_TOLERANCE (5%) of the agent's evaluation return? (No measure, NaN: nothing to keep.)"""
+    """Is the rules' obedience error at most the agent's plus RULES_TOLERANCE of its return? (Unmeasured, NaN: True.)"""
     allowed = row["agent_obedience_error"] + RULES_TOLERANCE * abs(row["agent_return_mean"])
     return math.isnan(row["agent_obedience_error"]) or row["obedience_error"] <= allowed
 
@@ -1472,10 +1397,9 @@ def chosen_index(rows: list[dict]) -> int:
     """The index in `rows` (rules_table's) of the smallest depth whose rules keep the agent's return and its obedience
     (keeps_return, keeps_command); if none, of those that keep the return, the one that obeys best; else the largest."""
     by_depth = [int(k) for k in np.argsort([r["depth"] for r in rows])]
-    for k in by_depth:
-        if keeps_return(rows[k]) and keeps_command(rows[k]):
-            return k
     returning = [k for k in by_depth if keeps_return(rows[k])]
+    if obeying := [k for k in returning if keeps_command(rows[k])]:
+        return obeying[0]
     return min(returning, key=lambda k: rows[k]["obedience_error"]) if returning else by_depth[-1]
 
 
@@ -1540,9 +1464,8 @@ def start_state(env_id: str) -> tuple:
 
 
 class StartAt(gym.Wrapper):
-    """The environment, put by each reset into the start state `start` (its unwrapped.state, of the dtype reset gave
-    it), observed as documented (no public call recomputes an observation: reset's options bound all four inputs alike,
-    Acrobot's _get_ob is private). `ended`: CartPole's "pole angle" or "cart position", Acrobot's "line", or "limit"."""
+    """The environment, put by each reset into the start state `start` (its unwrapped.state), observed as documented (no
+    public call recomputes an observation: reset's options bound all inputs alike; Acrobot's _get_ob is private)."""
 
     def __init__(self, env: gym.Env, start: np.ndarray):
         super().__init__(env)
@@ -1564,10 +1487,9 @@ class StartAt(gym.Wrapper):
 
 
 def start_map(agent: Agent, box, points: int) -> tuple[np.ndarray, list[Episode], list[str]]:
-    """Where does the policy fail? The agent (or rules_agent(tree, agent)) played greedily with its evaluation command
-    from every start of a regular grid over `box`, (low, high): `points` values of each input, evenly from low to high;
-    all in lockstep, one batched call per step (collect_episodes; each start replaces the state that the reset seed it
-    draws from default_rng(0) gave). Returns the starts (a row each), their episodes and what ended each (StartAt)."""
+    """Where does the policy fail? The agent (or a rules_agent) played greedily with its evaluation command from each
+    start of a grid over `box` (low, high), `points` values per input, in lockstep; a start replaces the state that the
+    reset seed drawn from default_rng(0) gave. Returns the starts (rows), their episodes and what ended each."""
     s, axes = agent.settings, [np.linspace(low, high, points) for low, high in zip(*box, strict=True)]
     start_state(s.env)
     starts, rng = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes)), np.random.default_rng(0)
@@ -1609,9 +1531,8 @@ def map_figure(env_id: str, maps: dict, limit: int):
 
 
 def map_and_report(agent: Agent, tree, out: Path | None, quiet: bool) -> list[str]:
-    """--map: the agent, and `tree`'s rules if given (those --rules chose), mapped over the reset box and one 4x wider
-    (start_map); prints a line per box and policy and the seconds taken, unless `quiet`; with `out`, out/map.csv (a row
-    per start and policy) and out/map.png (map_figure). Returns the lines."""
+    """--map: the agent, and `tree`'s rules if given, mapped over the reset box and one 4x wider (start_map): a line per
+    box and policy, printed unless `quiet`; with `out`, out/map.csv (a row per start and policy) and map.png."""
     s, started, maps, lines, policies = agent.settings, time.perf_counter(), {}, [], {"the agent": agent}
     names, width, _, success = start_state(s.env)
     policies |= {f"the depth-{tree.get_depth()} rules": rules_agent(tree, agent)} if tree is not None else {}
