@@ -1650,16 +1650,15 @@ def save_agent(agent: Agent, path: Path | str) -> None:
 
 
 def agent_bytes(agent: Agent) -> bytes:
-    """The agent as a zip of agent.json (format, versions, settings, history, commands, times), the buffer
-    (buffer/*.npy, best episode first) and f as data: a refit learner's last table and random_state (table/*.npy),
-    which load_agent fits again, or the network's weights (not Adam's). An incremental learner of yours: no f."""
+    """The agent as a zip: agent.json (format, versions, settings, history, commands, times), buffer/*.npy (best episode
+    first) and f as data: a refit's last table and random_state (table/*.npy), or the network's weights (not Adam's)."""
     a, f, arrays = agent, agent.model, {}
     meta = dict(format=AGENT_FORMAT, versions=library_versions(), settings=dataclasses.asdict(a.settings))
     meta.update(history=a.history, commands=a.episode_commands, seconds=a.seconds, env_steps=a.env_steps)
     if isinstance(f, TorchBehaviour):
         meta["network"] = dict(params=f.get_params(), classes=f.classes_.tolist(), n_features_in=f.n_features_in_)
         arrays.update({f"network/{key}.npy": value.numpy() for key, value in f.net_.state_dict().items()})
-    elif f is not None and a.table is not None:
+    elif f is not None and a.table is not None:  # an incremental learner of yours: no f
         meta["refit"] = dict(random_state=int(a.table[2]))
         arrays.update({"table/X.npy": a.table[0], "table/y.npy": a.table[1]})
     if a.buffer is not None and (episodes := a.buffer.episodes):
@@ -1677,16 +1676,11 @@ def agent_bytes(agent: Agent) -> bytes:
 
 
 def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> Agent:
-    """Read a file written by save_agent, as a file from anyone, and fit its f again. Nothing in it is imported or run:
-    all is checked first (agent_members, checked_meta, buffer_from, the table; at most `limit_mb` inflated), the
-    environment made without the file's folder on sys.path; then the learner registered under its name is fitted on
-    the table as train fitted it, or the network given its weights. Any problem is one line (UdrlError). Under another
-    scikit-learn the refit f may differ: a note says so, unless `quiet`."""
+    """Read a file of save_agent's as a file from anyone's: nothing in it imported or run, all checked first (at most
+    `limit_mb` inflated; a problem is one line, UdrlError), then f fitted again: the learner registered under its name
+    on its table as train fitted it, or the network given its weights. `quiet`: no note that scikit-learn differs."""
     path = Path(path)
-
-    def refused(problem: str) -> UdrlError:
-        return UdrlError(f"--load: {shown(path, 200)}: {problem}; nothing in it was run")
-
+    refused = lambda problem: UdrlError(f"--load: {shown(path, 200)}: {problem}; nothing in it was run")  # noqa: E731
     files = agent_members(path, int(limit_mb * 2**20), refused)
     meta = checked_meta(files.pop("agent.json", None), refused)
     s, fit = meta["settings"], meta.get("refit")
@@ -1760,10 +1754,9 @@ REMAKE = "make it again with the command that made it (the same seed makes the s
 
 
 def agent_members(path: Path, limit: int, refused) -> dict:
-    """An agent file's members (name -> bytes), read as a file from anyone may be: each check below refuses before more
-    is read (a FIFO or a device opened but not read; the zip's directory counted before zipfile parses it; zipfile
-    inflates methods other than deflate without bound), and each member is read once, no further than its declared
-    size, and then its CRC checked. `limit`: the bytes read, and inflated, at most."""
+    """An agent file's members (name -> bytes), at most `limit` bytes read and inflated. Each check below refuses before
+    more is read (a FIFO or a device opened, not read; the zip's directory counted before zipfile parses it; zipfile
+    inflates methods other than deflate without bound); each member is read once, to its declared size, CRC checked."""
     try:  # non-blocking: a FIFO opens at once, and is then refused unread
         handle = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
     except OSError as e:
@@ -1943,18 +1936,14 @@ def library_versions() -> dict:
 
 
 def machine() -> dict:
-    """What decides the vector kernels a run's numbers rest on, from the libraries' public APIs: numpy's SIMD
-    extensions (its baseline and those found at run time), torch's CPU capability, and each BLAS library with its
-    kernels' core type (threadpoolctl). Runs of nn, gb and adaboost can differ where these do (see the README)."""
-    simd = np.show_config(mode="dicts")["SIMD Extensions"]
-    try:
+    """What decides the vector kernels a run's numbers rest on (public APIs): numpy's SIMD extensions (baseline, found),
+    torch's CPU capability, each BLAS and its core type: runs of nn, gb and adaboost differ where these do (README)."""
+    simd, torch_cpu = np.show_config(mode="dicts")["SIMD Extensions"], None
+    with contextlib.suppress(UdrlError):  # no PyTorch here: None
         torch_cpu = imported_torch().backends.cpu.get_cpu_capability()
-    except UdrlError:  # no PyTorch here
-        torch_cpu = None
     libraries = [i for i in threadpool_info() if i["user_api"] == "blas"]
     blas = [f"{i['internal_api']} {i.get('architecture') or ''}".strip() for i in libraries]
-    simd = [*simd.get("baseline", []), *simd.get("found", [])]
-    return {"numpy_simd": simd, "torch_cpu": torch_cpu, "blas": blas}
+    return {"numpy_simd": [*simd.get("baseline", []), *simd.get("found", [])], "torch_cpu": torch_cpu, "blas": blas}
 
 
 def dispatch(result: dict) -> str | None:
@@ -1965,8 +1954,7 @@ def dispatch(result: dict) -> str | None:
 
 def limit_threads() -> contextlib.ExitStack:
     """One thread for BLAS and OpenMP, torch's too (threadpoolctl limits those loaded, OMP_NUM_THREADS a torch imported
-    later): for the rest of the process (a grid's worker), or as `with limit_threads():` until the block ends, when
-    both are put back as they were (main does so: a script that calls it keeps its threads)."""
+    later): for the rest of the process (a grid's worker), or, as `with limit_threads():`, until the block ends."""
     saved, stack = os.environ.get("OMP_NUM_THREADS"), contextlib.ExitStack()
     os.environ["OMP_NUM_THREADS"] = "1"
     stack.enter_context(threadpool_limits(1))
@@ -1983,11 +1971,10 @@ def format_seconds(seconds: float) -> str:
 
 
 class ProgressLine:
-    """train's `progress`: prints `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`,
-    rewritten in place on a terminal ("\\r" and padding: old Windows consoles print ANSI codes), else one line per 10%
-    of the run (logs, notebooks). The rate and ETA are the pace of the last fifth of the iterations so far (at least 5).
-    Edge case: episodes grow as the agent learns (CartPole) or shrink (Acrobot), and an iteration's cost with them:
-    where the newer half of that fifth took 10% more (or fewer) steps, the line says so ("ETA 2m36s or more (...)")."""
+    """train's `progress`: `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`, rewritten
+    in place on a terminal ("\\r" and padding: old Windows consoles print ANSI codes), else once per 10% of the run; its
+    pace: the last fifth of the iterations so far (at least 5). Edge case: where the newer half of that fifth took 10%
+    more (or fewer) steps (episodes grow as CartPole learns, shrink in Acrobot), the ETA says so ("or more (...)")."""
 
     def __init__(self, stream=None):
         self.stream = stream  # None: sys.stderr as it is at each call (redirect_stderr sees it)
@@ -2021,13 +2008,11 @@ class ProgressLine:
 
 @contextlib.contextmanager
 def run_lock(folder: Path):
-    """One run at a time writes in `folder`: while the block runs, folder/.lock is held, then removed and released; the
-    block is given False, and nothing held, if another process holds it. The lock is the system's (flock; on Windows,
-    LockFileEx): it ends with its process, however that ends, and a killed one leaves only the file, for the next run to
-    take. The file is removed while still held, so a run that opened it just before finds, once it has locked it, that
-    it is gone, and filelock tries again. What remains: where that cannot be seen (NFS renames a removed open file; on
-    Windows filelock removes it after releasing), a run that opens the file in the very instant the one before ends
-    can hold it beside a run that makes it anew."""
+    """One run at a time writes in `folder`: the block is given True while it holds folder/.lock (removed, then
+    released, as the block ends), or False, holding nothing, if another process holds it. The system's lock (flock; on
+    Windows LockFileEx) ends with its process, however that ends: a killed run's file blocks no one. Removed while held,
+    the file is found gone by a run that opened it just before, and filelock tries again. Where that cannot be seen
+    (NFS; Windows, where filelock removes it after releasing), that run can hold it beside one that makes it anew."""
     lock = FileLock(folder / ".lock")
     try:
         lock.acquire(timeout=0)
@@ -2044,9 +2029,8 @@ def run_lock(folder: Path):
 
 
 def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: bool = True) -> list[Path]:
-    """A run's files, as far as it got: curve.csv (one row per iteration), commands.csv (the starting command of every
-    exploratory episode, from which any evaluation rule can be recomputed), agent.zip (once f is fitted) and
-    result.json (once evaluated). Returns them."""
+    """A run's files as far as it got, returned: curve.csv, commands.csv (every exploratory episode's starting command:
+    any evaluation rule can be recomputed from it), agent.zip (once f is fitted) and result.json (once evaluated)."""
     per_iteration = agent.settings.episodes_per_iter
     commands = ([k, k // per_iteration + 1, d_r, d_h] for k, (d_r, d_h) in enumerate(agent.episode_commands))
     files = {"curve.csv": csv_text(CURVE_COLUMNS, ([row[c] for c in CURVE_COLUMNS] for row in agent.history))}
@@ -2062,23 +2046,18 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
     return [out / name for name in files]
 
 
-def named_as_registered(settings: Settings) -> Settings:
-    """The settings as given (None stays None, as result.json keeps it), checked, the learner named as registered."""
-    return dataclasses.replace(settings, learner=resolved(settings).learner)
-
-
 def run_one(
     settings: Settings, out: Path | None, quiet: bool, save_model=True, explained=False, rules=None, mapped=False
 ) -> dict:
-    """Train, evaluate and report one (env, learner, seed); with `out`, write its files (see write_run; if `explained`,
-    the importances: see explain; with `rules`, a list of depths, the rules: see distill_and_report; `mapped`: see
-    map_and_report). Returns the result. Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`,
+    """Train, evaluate and report one (env, learner, seed); with `out`, write its files (write_run); then inspect it
+    (report_and_inspect). Returns the result. Ctrl-C, in training or the evaluation, keeps what was learnt: with `out`,
     the files so far are written (a finished training's agent too) and named, then the interrupt goes on."""
     out = None if out is None else Path(out)  # a str will do
     if explained and out is None:
         raise UdrlError("explaining writes importance.csv and permutation.csv: give `out`, a folder for them")
-    agent = Agent(named_as_registered(settings))
-    make_env(settings.env, settings.max_steps).close()  # a bad id fails here, before anything is written
+    resolved(settings)  # a bad setting fails here, and a bad id below, before anything is written
+    make_env(settings.env, settings.max_steps).close()
+    agent = Agent(settings)  # None stays None (as result.json keeps it), the learner named as registered
     if not quiet and settings.max_steps is None and gym.spec(settings.env).max_episode_steps is None:
         print(f"note: {settings.env} has no time limit: episodes end at {DEFAULT_MAX_STEPS} steps (--max-steps)")
     start = time.perf_counter()
@@ -2107,10 +2086,9 @@ def run_one(
 
 
 def evaluate_saved(path: Path | str, grader: Settings, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> tuple:
-    """--load, run_one's twin for a saved agent: load it (load_agent), evaluate it, print the report unless `quiet`;
-    returns the agent and the result. The grade is the grader's: the `grader` settings' episodes, seed (episodes
-    seeded seed + 1), command rule and command (see graded_command) and the environment's own time limit; of the file,
-    only what it learnt (f, its buffer and its training's commands)."""
+    """--load, run_one's twin for a saved agent: load it, evaluate it, report unless `quiet`; returns (agent, result).
+    The grade is the grader's: `grader`'s episodes, seed (episodes seeded seed + 1), command rule and command (see
+    graded_command), the environment's own time limit; of the file, only what it learnt (f, buffer, commands)."""
     with contextlib.redirect_stderr(io.StringIO()) as notes:  # load_agent's note, printed once all is checked
         agent, g = load_agent(path, quiet, limit_mb), grader
     trained_with = agent.settings.seed
@@ -2147,36 +2125,32 @@ GRADE_COLUMNS = "file env learner trained_seed eval_seed eval_command eval_mean 
 
 
 def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, limit_mb: float = AGENT_LIMIT_MB) -> int:
-    """--load with several files or a folder: each agent evaluated as evaluate_saved does, one line per file as it is
-    done (environment, learner, evaluation; or its one-line refusal), then the table; with `out`, out/grades.csv (the
-    command each was graded with too). A refused file never stops the rest. Returns 2 if any was refused, else 0."""
+    """--load of several files or a folder: each evaluated as evaluate_saved does (a refusal stops no other), a line per
+    file as it is done, then the table and, with `out`, out/grades.csv. Returns 2 if any was refused, else 0."""
     rows, say = [], print if not quiet else lambda *args, **kwargs: None  # say: print, or nothing when quiet
+    table = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
     for path in paths:
-        row = dict.fromkeys(GRADE_COLUMNS, "") | dict(file=str(path))
+        row, name = dict.fromkeys(GRADE_COLUMNS, "") | dict(file=str(path)), shown(path, 200)
         try:
             r = evaluate_saved(path, grader, quiet=True, limit_mb=limit_mb)[1]
             row.update({k: r[k] for k in GRADE_COLUMNS[1:5]}, eval_mean=round(r["eval_mean"], 2))
             row.update(eval_command=" ".join(f"{v:g}" for v in r["eval_command"]), eval_std=round(r["eval_std"], 2))
-            said = f"{r['env']} {r['learner']}: {r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
+            graded = f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
+            said = f"{r['env']} {r['learner']}: {graded}"
         except Exception as e:  # a UdrlError is the file's one line; anything else is named, and the rest go on
-            failed = f"--load: {shown(path, 200)}: it failed ({type(e).__name__})"
-            row["refused"] = str(e) if isinstance(e, UdrlError) else failed
-            said = "refused: " + row["refused"].removeprefix(f"--load: {shown(path, 200)}: ")
+            row["refused"] = str(e) if isinstance(e, UdrlError) else f"--load: {name}: it failed ({type(e).__name__})"
+            graded, said = "refused", "refused: " + row["refused"].removeprefix(f"--load: {name}: ")
         rows.append(row)
-        say(f"{shown(path, 200)}: {said}", flush=True)
-    lines = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
-    for r in rows:
-        graded = "refused" if r["refused"] else f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
-        lines.append(f"| {shown(r['file'], 200)} | {r['env']} | {r['learner']} | {graded} | {r['eval_command']} |")
-    say("\n".join(lines))
+        say(f"{name}: {said}", flush=True)
+        table.append(f"| {name} | {row['env']} | {row['learner']} | {graded} | {row['eval_command']} |")
+    say("\n".join(table))
     if out is not None:
         write_files({out / "grades.csv": csv_text(GRADE_COLUMNS, (r.values() for r in rows))})
     return 2 if any(r["refused"] for r in rows) else 0
 
 
 def report_and_inspect(result: dict, agent: Agent, out, explained: bool, quiet: bool, rules=None, mapped=False) -> dict:
-    """What follows an evaluation and its report: if `explained`, explain the agent into out (see explain); with
-    `rules` (depths), distil it (see distill_and_report); if `mapped`, map it and those rules (map_and_report)."""
+    """After an evaluation, as asked: explain (`explained`), distill_and_report (`rules`, depths), map_and_report."""
     say = print if not quiet else lambda *args, **kwargs: None  # print, or nothing when quiet
     if explained:
         say(explain(agent, out))
@@ -2226,10 +2200,9 @@ def cross_file(out: Path, settings: Settings) -> Path:
 
 
 def grid_run(settings: Settings, out: Path, rules=None, learner=None) -> tuple[Settings, dict | None]:
-    """One (env, learner, seed) of the grid, as a task in a worker process: one thread, quiet, its agent kept. Its
-    folder's lock (run_lock) keeps two grids on one --out from running it twice: the second leaves it (result None).
-    With `rules` (depths), the agent is also distilled: a finished run without rules from its agent.zip (else trained
-    again, the same). `learner`, its registry entry: how a worker knows a learner registered at run time (homework)."""
+    """One (env, learner, seed) of the grid, a worker's task: one thread, quiet, its agent kept; left to another grid
+    that holds its folder (run_lock; result None). With `rules` (depths), distilled too (a finished run: from its
+    agent.zip). `learner`, its registry entry: how a worker knows a learner registered at run time (homework)."""
     limit_threads()
     if learner is not None:
         LEARNERS[settings.learner] = learner
@@ -2336,13 +2309,12 @@ def grid_executor(jobs: int, scheduler: str | None, learners=(), quiet=False) ->
 
 
 def run_grid(base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None):
-    """Every (env, learner, seed), as tasks of one executor (grid_executor: `jobs` worker processes, or with `scheduler`
-    that Dask cluster's workers, `out` a folder they all see; see grid_tasks), then the summaries; with `rules`, each
-    agent distilled too (see grid_run). Resumable (see runs_to_do): a run whose result.json exists is kept, so an
-    interrupted grid continues where it stopped; a run cut off half-way starts over."""
+    """Every (env, learner, seed) as tasks of one executor (grid_executor: `jobs` processes, or the workers of the Dask
+    cluster at `scheduler`, `out` a folder they all see; grid_tasks), then the summaries; with `rules`, distilled too.
+    Resumable (runs_to_do): a run whose result.json exists is kept; a run cut off half-way starts over."""
     out, cells = Path(out), collections.defaultdict(list)  # (env, learner) -> its runs, a seed each
     for s in (dataclasses.replace(base, env=e, learner=n, seed=k) for e in envs for n in learners for k in seeds):
-        cells[s.env, s.learner].append(named_as_registered(s))
+        cells[s.env, s.learner].append(dataclasses.replace(s, learner=resolved(s).learner))  # checked, as registered
     todo, to_distil = runs_to_do(cells, out, rules, quiet)
     executor, client, where = grid_executor(jobs, scheduler, learners, quiet)
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
@@ -2431,11 +2403,10 @@ CLUSTER_TIMEOUT = 60  # seconds: how long a grid waits for a cluster to show tha
 
 
 def dask_client(address: str):
-    """A client of the Dask cluster whose scheduler is at `address` (see the README), checked. udrl.py is sent to the
-    scheduler and to every worker (Client.upload_file; a worker that joins later gets it too), so no one has to start
-    them in a checkout. Then the cluster must show, within CLUSTER_TIMEOUT seconds, that it can run udrl: at least one
-    worker, and the scheduler and each worker importing udrl with this machine's library versions. Any other outcome is
-    one UdrlError that names the problem, never a silent wait."""
+    """A client of the Dask cluster whose scheduler is at `address` (see the README), checked: udrl.py is sent to the
+    scheduler and every worker (Client.upload_file; also to one that joins later), so none needs a checkout; within
+    CLUSTER_TIMEOUT seconds a worker must join, and each, the scheduler too, have this machine's library versions.
+    Anything else is one UdrlError naming the problem, never a silent wait."""
     try:
         from distributed import Client
     except ImportError:
@@ -2448,10 +2419,8 @@ def dask_client(address: str):
         client.wait_for_workers(1, timeout=CLUSTER_TIMEOUT)
     except TimeoutError:
         client.close()
-        start = f"start `dask worker {address}` on the lab's machines"
-        raise UdrlError(
-            f"--scheduler: no worker joined the cluster at {address} within {CLUSTER_TIMEOUT} s: {start}"
-        ) from None
+        waited = f"no worker joined the cluster at {address} within {CLUSTER_TIMEOUT} s"
+        raise UdrlError(f"--scheduler: {waited}: start `dask worker {address}` on the lab's machines") from None
     same = "install the same requirements.txt on every machine"
     try:  # load=False: each imports it when it first needs it (a reload could replace live classes)
         client.upload_file(str(Path(__file__).resolve()), load=False)
@@ -2459,9 +2428,8 @@ def dask_client(address: str):
         found.update({f"worker {w}": v for w, v in client.run(library_versions).items()})
     except Exception as e:
         client.close()
-        raise UdrlError(
-            f"--scheduler: the cluster at {address} cannot run udrl ({type(e).__name__}: {e}); {same}"
-        ) from None
+        failed = f"the cluster at {address} cannot run udrl ({type(e).__name__}: {e})"
+        raise UdrlError(f"--scheduler: {failed}; {same}") from None
     minor = lambda versions: {**versions, "python": versions["python"].rsplit(".", 1)[0]}  # noqa: E731
     for where, versions in found.items():  # 3.11.7 and 3.11.9 pickle alike
         for name, version in minor(library_versions()).items():
@@ -2471,10 +2439,8 @@ def dask_client(address: str):
     return client
 
 
-# The summaries, from the runs on disk: the paper's numbers, the authors' statistic, the tables and curves.
-
-# The paper's Table 4 as printed: env -> learner -> (mean, std) of 100 greedy episodes (its LunarLander is v2,
-# removed from Gymnasium 1.x; v3 is the same task with bug fixes).
+# The summaries, from the runs on disk. The paper's Table 4 as printed: env -> learner -> (mean, std) of 100 greedy
+# episodes (its LunarLander is v2, removed from Gymnasium 1.x; v3 is the same task with bug fixes).
 # fmt: off
 PAPER_TABLE4 = {
     "CartPole-v0": dict(nn=(199.93, 0.255), rf=(188.25, 13.82), et=(181.56, 31.63), adaboost=(168.61, 31.02),
@@ -2498,9 +2464,8 @@ def authors_score(returns) -> float:
 
 
 def summarize(out: Path, quiet: bool = False) -> None:
-    """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/, cross.json): summary.csv (a row per
-    env and learner: summary_row), summary.md (summary_table), and per environment <env>.csv and <env>.png, each
-    learner's training return per iteration, mean and std over seeds (the paper's Figure 3)."""
+    """The summaries from the runs on disk (stored_runs): summary.csv (summary_row), summary.md (summary_table), and per
+    environment <env>.csv and <env>.png: each learner's training return per iteration, mean and std over seeds."""
     runs = stored_runs(out, quiet)
     machines = collections.Counter(dispatch(r) for found in runs.values() for r, _ in found)
     machines.pop(None, None)  # runs made before machines were recorded
@@ -2586,9 +2551,8 @@ At or above the paper: pooled {pooled} of {compared} cells, authors' statistic {
 
 
 def summary_table(rows: list[dict]) -> str:
-    """summary.md: a grid of the cells (pooled / authors' statistic [paper], a check mark where ours is at or above
-    the paper's); SUMMARY_KEY, what they mean and how many cells reach the paper by each statistic; then one row per
-    cell with the details (stds, the selected pair)."""
+    """summary.md: a grid of the cells (pooled / authors' statistic [paper], ✓ where ours is at or above the paper's),
+    SUMMARY_KEY (what they mean, how many reach the paper), then a row per cell with the details (stds, the pair)."""
     reach, compared, cell, details = collections.Counter(), 0, {}, []
     for r in rows:
         marks = {}
@@ -2716,10 +2680,8 @@ def build_parser() -> argparse.ArgumentParser:
     rules += " its return (within 5%%) and obedience (error <= agent's + 5%% of it); with --out, DIR/rules.txt, .csv"
     parser.add_argument("--rules", type=depths, metavar="DEPTH[,DEPTH...]", help=rules)
     where = "from which starts does it fail? The agent (and the rules --rules chose) played from a grid of 625 starts "
-    where += (
-        "over the reset box and over one 4x wider (CartPole, Acrobot); with --out, DIR/map.csv and map.png. A grid "
-    )
-    where += "is evidence, not a proof: a failing start can lie between its points"
+    where += "over the reset box and over one 4x wider (CartPole, Acrobot); with --out, DIR/map.csv and map.png. "
+    where += "A grid is evidence, not a proof: a failing start can lie between its points"
     parser.add_argument("--map", action="store_true", help=where)
     grid_about = "Several --env or --learner values, 'all' learners, or --seeds run every combination, each in "
     grid_about += "DIR/<env>/<learner>/seed<k>/, then write DIR/summary.csv, summary.md, <env>.csv, <env>.png."
@@ -2776,7 +2738,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UdrlError("--learner all means the paper's six: give it alone, or name the learners to run")
         learners = PAPER_LEARNERS if every else list(dict.fromkeys(map(learner_name, args.learner)))
         values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)}
-        settings = named_as_registered(Settings(**{**values, "env": args.env[0], "learner": learners[0]}))
+        settings = Settings(**{**values, "env": args.env[0], "learner": learners[0]})
+        resolved(settings)  # a bad setting fails here, before any environment is made
         for env_id in args.env:
             make_env(env_id, settings.max_steps).close()  # fail early, before any training, on a bad env
         if len(args.env) == 1 and len(learners) == 1 and args.seeds is None:
@@ -2809,11 +2772,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def load_command(args: argparse.Namespace, parser: argparse.ArgumentParser, held: contextlib.ExitStack) -> int:
-    """main's --load: one file evaluated (evaluate_saved), or several graded (grade); a flag that would change one's
-    agent is refused: its evaluation takes only --seed, --eval-episodes, --eval-rule and --eval-command from here."""
-    kept = "eval_command eval_episodes eval_rule seed load out explain quiet rules map".split()
-    changed = [k for k, v in vars(args).items() if v != parser.get_default(k) and k != "max_agent_mb"]
-    given = ["--" + k.replace("_", "-") for k in changed if k not in kept]  # would change the agent
+    """main's --load: evaluate_saved for one file, grade for several; a flag that would change the agent is refused."""
+    kept = "eval_command eval_episodes eval_rule seed load out explain quiet rules map max_agent_mb".split()
+    given = ["--" + k.replace("_", "-") for k, v in vars(args).items() if k not in kept and v != parser.get_default(k)]
     if given:
         raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
     own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule)
