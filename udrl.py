@@ -1642,6 +1642,8 @@ AGENT_FILE = "agent.zip"
 AGENT_LIMIT_MB = 32  # what --load reads of one file, inflated, at most (--max-agent-mb); the largest committed: 6.0
 AGENT_MEMBERS = 32  # members of an agent file, at most (a network's: 19)
 AGENT_EPISODES, AGENT_ROWS = 2048, 4096  # buffered episodes and table rows per MB that --load reads, at most
+MEMBER_NAME = r"agent\.json|buffer/(lengths|states|actions|rewards)\.npy|table/[Xy]\.npy|network/[\w.]{1,64}\.npy"
+REMAKE = "make it again with the command that made it (the same seed makes the same agent)"
 
 
 def save_agent(agent: Agent, path: Path | str) -> None:
@@ -1749,14 +1751,9 @@ def shown(text, limit: int = 80) -> str:
     return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text[:limit]) + "..." * (len(text) > limit)
 
 
-MEMBER_NAME = r"agent\.json|buffer/(lengths|states|actions|rewards)\.npy|table/[Xy]\.npy|network/[\w.]{1,64}\.npy"
-REMAKE = "make it again with the command that made it (the same seed makes the same agent)"
-
-
 def agent_members(path: Path, limit: int, refused) -> dict:
-    """An agent file's members (name -> bytes), at most `limit` bytes read and inflated. Each check below refuses before
-    more is read (a FIFO or a device opened, not read; the zip's directory counted before zipfile parses it; zipfile
-    inflates methods other than deflate without bound); each member is read once, to its declared size, CRC checked."""
+    """An agent file's members (name -> bytes), at most `limit` bytes read and inflated; each check refuses before more
+    is read (a FIFO opened, not read; the zip's directory counted before zipfile parses it), each member read once."""
     try:  # non-blocking: a FIFO opens at once, and is then refused unread
         handle = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
     except OSError as e:
@@ -1810,9 +1807,8 @@ def json_number(text: str):
 
 
 def checked_meta(data: bytes | None, refused) -> dict:
-    """agent.json, read and checked: the keys save_agent writes and only those, numbers finite and of their kind (a bool
-    is no number; see json_number), settings as a run checks them, an environment Gymnasium has registered (no
-    "module:" prefix: it would import that module), versions that look like versions, a curve row per iteration."""
+    """agent.json, read and checked: save_agent's keys and only those, numbers finite and of their kind (json_number),
+    settings as a run checks them, an environment Gymnasium has registered (a "module:" prefix would import it)."""
     try:  # NaN and Infinity through json_number too: refused
         meta = json.loads(data, parse_constant=json_number, parse_int=json_number, parse_float=json_number)
     except (TypeError, ValueError, RecursionError):
@@ -1873,8 +1869,7 @@ def array_from(files: dict, name: str, kinds: str, shape: tuple, refused, dtype)
 
 
 def buffer_from(files: dict, settings: Settings, shape: tuple, refused) -> ReplayBuffer:
-    """The replay buffer again (None if the file has none), best episode first, checked against `shape` (n_state,
-    n_actions, steps, episodes): at most `episodes` episodes of 1 to `steps` steps, finite states, rewards up to 1e9."""
+    """The replay buffer again (None if none), checked against `shape` (n_state, n_actions, steps, episodes)."""
     n_state, n_actions, steps, episodes = shape
     if not any(name.startswith("buffer/") for name in files):
         return None
@@ -1894,8 +1889,7 @@ def buffer_from(files: dict, settings: Settings, shape: tuple, refused) -> Repla
 
 
 def network_from(network: dict, files: dict, n_inputs: int, n_actions: int, refused) -> TorchBehaviour:
-    """The fitted network again, from its parameters (agent.json's "network") and its weights (network/*.npy), checked:
-    TorchBehaviour's parameters, n_inputs inputs, actions as classes, a finite array of its shape for every weight."""
+    """The fitted network again, from its parameters (agent.json's "network") and weights (network/*.npy), checked."""
     torch = imported_torch()
     try:
         params, classes = network["params"], network["classes"]
@@ -2009,10 +2003,9 @@ class ProgressLine:
 @contextlib.contextmanager
 def run_lock(folder: Path):
     """One run at a time writes in `folder`: the block is given True while it holds folder/.lock (removed, then
-    released, as the block ends), or False, holding nothing, if another process holds it. The system's lock (flock; on
-    Windows LockFileEx) ends with its process, however that ends: a killed run's file blocks no one. Removed while held,
-    the file is found gone by a run that opened it just before, and filelock tries again. Where that cannot be seen
-    (NFS; Windows, where filelock removes it after releasing), that run can hold it beside one that makes it anew."""
+    released, as the block ends), or False, holding nothing, if another process holds it. The system's lock (flock;
+    LockFileEx on Windows) ends with its process: a killed run's file blocks no one. A run that opened the file just
+    before it was removed finds it gone, and tries again, except where that cannot be seen (NFS; Windows: see below)."""
     lock = FileLock(folder / ".lock")
     try:
         lock.acquire(timeout=0)
@@ -2046,12 +2039,9 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
     return [out / name for name in files]
 
 
-def run_one(
-    settings: Settings, out: Path | None, quiet: bool, save_model=True, explained=False, rules=None, mapped=False
-) -> dict:
-    """Train, evaluate and report one (env, learner, seed); with `out`, write its files (write_run); then inspect it
-    (report_and_inspect). Returns the result. Ctrl-C, in training or the evaluation, keeps what was learnt: with `out`,
-    the files so far are written (a finished training's agent too) and named, then the interrupt goes on."""
+def run_one(settings: Settings, out, quiet: bool, save_model=True, explained=False, rules=None, mapped=False) -> dict:
+    """Train, evaluate, report, write (with `out`: write_run) and inspect (report_and_inspect) one run; returns its
+    result. Ctrl-C keeps what was learnt (with `out`, the files so far are written and named), then goes on."""
     out = None if out is None else Path(out)  # a str will do
     if explained and out is None:
         raise UdrlError("explaining writes importance.csv and permutation.csv: give `out`, a folder for them")
@@ -2063,8 +2053,7 @@ def run_one(
     start = time.perf_counter()
     try:
         train(agent, None if quiet else ProgressLine())
-        train_seconds = time.perf_counter() - start
-        command = evaluation_command(agent)
+        train_seconds, command = time.perf_counter() - start, evaluation_command(agent)
         returns = evaluate(agent, command, settings.eval_episodes, evaluation_seed(settings))
     except KeyboardInterrupt:
         kept = " (use --out DIR to keep runs)"
@@ -2086,9 +2075,8 @@ def run_one(
 
 
 def evaluate_saved(path: Path | str, grader: Settings, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> tuple:
-    """--load, run_one's twin for a saved agent: load it, evaluate it, report unless `quiet`; returns (agent, result).
-    The grade is the grader's: `grader`'s episodes, seed (episodes seeded seed + 1), command rule and command (see
-    graded_command), the environment's own time limit; of the file, only what it learnt (f, buffer, commands)."""
+    """--load, run_one's twin for a saved agent: load, evaluate, report unless `quiet`; returns (agent, result). Graded
+    as `grader` says (episodes, seed: seeded seed + 1, rule, command: graded_command) in the env's own time limit."""
     with contextlib.redirect_stderr(io.StringIO()) as notes:  # load_agent's note, printed once all is checked
         agent, g = load_agent(path, quiet, limit_mb), grader
     trained_with = agent.settings.seed
@@ -2121,19 +2109,17 @@ def graded_command(agent: Agent, path) -> tuple[float, float]:
     return d_r, d_h
 
 
-GRADE_COLUMNS = "file env learner trained_seed eval_seed eval_command eval_mean eval_std refused".split()
-
-
 def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, limit_mb: float = AGENT_LIMIT_MB) -> int:
     """--load of several files or a folder: each evaluated as evaluate_saved does (a refusal stops no other), a line per
     file as it is done, then the table and, with `out`, out/grades.csv. Returns 2 if any was refused, else 0."""
+    columns = "file env learner trained_seed eval_seed eval_command eval_mean eval_std refused".split()
     rows, say = [], print if not quiet else lambda *args, **kwargs: None  # say: print, or nothing when quiet
     table = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
     for path in paths:
-        row, name = dict.fromkeys(GRADE_COLUMNS, "") | dict(file=str(path)), shown(path, 200)
+        row, name = dict.fromkeys(columns, "") | dict(file=str(path)), shown(path, 200)
         try:
             r = evaluate_saved(path, grader, quiet=True, limit_mb=limit_mb)[1]
-            row.update({k: r[k] for k in GRADE_COLUMNS[1:5]}, eval_mean=round(r["eval_mean"], 2))
+            row.update({k: r[k] for k in columns[1:5]}, eval_mean=round(r["eval_mean"], 2))
             row.update(eval_command=" ".join(f"{v:g}" for v in r["eval_command"]), eval_std=round(r["eval_std"], 2))
             graded = f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
             said = f"{r['env']} {r['learner']}: {graded}"
@@ -2145,7 +2131,7 @@ def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, li
         table.append(f"| {name} | {row['env']} | {row['learner']} | {graded} | {row['eval_command']} |")
     say("\n".join(table))
     if out is not None:
-        write_files({out / "grades.csv": csv_text(GRADE_COLUMNS, (r.values() for r in rows))})
+        write_files({out / "grades.csv": csv_text(columns, (r.values() for r in rows))})
     return 2 if any(r["refused"] for r in rows) else 0
 
 
@@ -2172,17 +2158,16 @@ def evaluation_summary(settings: Settings, command, returns: np.ndarray) -> dict
 def report(result: dict) -> str:
     """The evaluation and where the time went, for a person to read."""
     r, (d_r, d_h) = result, result["eval_command"]
-    lines = [f"{r['env']} / {r['learner']} / seed {r['seed']}: evaluation {r['eval_mean']:.2f} +- {r['eval_std']:.2f} "]
-    lines[0] += f"over {len(r['eval_returns'])} greedy episodes with command d_r={d_r:g}, d_h={d_h:g}"
+    text = f"{r['env']} / {r['learner']} / seed {r['seed']}: evaluation {r['eval_mean']:.2f} +- {r['eval_std']:.2f} "
+    text += f"over {len(r['eval_returns'])} greedy episodes with command d_r={d_r:g}, d_h={d_h:g}"
     if "loaded_from" in r:
-        lines[0] += f" (episodes seeded {r['eval_seed']}; trained with seed {r['trained_seed']})"
+        text += f" (episodes seeded {r['eval_seed']}; trained with seed {r['trained_seed']})"
     if "train_seconds" in r:
         other = r["train_seconds"] - r["fit_seconds"] - r["act_seconds"] - r["env_seconds"]
-        spent = f"time: {format_seconds(r['total_seconds'])} in all; training {r['train_seconds']:.1f}s = fitting "
-        spent += f"{r['fit_seconds']:.1f}s + acting {r['act_seconds']:.1f}s + environment {r['env_seconds']:.1f}s + "
-        spent += f"other {other:.1f}s; evaluation {r['eval_seconds']:.1f}s; {r['env_steps']} environment steps"
-        lines.append(spent)
-    return "\n".join(lines)
+        text += f"\ntime: {format_seconds(r['total_seconds'])} in all; training {r['train_seconds']:.1f}s = fitting "
+        text += f"{r['fit_seconds']:.1f}s + acting {r['act_seconds']:.1f}s + environment {r['env_seconds']:.1f}s + "
+        text += f"other {other:.1f}s; evaluation {r['eval_seconds']:.1f}s; {r['env_steps']} environment steps"
+    return text
 
 
 # =========================================================================================
@@ -2195,14 +2180,12 @@ def run_dir(out: Path, settings: Settings) -> Path:
 
 
 def cross_file(out: Path, settings: Settings) -> Path:
-    """Where the cross-evaluation of settings' cell (its env and learner) is written."""
     return out / settings.env / settings.learner / "cross.json"
 
 
 def grid_run(settings: Settings, out: Path, rules=None, learner=None) -> tuple[Settings, dict | None]:
-    """One (env, learner, seed) of the grid, a worker's task: one thread, quiet, its agent kept; left to another grid
-    that holds its folder (run_lock; result None). With `rules` (depths), distilled too (a finished run: from its
-    agent.zip). `learner`, its registry entry: how a worker knows a learner registered at run time (homework)."""
+    """One (env, learner, seed) of the grid, a worker's task: one thread, quiet, its agent kept; left (result None) if
+    another grid holds its folder; with `rules`, distilled too. `learner`: its registry entry, which a worker lacks."""
     limit_threads()
     if learner is not None:
         LEARNERS[settings.learner] = learner
@@ -2226,10 +2209,8 @@ def stored_result(path: Path, quiet: bool = True) -> dict | None:
     missing, named in one line unless `quiet`: a resumed grid runs it again, the summaries leave it out."""
     try:
         return read_json(path)
-    except FileNotFoundError:
-        return None
-    except (ValueError, UnicodeDecodeError):
-        if not quiet:
+    except (FileNotFoundError, ValueError) as e:  # not UTF-8 (UnicodeDecodeError) or not JSON: a ValueError
+        if isinstance(e, ValueError) and not quiet:
             print(f"note: {path} is corrupt (not JSON): taken as missing (a grid runs it again)", file=sys.stderr)
         return None
 
@@ -2245,15 +2226,13 @@ def check_same_settings(result: dict, settings: Settings, path: Path) -> None:
 
 
 def cross_evaluated(runs: list[Settings]) -> bool:
-    """Does a cell (one env and learner, several seeds) get the authors' cross-evaluation? Where its seeds have
-    commands of their own: not CartPole, no --eval-command."""
+    """Does a cell (its runs) get the authors' cross-evaluation: do its seeds have commands of their own?"""
     return len(runs) > 1 and runs[0].eval_command is None and not fixed_command(runs[0].env)
 
 
 def cross_pairs(agent: Agent | Path, commands: dict, learner: tuple | None = None) -> list[dict]:
-    """The authors' inference for Acrobot and LunarLander, one agent's share: the agent with every seed's evaluation
-    command (`commands`: seed -> command), eval_episodes greedy episodes each, seeded as its own evaluation, so its own
-    command repeats its run's evaluation. `agent` may be its agent.zip, as a grid's task, `learner` registered first."""
+    """The authors' inference for Acrobot and LunarLander, one agent's share: the agent (or its agent.zip, `learner`
+    registered first) with each seed's command (`commands`: seed -> command), seeded as its own evaluation was."""
     if learner is not None:
         LEARNERS[learner[0]] = learner[1]
     if isinstance(agent, Path):
@@ -2283,11 +2262,9 @@ def runs_to_do(cells: dict, out: Path, rules, quiet: bool) -> tuple[list[Setting
 
 
 def importable(learner: Learner) -> bool:
-    """Can a worker process import this learner's factory by name? Not a lambda, a local function, nor one defined in
-    a notebook or an interactive session (whose __main__ no worker can import)."""
+    """Can a worker process import this learner's factory by name (not a lambda, a local one, a notebook's __main__)?"""
     make = getattr(learner.make, "func", learner.make)  # a functools.partial's function
-    main = sys.modules.get("__main__")
-    local = "<" in getattr(make, "__qualname__", "<")  # <lambda>, <locals>
+    main, local = sys.modules.get("__main__"), "<" in getattr(make, "__qualname__", "<")  # local: <lambda>, <locals>
     return not local and not (getattr(make, "__module__", None) == "__main__" and not hasattr(main, "__file__"))
 
 
@@ -2404,9 +2381,8 @@ CLUSTER_TIMEOUT = 60  # seconds: how long a grid waits for a cluster to show tha
 
 def dask_client(address: str):
     """A client of the Dask cluster whose scheduler is at `address` (see the README), checked: udrl.py is sent to the
-    scheduler and every worker (Client.upload_file; also to one that joins later), so none needs a checkout; within
-    CLUSTER_TIMEOUT seconds a worker must join, and each, the scheduler too, have this machine's library versions.
-    Anything else is one UdrlError naming the problem, never a silent wait."""
+    scheduler and every worker (Client.upload_file), so none needs a checkout; within CLUSTER_TIMEOUT s a worker must
+    join, and each, the scheduler too, have this machine's library versions; else one UdrlError, never a silent wait."""
     try:
         from distributed import Client
     except ImportError:
@@ -2451,6 +2427,18 @@ PAPER_TABLE4 = {
                            gb=(-76.96, 89.69), knn=(-128.47, 47.49)),
 }
 # fmt: on
+
+SUMMARY_KEY = """
+Each cell: pooled / authors' statistic [paper]. pooled: the mean over all seeds' greedy episodes, each agent
+with its own command (the number to quote). authors' statistic: as the authors' scripts computed Table 4: on
+CartPole the median of the seeds' means; elsewhere the median of the best of all (agent, command) pairs by
+their composite score, a selection that favours the reporter. ✓: at or above the paper. [-]: the paper
+has no value there.
+
+At or above the paper: pooled {pooled} of {compared} cells, authors' statistic {authors} of {compared}.
+
+| env | learner | seeds | pooled mean +- std | authors' statistic | paper (Table 4) |
+|---|---|---|---|---|---|"""
 
 
 def authors_score(returns) -> float:
@@ -2535,19 +2523,6 @@ def summary_row(out: Path, env: str, learner: str, found: list) -> dict:
     row.update(mean_wall_seconds=round(float(np.mean([r["total_seconds"] for r in results])), 1))
     paper = PAPER_TABLE4.get(env, {}).get(learner, (None, None))
     return row | dict(paper_mean=paper[0], paper_std=paper[1])
-
-
-SUMMARY_KEY = """
-Each cell: pooled / authors' statistic [paper]. pooled: the mean over all seeds' greedy episodes, each agent
-with its own command (the number to quote). authors' statistic: as the authors' scripts computed Table 4: on
-CartPole the median of the seeds' means; elsewhere the median of the best of all (agent, command) pairs by
-their composite score, a selection that favours the reporter. ✓: at or above the paper. [-]: the paper
-has no value there.
-
-At or above the paper: pooled {pooled} of {compared} cells, authors' statistic {authors} of {compared}.
-
-| env | learner | seeds | pooled mean +- std | authors' statistic | paper (Table 4) |
-|---|---|---|---|---|---|"""
 
 
 def summary_table(rows: list[dict]) -> str:
@@ -2651,8 +2626,7 @@ def build_parser() -> argparse.ArgumentParser:
         "collect 15 episodes with epsilon = 0.2, or sampling the network's softmax), then 100 greedy\nepisodes.",
     )
     for f in dataclasses.fields(Settings):  # one flag per setting, its help text from the field
-        several = f.name in ("env", "learner")  # several values make a grid
-        kind = f.type.split(" |")[0]  # "int | None" -> "int"
+        several, kind = f.name in ("env", "learner"), f.type.split(" |")[0]  # several: a grid; "int | None" -> "int"
         parser.add_argument(
             "--" + f.name.replace("_", "-"),
             default=[f.default] if several else f.default,
@@ -2777,8 +2751,7 @@ def load_command(args: argparse.Namespace, parser: argparse.ArgumentParser, held
     given = ["--" + k.replace("_", "-") for k, v in vars(args).items() if k not in kept and v != parser.get_default(k)]
     if given:
         raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
-    own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule)
-    grader = Settings(**own, eval_command=args.eval_command).check()
+    grader = Settings(**{k: getattr(args, k) for k in ("seed", "eval_episodes", "eval_rule", "eval_command")}).check()
     hold_out(args.out, held)
     if len(args.load) > 1 or args.load[0].is_dir():
         if args.explain or args.rules or args.map:
