@@ -2179,10 +2179,6 @@ def run_dir(out: Path, settings: Settings) -> Path:
     return out / settings.env / settings.learner / f"seed{settings.seed}"
 
 
-def cross_file(out: Path, settings: Settings) -> Path:
-    return out / settings.env / settings.learner / "cross.json"
-
-
 def grid_run(settings: Settings, out: Path, rules=None, learner=None) -> tuple[Settings, dict | None]:
     """One (env, learner, seed) of the grid, a worker's task: one thread, quiet, its agent kept; left (result None) if
     another grid holds its folder; with `rules`, distilled too. `learner`: its registry entry, which a worker lacks."""
@@ -2248,7 +2244,7 @@ def runs_to_do(cells: dict, out: Path, rules, quiet: bool) -> tuple[list[Setting
     its cross-evaluation, and with `rules` a kept run without rules.csv. A kept run of other settings is refused."""
     todo, to_distil = [], 0
     for runs in cells.values():
-        awaits_cross = cross_evaluated(runs) and not cross_file(out, runs[0]).exists()
+        awaits_cross = cross_evaluated(runs) and not run_dir(out, runs[0]).with_name("cross.json").exists()
         for s in runs:
             if (result := stored_result(run_dir(out, s) / "result.json", quiet)) is not None:
                 check_same_settings(result, s, run_dir(out, s) / "result.json")
@@ -2268,33 +2264,26 @@ def importable(learner: Learner) -> bool:
     return not local and not (getattr(make, "__module__", None) == "__main__" and not hasattr(main, "__file__"))
 
 
-def grid_executor(jobs: int, scheduler: str | None, learners=(), quiet=False) -> tuple:
-    """Where a grid's tasks run: (executor, Dask client or None, where, for a person to read). With `scheduler`, the
-    cluster's (Dask gives a lost worker's task to another); else `jobs` processes here, started afresh as on Windows
-    (spawn), or for one job this process (InProcess); and here, as a note says, if no worker can import a learner."""
-    for name in (n for n in learners if jobs > 1 and scheduler is None and not importable(LEARNERS[n])):
-        if not quiet:
-            print(f"note: learner {name!r} is a lambda, a local function or defined in a notebook, which worker "
-                  "processes cannot import: the grid runs here, one run at a time", file=sys.stderr)  # fmt: skip
-        jobs = 1
-    if scheduler is None:
-        spawn = multiprocessing.get_context("spawn")
-        executor = InProcess() if jobs == 1 else concurrent.futures.ProcessPoolExecutor(jobs, mp_context=spawn)
-        return executor, None, f"{jobs} at a time"
-    client = dask_client(scheduler)
-    return client.get_executor(pure=False), client, f"on the cluster at {scheduler} ({len(client.nthreads())} workers)"
-
-
 def run_grid(base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None):
-    """Every (env, learner, seed) as tasks of one executor (grid_executor: `jobs` processes, or the workers of the Dask
-    cluster at `scheduler`, `out` a folder they all see; grid_tasks), then the summaries; with `rules`, distilled too.
-    Resumable (runs_to_do): a run whose result.json exists is kept; a run cut off half-way starts over."""
+    """Every (env, learner, seed) as a task of one executor (grid_tasks), then the summaries; resumable (runs_to_do).
+    The executor: the Dask cluster's at `scheduler` (`out` a folder its workers all see), else `jobs` processes, started
+    afresh as on Windows (spawn), or this process (InProcess) for one job or a learner no worker can import."""
     out, cells = Path(out), collections.defaultdict(list)  # (env, learner) -> its runs, a seed each
     for s in (dataclasses.replace(base, env=e, learner=n, seed=k) for e in envs for n in learners for k in seeds):
         cells[s.env, s.learner].append(dataclasses.replace(s, learner=resolved(s).learner))  # checked, as registered
     todo, to_distil = runs_to_do(cells, out, rules, quiet)
-    executor, client, where = grid_executor(jobs, scheduler, learners, quiet)
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
+    for name in (n for n in learners if jobs > 1 and scheduler is None and not importable(LEARNERS[n])):
+        say(f"note: learner {name!r} is a lambda, a local function or defined in a notebook, which worker processes "
+            "cannot import: the grid runs here, one run at a time")  # fmt: skip
+        jobs = 1
+    if scheduler is None:
+        spawn, client, where = multiprocessing.get_context("spawn"), None, f"{jobs} at a time"
+        executor = InProcess() if jobs == 1 else concurrent.futures.ProcessPoolExecutor(jobs, mp_context=spawn)
+    else:
+        client = dask_client(scheduler)
+        workers = len(client.nthreads())
+        executor, where = client.get_executor(pure=False), f"on the cluster at {scheduler} ({workers} workers)"
     total = sum(map(len, cells.values()))
     kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
     say(f"grid: {total} runs, {kept} already on disk, {len(todo) - to_distil} to go{distil}, {where}")
@@ -2330,7 +2319,7 @@ def grid_tasks(cells: dict, todo: list, out: Path, executor, tasks: dict, jobs: 
 
     def cross_evaluate_when_ready(cell):
         runs = cells[cell]
-        if left[cell] == 0 and cross_evaluated(runs) and not cross_file(out, runs[0]).exists():
+        if left[cell] == 0 and cross_evaluated(runs) and not run_dir(out, runs[0]).with_name("cross.json").exists():
             commands = {s.seed: read_json(run_dir(out, s) / "result.json")["eval_command"] for s in runs}
             agents = [run_dir(out, s) / AGENT_FILE for s in runs]
             learner = (runs[0].learner, LEARNERS[runs[0].learner])
@@ -2356,11 +2345,11 @@ def grid_tasks(cells: dict, todo: list, out: Path, executor, tasks: dict, jobs: 
             took = format_seconds(result["total_seconds"])
             say(f"runs {total - len(todo) + done}/{total} | last: {last} in {took} | ETA {eta}")
             cross_evaluate_when_ready((settings.env, settings.learner))
-        for (env, learner), pairs in list(crossing.items()):
+        for cell, pairs in list(crossing.items()):
             if all(task.done() for task in pairs):
-                found = [pair for task in crossing.pop((env, learner)) for pair in task.result()]
-                write_atomically(cross_file(out, cells[env, learner][0]), json.dumps({"pairs": found}) + "\n")
-                say(f"cross-evaluated {env} {learner}: {len(pairs)} agents x {len(pairs)} commands")
+                found = {"pairs": [pair for task in crossing.pop(cell) for pair in task.result()]}
+                write_atomically(run_dir(out, cells[cell][0]).with_name("cross.json"), json.dumps(found) + "\n")
+                say(f"cross-evaluated {' '.join(cell)}: {len(pairs)} agents x {len(pairs)} commands")
         submit_runs()
 
 
