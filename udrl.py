@@ -1660,7 +1660,7 @@ def agent_bytes(agent: Agent) -> bytes:
     if isinstance(f, TorchBehaviour):
         meta["network"] = dict(params=f.get_params(), classes=f.classes_.tolist(), n_features_in=f.n_features_in_)
         arrays.update({f"network/{key}.npy": value.numpy() for key, value in f.net_.state_dict().items()})
-    elif f is not None and a.table is not None:  # an incremental learner of yours: no f
+    elif f is not None and a.table is not None:  # a refit's table (an incremental learner of yours: no f)
         meta["refit"] = dict(random_state=int(a.table[2]))
         arrays.update({"table/X.npy": a.table[0], "table/y.npy": a.table[1]})
     if a.buffer is not None and (episodes := a.buffer.episodes):
@@ -1931,7 +1931,7 @@ def library_versions() -> dict:
 
 def machine() -> dict:
     """What decides the vector kernels a run's numbers rest on (public APIs): numpy's SIMD extensions (baseline, found),
-    torch's CPU capability, each BLAS and its core type: runs of nn, gb and adaboost differ where these do (README)."""
+    torch's CPU capability, each BLAS and its core type; nn, gb and adaboost runs can differ where these do (README)."""
     simd, torch_cpu = np.show_config(mode="dicts")["SIMD Extensions"], None
     with contextlib.suppress(UdrlError):  # no PyTorch here: None
         torch_cpu = imported_torch().backends.cpu.get_cpu_capability()
@@ -2041,7 +2041,7 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
 
 def run_one(settings: Settings, out, quiet: bool, save_model=True, explained=False, rules=None, mapped=False) -> dict:
     """Train, evaluate, report, write (with `out`: write_run) and inspect (report_and_inspect) one run; returns its
-    result. Ctrl-C keeps what was learnt (with `out`, the files so far are written and named), then goes on."""
+    result. Ctrl-C keeps what was learnt (with `out`: the files so far, written and named); the interrupt goes on."""
     out = None if out is None else Path(out)  # a str will do
     if explained and out is None:
         raise UdrlError("explaining writes importance.csv and permutation.csv: give `out`, a folder for them")
