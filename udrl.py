@@ -1563,6 +1563,8 @@ AGENT_FILE = "agent.zip"
 AGENT_LIMIT_MB = 32  # what --load reads of one file, inflated, at most (--max-agent-mb); the largest committed: 6.0
 AGENT_MEMBERS = 32  # members of an agent file, at most (a network's: 19)
 AGENT_EPISODES, AGENT_ROWS = 2048, 4096  # buffered episodes and table rows per MB that --load reads, at most
+MEMBER_NAME = r"agent\.json|buffer/(lengths|states|actions|rewards)\.npy|table/[Xy]\.npy|network/[\w.]{1,64}\.npy"
+REMAKE = "make it again with the command that made it (the same seed makes the same agent)"
 
 
 def save_agent(agent: Agent, path: Path | str) -> None:
@@ -1571,16 +1573,15 @@ def save_agent(agent: Agent, path: Path | str) -> None:
 
 
 def agent_bytes(agent: Agent) -> bytes:
-    """The agent as a zip of agent.json (format, versions, settings, history, commands, times), the buffer
-    (buffer/*.npy, best episode first) and f as data: a refit learner's last table and random_state (table/*.npy),
-    which load_agent fits again, or the network's weights (not Adam's). An incremental learner of yours: no f."""
+    """The agent as a zip: agent.json (format, versions, settings, history, commands, times), buffer/*.npy (best episode
+    first) and f as data: a refit's last table and random_state (table/*.npy), or the network's weights (not Adam's)."""
     a, f, arrays = agent, agent.model, {}
     meta = dict(format=AGENT_FORMAT, versions=library_versions(), settings=dataclasses.asdict(a.settings))
     meta.update(history=a.history, commands=a.episode_commands, seconds=a.seconds, env_steps=a.env_steps)
     if isinstance(f, TorchBehaviour):
         meta["network"] = dict(params=f.get_params(), classes=f.classes_.tolist(), n_features_in=f.n_features_in_)
         arrays.update({f"network/{key}.npy": value.numpy() for key, value in f.net_.state_dict().items()})
-    elif f is not None and a.table is not None:
+    elif f is not None and a.table is not None:  # a refit's table (an incremental learner of yours: no f)
         meta["refit"] = dict(random_state=int(a.table[2]))
         arrays.update({"table/X.npy": a.table[0], "table/y.npy": a.table[1]})
     if a.buffer is not None and (episodes := a.buffer.episodes):
@@ -1598,16 +1599,11 @@ def agent_bytes(agent: Agent) -> bytes:
 
 
 def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> Agent:
-    """Read a file written by save_agent, as a file from anyone, and fit its f again. Nothing in it is imported or run:
-    all is checked first (agent_members, checked_meta, buffer_from, the table; at most `limit_mb` inflated), the
-    environment made without the file's folder on sys.path; then the learner registered under its name is fitted on
-    the table as train fitted it, or the network given its weights. Any problem is one line (UdrlError). Under another
-    scikit-learn the refit f may differ: a note says so, unless `quiet`."""
+    """Read a file of save_agent's as a file from anyone's: nothing in it imported or run, all checked first (at most
+    `limit_mb` inflated; a problem is one line, UdrlError), then f fitted again: the learner registered under its name
+    on its table as train fitted it, or the network given its weights. `quiet`: no note that scikit-learn differs."""
     path = Path(path)
-
-    def refused(problem: str) -> UdrlError:
-        return UdrlError(f"--load: {shown(path, 200)}: {problem}; nothing in it was run")
-
+    refused = lambda problem: UdrlError(f"--load: {shown(path, 200)}: {problem}; nothing in it was run")  # noqa: E731
     files = agent_members(path, int(limit_mb * 2**20), refused)
     meta = checked_meta(files.pop("agent.json", None), refused)
     s, fit = meta["settings"], meta.get("refit")
@@ -1676,15 +1672,9 @@ def shown(text, limit: int = 80) -> str:
     return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text[:limit]) + "..." * (len(text) > limit)
 
 
-MEMBER_NAME = r"agent\.json|buffer/(lengths|states|actions|rewards)\.npy|table/[Xy]\.npy|network/[\w.]{1,64}\.npy"
-REMAKE = "make it again with the command that made it (the same seed makes the same agent)"
-
-
 def agent_members(path: Path, limit: int, refused) -> dict:
-    """An agent file's members (name -> bytes), read as a file from anyone may be: each check below refuses before more
-    is read (a FIFO or a device opened but not read; the zip's directory counted before zipfile parses it; zipfile
-    inflates methods other than deflate without bound), and each member is read once, no further than its declared
-    size, and then its CRC checked. `limit`: the bytes read, and inflated, at most."""
+    """An agent file's members (name -> bytes), at most `limit` bytes read and inflated; each check refuses before more
+    is read (a FIFO opened, not read; the zip's directory counted before zipfile parses it), each member read once."""
     try:  # non-blocking: a FIFO opens at once, and is then refused unread
         handle = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
     except OSError as e:
@@ -1738,9 +1728,8 @@ def json_number(text: str):
 
 
 def checked_meta(data: bytes | None, refused) -> dict:
-    """agent.json, read and checked: the keys save_agent writes and only those, numbers finite and of their kind (a bool
-    is no number; see json_number), settings as a run checks them, an environment Gymnasium has registered (no
-    "module:" prefix: it would import that module), versions that look like versions, a curve row per iteration."""
+    """agent.json, read and checked: save_agent's keys and only those, numbers finite and of their kind (json_number),
+    settings as a run checks them, an environment Gymnasium has registered (a "module:" prefix would import it)."""
     try:  # NaN and Infinity through json_number too: refused
         meta = json.loads(data, parse_constant=json_number, parse_int=json_number, parse_float=json_number)
     except (TypeError, ValueError, RecursionError):
@@ -1801,8 +1790,7 @@ def array_from(files: dict, name: str, kinds: str, shape: tuple, refused, dtype)
 
 
 def buffer_from(files: dict, settings: Settings, shape: tuple, refused) -> ReplayBuffer:
-    """The replay buffer again (None if the file has none), best episode first, checked against `shape` (n_state,
-    n_actions, steps, episodes): at most `episodes` episodes of 1 to `steps` steps, finite states, rewards up to 1e9."""
+    """The replay buffer again (None if none), checked against `shape` (n_state, n_actions, steps, episodes)."""
     n_state, n_actions, steps, episodes = shape
     if not any(name.startswith("buffer/") for name in files):
         return None
@@ -1822,8 +1810,7 @@ def buffer_from(files: dict, settings: Settings, shape: tuple, refused) -> Repla
 
 
 def network_from(network: dict, files: dict, n_inputs: int, n_actions: int, refused) -> TorchBehaviour:
-    """The fitted network again, from its parameters (agent.json's "network") and its weights (network/*.npy), checked:
-    TorchBehaviour's parameters, n_inputs inputs, actions as classes, a finite array of its shape for every weight."""
+    """The fitted network again, from its parameters (agent.json's "network") and weights (network/*.npy), checked."""
     torch = imported_torch()
     try:
         params, classes = network["params"], network["classes"]
@@ -1864,18 +1851,14 @@ def library_versions() -> dict:
 
 
 def machine() -> dict:
-    """What decides the vector kernels a run's numbers rest on, from the libraries' public APIs: numpy's SIMD
-    extensions (its baseline and those found at run time), torch's CPU capability, and each BLAS library with its
-    kernels' core type (threadpoolctl). Runs of nn, gb and adaboost can differ where these do (see the README)."""
-    simd = np.show_config(mode="dicts")["SIMD Extensions"]
-    try:
+    """What decides the vector kernels a run's numbers rest on (public APIs): numpy's SIMD extensions (baseline, found),
+    torch's CPU capability, each BLAS and its core type; nn, gb and adaboost runs can differ where these do (README)."""
+    simd, torch_cpu = np.show_config(mode="dicts")["SIMD Extensions"], None
+    with contextlib.suppress(UdrlError):  # no PyTorch here: None
         torch_cpu = imported_torch().backends.cpu.get_cpu_capability()
-    except UdrlError:  # no PyTorch here
-        torch_cpu = None
     libraries = [i for i in threadpool_info() if i["user_api"] == "blas"]
     blas = [f"{i['internal_api']} {i.get('architecture') or ''}".strip() for i in libraries]
-    simd = [*simd.get("baseline", []), *simd.get("found", [])]
-    return {"numpy_simd": simd, "torch_cpu": torch_cpu, "blas": blas}
+    return {"numpy_simd": [*simd.get("baseline", []), *simd.get("found", [])], "torch_cpu": torch_cpu, "blas": blas}
 
 
 def dispatch(result: dict) -> str | None:
@@ -1886,8 +1869,7 @@ def dispatch(result: dict) -> str | None:
 
 def limit_threads() -> contextlib.ExitStack:
     """One thread for BLAS and OpenMP, torch's too (threadpoolctl limits those loaded, OMP_NUM_THREADS a torch imported
-    later): for the rest of the process (a grid's worker), or as `with limit_threads():` until the block ends, when
-    both are put back as they were (main does so: a script that calls it keeps its threads)."""
+    later): for the rest of the process (a grid's worker), or, as `with limit_threads():`, until the block ends."""
     saved, stack = os.environ.get("OMP_NUM_THREADS"), contextlib.ExitStack()
     os.environ["OMP_NUM_THREADS"] = "1"
     stack.enter_context(threadpool_limits(1))
@@ -1904,11 +1886,10 @@ def format_seconds(seconds: float) -> str:
 
 
 class ProgressLine:
-    """train's `progress`: prints `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`,
-    rewritten in place on a terminal ("\\r" and padding: old Windows consoles print ANSI codes), else one line per 10%
-    of the run (logs, notebooks). The rate and ETA are the pace of the last fifth of the iterations so far (at least 5).
-    Edge case: episodes grow as the agent learns (CartPole) or shrink (Acrobot), and an iteration's cost with them:
-    where the newer half of that fifth took 10% more (or fewer) steps, the line says so ("ETA 2m36s or more (...)")."""
+    """train's `progress`: `iteration 37/500 | return 154.3 | command (171.2, 160.5) | 3.2 it/s | ETA 2m31s`, rewritten
+    in place on a terminal ("\\r" and padding: old Windows consoles print ANSI codes), else once per 10% of the run; its
+    pace: the last fifth of the iterations so far (at least 5). Edge case: where the newer half of that fifth took 10%
+    more (or fewer) steps (episodes grow as CartPole learns, shrink in Acrobot), the ETA says so ("or more (...)")."""
 
     def __init__(self, stream=None):
         self.stream = stream  # None: sys.stderr as it is at each call (redirect_stderr sees it)
@@ -1942,13 +1923,10 @@ class ProgressLine:
 
 @contextlib.contextmanager
 def run_lock(folder: Path):
-    """One run at a time writes in `folder`: while the block runs, folder/.lock is held, then removed and released; the
-    block is given False, and nothing held, if another process holds it. The lock is the system's (flock; on Windows,
-    LockFileEx): it ends with its process, however that ends, and a killed one leaves only the file, for the next run to
-    take. The file is removed while still held, so a run that opened it just before finds, once it has locked it, that
-    it is gone, and filelock tries again. What remains: where that cannot be seen (NFS renames a removed open file; on
-    Windows filelock removes it after releasing), a run that opens the file in the very instant the one before ends
-    can hold it beside a run that makes it anew."""
+    """One run at a time writes in `folder`: the block is given True while it holds folder/.lock (removed, then
+    released, as the block ends), or False, holding nothing, if another process holds it. The system's lock (flock;
+    LockFileEx on Windows) ends with its process: a killed run's file blocks no one. A run that opened the file just
+    before it was removed finds it gone, and tries again, except where that cannot be seen (NFS; Windows: see below)."""
     lock = FileLock(folder / ".lock")
     try:
         lock.acquire(timeout=0)
@@ -1965,9 +1943,8 @@ def run_lock(folder: Path):
 
 
 def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: bool = True) -> list[Path]:
-    """A run's files, as far as it got: curve.csv (one row per iteration), commands.csv (the starting command of every
-    exploratory episode, from which any evaluation rule can be recomputed), agent.zip (once f is fitted) and
-    result.json (once evaluated). Returns them."""
+    """A run's files as far as it got, returned: curve.csv, commands.csv (every exploratory episode's starting command:
+    any evaluation rule can be recomputed from it), agent.zip (once f is fitted) and result.json (once evaluated)."""
     per_iteration = agent.settings.episodes_per_iter
     commands = ([k, k // per_iteration + 1, d_r, d_h] for k, (d_r, d_h) in enumerate(agent.episode_commands))
     files = {"curve.csv": csv_text(CURVE_COLUMNS, ([row[c] for c in CURVE_COLUMNS] for row in agent.history))}
@@ -1983,30 +1960,21 @@ def write_run(agent: Agent, out: Path, result: dict | None = None, save_model: b
     return [out / name for name in files]
 
 
-def named_as_registered(settings: Settings) -> Settings:
-    """The settings as given (None stays None, as result.json keeps it), checked, the learner named as registered."""
-    return dataclasses.replace(settings, learner=resolved(settings).learner)
-
-
-def run_one(
-    settings: Settings, out: Path | None, quiet: bool, save_model=True, explained=False, rules=None, mapped=False
-) -> dict:
-    """Train, evaluate and report one (env, learner, seed); with `out`, write its files (see write_run; if `explained`,
-    the importances: see explain; with `rules`, a list of depths, the rules: see distill_and_report; `mapped`: see
-    map_and_report). Returns the result. Ctrl-C, in training or in the evaluation, keeps what was learnt: with `out`,
-    the files so far are written (a finished training's agent too) and named, then the interrupt goes on."""
+def run_one(settings: Settings, out, quiet: bool, save_model=True, explained=False, rules=None, mapped=False) -> dict:
+    """Train, evaluate, report, write (with `out`: write_run) and inspect (report_and_inspect) one run; returns its
+    result. Ctrl-C keeps what was learnt (with `out`: the files so far, written and named); the interrupt goes on."""
     out = None if out is None else Path(out)  # a str will do
     if explained and out is None:
         raise UdrlError("explaining writes importance.csv and permutation.csv: give `out`, a folder for them")
-    agent = Agent(named_as_registered(settings))
-    make_env(settings.env, settings.max_steps).close()  # a bad id fails here, before anything is written
+    resolved(settings)  # a bad setting fails here, and a bad id below, before anything is written
+    make_env(settings.env, settings.max_steps).close()
+    agent = Agent(settings)  # None stays None (as result.json keeps it), the learner named as registered
     if not quiet and settings.max_steps is None and gym.spec(settings.env).max_episode_steps is None:
         print(f"note: {settings.env} has no time limit: episodes end at {DEFAULT_MAX_STEPS} steps (--max-steps)")
     start = time.perf_counter()
     try:
         train(agent, None if quiet else ProgressLine())
-        train_seconds = time.perf_counter() - start
-        command = evaluation_command(agent)
+        train_seconds, command = time.perf_counter() - start, evaluation_command(agent)
         returns = evaluate(agent, command, settings.eval_episodes, evaluation_seed(settings))
     except KeyboardInterrupt:
         kept = " (use --out DIR to keep runs)"
@@ -2028,10 +1996,8 @@ def run_one(
 
 
 def evaluate_saved(path: Path | str, grader: Settings, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> tuple:
-    """--load, run_one's twin for a saved agent: load it (load_agent), evaluate it, print the report unless `quiet`;
-    returns the agent and the result. The grade is the grader's: the `grader` settings' episodes, seed (episodes
-    seeded seed + 1), command rule and command (see graded_command) and the environment's own time limit; of the file,
-    only what it learnt (f, its buffer and its training's commands)."""
+    """--load, run_one's twin for a saved agent: load, evaluate, report unless `quiet`; returns (agent, result). Graded
+    as `grader` says (episodes, seed: seeded seed + 1, rule, command: graded_command) in the env's own time limit."""
     with contextlib.redirect_stderr(io.StringIO()) as notes:  # load_agent's note, printed once all is checked
         agent, g = load_agent(path, quiet, limit_mb), grader
     trained_with = agent.settings.seed
@@ -2064,40 +2030,34 @@ def graded_command(agent: Agent, path) -> tuple[float, float]:
     return d_r, d_h
 
 
-GRADE_COLUMNS = "file env learner trained_seed eval_seed eval_command eval_mean eval_std refused".split()
-
-
 def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, limit_mb: float = AGENT_LIMIT_MB) -> int:
-    """--load with several files or a folder: each agent evaluated as evaluate_saved does, one line per file as it is
-    done (environment, learner, evaluation; or its one-line refusal), then the table; with `out`, out/grades.csv (the
-    command each was graded with too). A refused file never stops the rest. Returns 2 if any was refused, else 0."""
+    """--load of several files or a folder: each evaluated as evaluate_saved does (a refusal stops no other), a line per
+    file as it is done, then the table and, with `out`, out/grades.csv. Returns 2 if any was refused, else 0."""
+    columns = "file env learner trained_seed eval_seed eval_command eval_mean eval_std refused".split()
     rows, say = [], print if not quiet else lambda *args, **kwargs: None  # say: print, or nothing when quiet
+    table = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
     for path in paths:
-        row = dict.fromkeys(GRADE_COLUMNS, "") | dict(file=str(path))
+        row, name = dict.fromkeys(columns, "") | dict(file=str(path)), shown(path, 200)
         try:
             r = evaluate_saved(path, grader, quiet=True, limit_mb=limit_mb)[1]
-            row.update({k: r[k] for k in GRADE_COLUMNS[1:5]}, eval_mean=round(r["eval_mean"], 2))
+            row.update({k: r[k] for k in columns[1:5]}, eval_mean=round(r["eval_mean"], 2))
             row.update(eval_command=" ".join(f"{v:g}" for v in r["eval_command"]), eval_std=round(r["eval_std"], 2))
-            said = f"{r['env']} {r['learner']}: {r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
+            graded = f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
+            said = f"{r['env']} {r['learner']}: {graded}"
         except Exception as e:  # a UdrlError is the file's one line; anything else is named, and the rest go on
-            failed = f"--load: {shown(path, 200)}: it failed ({type(e).__name__})"
-            row["refused"] = str(e) if isinstance(e, UdrlError) else failed
-            said = "refused: " + row["refused"].removeprefix(f"--load: {shown(path, 200)}: ")
+            row["refused"] = str(e) if isinstance(e, UdrlError) else f"--load: {name}: it failed ({type(e).__name__})"
+            graded, said = "refused", "refused: " + row["refused"].removeprefix(f"--load: {name}: ")
         rows.append(row)
-        say(f"{shown(path, 200)}: {said}", flush=True)
-    lines = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
-    for r in rows:
-        graded = "refused" if r["refused"] else f"{r['eval_mean']:.2f} +- {r['eval_std']:.2f}"
-        lines.append(f"| {shown(r['file'], 200)} | {r['env']} | {r['learner']} | {graded} | {r['eval_command']} |")
-    say("\n".join(lines))
+        say(f"{name}: {said}", flush=True)
+        table.append(f"| {name} | {row['env']} | {row['learner']} | {graded} | {row['eval_command']} |")
+    say("\n".join(table))
     if out is not None:
-        write_files({out / "grades.csv": csv_text(GRADE_COLUMNS, (r.values() for r in rows))})
+        write_files({out / "grades.csv": csv_text(columns, (r.values() for r in rows))})
     return 2 if any(r["refused"] for r in rows) else 0
 
 
 def report_and_inspect(result: dict, agent: Agent, out, explained: bool, quiet: bool, rules=None, mapped=False) -> dict:
-    """What follows an evaluation and its report: if `explained`, explain the agent into out (see explain); with
-    `rules` (depths), distil it (see distill_and_report); if `mapped`, map it and those rules (map_and_report)."""
+    """After an evaluation, as asked: explain (`explained`), distill_and_report (`rules`, depths), map_and_report."""
     say = print if not quiet else lambda *args, **kwargs: None  # print, or nothing when quiet
     if explained:
         say(explain(agent, out))
@@ -2119,17 +2079,16 @@ def evaluation_summary(settings: Settings, command, returns: np.ndarray) -> dict
 def report(result: dict) -> str:
     """The evaluation and where the time went, for a person to read."""
     r, (d_r, d_h) = result, result["eval_command"]
-    lines = [f"{r['env']} / {r['learner']} / seed {r['seed']}: evaluation {r['eval_mean']:.2f} +- {r['eval_std']:.2f} "]
-    lines[0] += f"over {len(r['eval_returns'])} greedy episodes with command d_r={d_r:g}, d_h={d_h:g}"
+    text = f"{r['env']} / {r['learner']} / seed {r['seed']}: evaluation {r['eval_mean']:.2f} +- {r['eval_std']:.2f} "
+    text += f"over {len(r['eval_returns'])} greedy episodes with command d_r={d_r:g}, d_h={d_h:g}"
     if "loaded_from" in r:
-        lines[0] += f" (episodes seeded {r['eval_seed']}; trained with seed {r['trained_seed']})"
+        text += f" (episodes seeded {r['eval_seed']}; trained with seed {r['trained_seed']})"
     if "train_seconds" in r:
         other = r["train_seconds"] - r["fit_seconds"] - r["act_seconds"] - r["env_seconds"]
-        spent = f"time: {format_seconds(r['total_seconds'])} in all; training {r['train_seconds']:.1f}s = fitting "
-        spent += f"{r['fit_seconds']:.1f}s + acting {r['act_seconds']:.1f}s + environment {r['env_seconds']:.1f}s + "
-        spent += f"other {other:.1f}s; evaluation {r['eval_seconds']:.1f}s; {r['env_steps']} environment steps"
-        lines.append(spent)
-    return "\n".join(lines)
+        text += f"\ntime: {format_seconds(r['total_seconds'])} in all; training {r['train_seconds']:.1f}s = fitting "
+        text += f"{r['fit_seconds']:.1f}s + acting {r['act_seconds']:.1f}s + environment {r['env_seconds']:.1f}s + "
+        text += f"other {other:.1f}s; evaluation {r['eval_seconds']:.1f}s; {r['env_steps']} environment steps"
+    return text
 
 
 # =========================================================================================
@@ -2141,16 +2100,9 @@ def run_dir(out: Path, settings: Settings) -> Path:
     return out / settings.env / settings.learner / f"seed{settings.seed}"
 
 
-def cross_file(out: Path, settings: Settings) -> Path:
-    """Where the cross-evaluation of settings' cell (its env and learner) is written."""
-    return out / settings.env / settings.learner / "cross.json"
-
-
 def grid_run(settings: Settings, out: Path, rules=None, learner=None) -> tuple[Settings, dict | None]:
-    """One (env, learner, seed) of the grid, as a task in a worker process: one thread, quiet, its agent kept. Its
-    folder's lock (run_lock) keeps two grids on one --out from running it twice: the second leaves it (result None).
-    With `rules` (depths), the agent is also distilled: a finished run without rules from its agent.zip (else trained
-    again, the same). `learner`, its registry entry: how a worker knows a learner registered at run time (homework)."""
+    """One (env, learner, seed) of the grid, a worker's task: one thread, quiet, its agent kept; left (result None) if
+    another grid holds its folder; with `rules`, distilled too. `learner`: its registry entry, which a worker lacks."""
     limit_threads()
     if learner is not None:
         LEARNERS[settings.learner] = learner
@@ -2174,10 +2126,8 @@ def stored_result(path: Path, quiet: bool = True) -> dict | None:
     missing, named in one line unless `quiet`: a resumed grid runs it again, the summaries leave it out."""
     try:
         return read_json(path)
-    except FileNotFoundError:
-        return None
-    except (ValueError, UnicodeDecodeError):
-        if not quiet:
+    except (FileNotFoundError, ValueError) as e:  # not UTF-8 (UnicodeDecodeError) or not JSON: a ValueError
+        if isinstance(e, ValueError) and not quiet:
             print(f"note: {path} is corrupt (not JSON): taken as missing (a grid runs it again)", file=sys.stderr)
         return None
 
@@ -2193,15 +2143,13 @@ def check_same_settings(result: dict, settings: Settings, path: Path) -> None:
 
 
 def cross_evaluated(runs: list[Settings]) -> bool:
-    """Does a cell (one env and learner, several seeds) get the authors' cross-evaluation? Where its seeds have
-    commands of their own: not CartPole, no --eval-command."""
+    """Does a cell (its runs) get the authors' cross-evaluation: do its seeds have commands of their own?"""
     return len(runs) > 1 and runs[0].eval_command is None and not fixed_command(runs[0].env)
 
 
 def cross_pairs(agent: Agent | Path, commands: dict, learner: tuple | None = None) -> list[dict]:
-    """The authors' inference for Acrobot and LunarLander, one agent's share: the agent with every seed's evaluation
-    command (`commands`: seed -> command), eval_episodes greedy episodes each, seeded as its own evaluation, so its own
-    command repeats its run's evaluation. `agent` may be its agent.zip, as a grid's task, `learner` registered first."""
+    """The authors' inference for Acrobot and LunarLander, one agent's share: the agent (or its agent.zip, `learner`
+    registered first) with each seed's command (`commands`: seed -> command), seeded as its own evaluation was."""
     if learner is not None:
         LEARNERS[learner[0]] = learner[1]
     if isinstance(agent, Path):
@@ -2217,7 +2165,7 @@ def runs_to_do(cells: dict, out: Path, rules, quiet: bool) -> tuple[list[Setting
     its cross-evaluation, and with `rules` a kept run without rules.csv. A kept run of other settings is refused."""
     todo, to_distil = [], 0
     for runs in cells.values():
-        awaits_cross = cross_evaluated(runs) and not cross_file(out, runs[0]).exists()
+        awaits_cross = cross_evaluated(runs) and not run_dir(out, runs[0]).with_name("cross.json").exists()
         for s in runs:
             if (result := stored_result(run_dir(out, s) / "result.json", quiet)) is not None:
                 check_same_settings(result, s, run_dir(out, s) / "result.json")
@@ -2231,42 +2179,32 @@ def runs_to_do(cells: dict, out: Path, rules, quiet: bool) -> tuple[list[Setting
 
 
 def importable(learner: Learner) -> bool:
-    """Can a worker process import this learner's factory by name? Not a lambda, a local function, nor one defined in
-    a notebook or an interactive session (whose __main__ no worker can import)."""
+    """Can a worker process import this learner's factory by name (not a lambda, a local one, a notebook's __main__)?"""
     make = getattr(learner.make, "func", learner.make)  # a functools.partial's function
-    main = sys.modules.get("__main__")
-    local = "<" in getattr(make, "__qualname__", "<")  # <lambda>, <locals>
+    main, local = sys.modules.get("__main__"), "<" in getattr(make, "__qualname__", "<")  # local: <lambda>, <locals>
     return not local and not (getattr(make, "__module__", None) == "__main__" and not hasattr(main, "__file__"))
 
 
-def grid_executor(jobs: int, scheduler: str | None, learners=(), quiet=False) -> tuple:
-    """Where a grid's tasks run: (executor, Dask client or None, where, for a person to read). With `scheduler`, the
-    cluster's (Dask gives a lost worker's task to another); else `jobs` processes here, started afresh as on Windows
-    (spawn), or for one job this process (InProcess); and here, as a note says, if no worker can import a learner."""
-    for name in (n for n in learners if jobs > 1 and scheduler is None and not importable(LEARNERS[n])):
-        if not quiet:
-            print(f"note: learner {name!r} is a lambda, a local function or defined in a notebook, which worker "
-                  "processes cannot import: the grid runs here, one run at a time", file=sys.stderr)  # fmt: skip
-        jobs = 1
-    if scheduler is None:
-        spawn = multiprocessing.get_context("spawn")
-        executor = InProcess() if jobs == 1 else concurrent.futures.ProcessPoolExecutor(jobs, mp_context=spawn)
-        return executor, None, f"{jobs} at a time"
-    client = dask_client(scheduler)
-    return client.get_executor(pure=False), client, f"on the cluster at {scheduler} ({len(client.nthreads())} workers)"
-
-
 def run_grid(base: Settings, envs, learners, seeds, out: Path, jobs: int, quiet: bool, scheduler=None, rules=None):
-    """Every (env, learner, seed), as tasks of one executor (grid_executor: `jobs` worker processes, or with `scheduler`
-    that Dask cluster's workers, `out` a folder they all see; see grid_tasks), then the summaries; with `rules`, each
-    agent distilled too (see grid_run). Resumable (see runs_to_do): a run whose result.json exists is kept, so an
-    interrupted grid continues where it stopped; a run cut off half-way starts over."""
+    """Every (env, learner, seed) as a task of one executor (grid_tasks), then the summaries; resumable (runs_to_do).
+    The executor: the Dask cluster's at `scheduler` (`out` a folder its workers all see), else `jobs` processes, started
+    afresh as on Windows (spawn), or this process (InProcess) for one job or a learner no worker can import."""
     out, cells = Path(out), collections.defaultdict(list)  # (env, learner) -> its runs, a seed each
     for s in (dataclasses.replace(base, env=e, learner=n, seed=k) for e in envs for n in learners for k in seeds):
-        cells[s.env, s.learner].append(named_as_registered(s))
+        cells[s.env, s.learner].append(dataclasses.replace(s, learner=resolved(s).learner))  # checked, as registered
     todo, to_distil = runs_to_do(cells, out, rules, quiet)
-    executor, client, where = grid_executor(jobs, scheduler, learners, quiet)
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
+    for name in (n for n in learners if jobs > 1 and scheduler is None and not importable(LEARNERS[n])):
+        say(f"note: learner {name!r} is a lambda, a local function or defined in a notebook, which worker processes "
+            "cannot import: the grid runs here, one run at a time")  # fmt: skip
+        jobs = 1
+    if scheduler is None:
+        spawn, client, where = multiprocessing.get_context("spawn"), None, f"{jobs} at a time"
+        executor = InProcess() if jobs == 1 else concurrent.futures.ProcessPoolExecutor(jobs, mp_context=spawn)
+    else:
+        client = dask_client(scheduler)
+        workers = len(client.nthreads())
+        executor, where = client.get_executor(pure=False), f"on the cluster at {scheduler} ({workers} workers)"
     total = sum(map(len, cells.values()))
     kept, distil = total - len(todo) + to_distil, f", {to_distil} to distil" if to_distil else ""
     say(f"grid: {total} runs, {kept} already on disk, {len(todo) - to_distil} to go{distil}, {where}")
@@ -2302,7 +2240,7 @@ def grid_tasks(cells: dict, todo: list, out: Path, executor, tasks: dict, jobs: 
 
     def cross_evaluate_when_ready(cell):
         runs = cells[cell]
-        if left[cell] == 0 and cross_evaluated(runs) and not cross_file(out, runs[0]).exists():
+        if left[cell] == 0 and cross_evaluated(runs) and not run_dir(out, runs[0]).with_name("cross.json").exists():
             commands = {s.seed: read_json(run_dir(out, s) / "result.json")["eval_command"] for s in runs}
             agents = [run_dir(out, s) / AGENT_FILE for s in runs]
             learner = (runs[0].learner, LEARNERS[runs[0].learner])
@@ -2328,11 +2266,11 @@ def grid_tasks(cells: dict, todo: list, out: Path, executor, tasks: dict, jobs: 
             took = format_seconds(result["total_seconds"])
             say(f"runs {total - len(todo) + done}/{total} | last: {last} in {took} | ETA {eta}")
             cross_evaluate_when_ready((settings.env, settings.learner))
-        for (env, learner), pairs in list(crossing.items()):
+        for cell, pairs in list(crossing.items()):
             if all(task.done() for task in pairs):
-                found = [pair for task in crossing.pop((env, learner)) for pair in task.result()]
-                write_atomically(cross_file(out, cells[env, learner][0]), json.dumps({"pairs": found}) + "\n")
-                say(f"cross-evaluated {env} {learner}: {len(pairs)} agents x {len(pairs)} commands")
+                found = {"pairs": [pair for task in crossing.pop(cell) for pair in task.result()]}
+                write_atomically(run_dir(out, cells[cell][0]).with_name("cross.json"), json.dumps(found) + "\n")
+                say(f"cross-evaluated {' '.join(cell)}: {len(pairs)} agents x {len(pairs)} commands")
         submit_runs()
 
 
@@ -2352,11 +2290,9 @@ CLUSTER_TIMEOUT = 60  # seconds: how long a grid waits for a cluster to show tha
 
 
 def dask_client(address: str):
-    """A client of the Dask cluster whose scheduler is at `address` (see the README), checked. udrl.py is sent to the
-    scheduler and to every worker (Client.upload_file; a worker that joins later gets it too), so no one has to start
-    them in a checkout. Then the cluster must show, within CLUSTER_TIMEOUT seconds, that it can run udrl: at least one
-    worker, and the scheduler and each worker importing udrl with this machine's library versions. Any other outcome is
-    one UdrlError that names the problem, never a silent wait."""
+    """A client of the Dask cluster whose scheduler is at `address` (see the README), checked: udrl.py is sent to the
+    scheduler and every worker (Client.upload_file), so none needs a checkout; within CLUSTER_TIMEOUT s a worker must
+    join, and each, the scheduler too, have this machine's library versions; else one UdrlError, never a silent wait."""
     try:
         from distributed import Client
     except ImportError:
@@ -2369,10 +2305,8 @@ def dask_client(address: str):
         client.wait_for_workers(1, timeout=CLUSTER_TIMEOUT)
     except TimeoutError:
         client.close()
-        start = f"start `dask worker {address}` on the lab's machines"
-        raise UdrlError(
-            f"--scheduler: no worker joined the cluster at {address} within {CLUSTER_TIMEOUT} s: {start}"
-        ) from None
+        waited = f"no worker joined the cluster at {address} within {CLUSTER_TIMEOUT} s"
+        raise UdrlError(f"--scheduler: {waited}: start `dask worker {address}` on the lab's machines") from None
     same = "install the same requirements.txt on every machine"
     try:  # load=False: each imports it when it first needs it (a reload could replace live classes)
         client.upload_file(str(Path(__file__).resolve()), load=False)
@@ -2380,9 +2314,8 @@ def dask_client(address: str):
         found.update({f"worker {w}": v for w, v in client.run(library_versions).items()})
     except Exception as e:
         client.close()
-        raise UdrlError(
-            f"--scheduler: the cluster at {address} cannot run udrl ({type(e).__name__}: {e}); {same}"
-        ) from None
+        failed = f"the cluster at {address} cannot run udrl ({type(e).__name__}: {e})"
+        raise UdrlError(f"--scheduler: {failed}; {same}") from None
     minor = lambda versions: {**versions, "python": versions["python"].rsplit(".", 1)[0]}  # noqa: E731
     for where, versions in found.items():  # 3.11.7 and 3.11.9 pickle alike
         for name, version in minor(library_versions()).items():
@@ -2392,10 +2325,8 @@ def dask_client(address: str):
     return client
 
 
-# The summaries, from the runs on disk: the paper's numbers, the authors' statistic, the tables and curves.
-
-# The paper's Table 4 as printed: env -> learner -> (mean, std) of 100 greedy episodes (its LunarLander is v2,
-# removed from Gymnasium 1.x; v3 is the same task with bug fixes).
+# The summaries, from the runs on disk. The paper's Table 4 as printed: env -> learner -> (mean, std) of 100 greedy
+# episodes (its LunarLander is v2, removed from Gymnasium 1.x; v3 is the same task with bug fixes).
 # fmt: off
 PAPER_TABLE4 = {
     "CartPole-v0": dict(nn=(199.93, 0.255), rf=(188.25, 13.82), et=(181.56, 31.63), adaboost=(168.61, 31.02),
@@ -2406,6 +2337,18 @@ PAPER_TABLE4 = {
                            gb=(-76.96, 89.69), knn=(-128.47, 47.49)),
 }
 # fmt: on
+
+SUMMARY_KEY = """
+Each cell: pooled / authors' statistic [paper]. pooled: the mean over all seeds' greedy episodes, each agent
+with its own command (the number to quote). authors' statistic: as the authors' scripts computed Table 4: on
+CartPole the median of the seeds' means; elsewhere the median of the best of all (agent, command) pairs by
+their composite score, a selection that favours the reporter. ✓: at or above the paper. [-]: the paper
+has no value there.
+
+At or above the paper: pooled {pooled} of {compared} cells, authors' statistic {authors} of {compared}.
+
+| env | learner | seeds | pooled mean +- std | authors' statistic | paper (Table 4) |
+|---|---|---|---|---|---|"""
 
 
 def authors_score(returns) -> float:
@@ -2419,9 +2362,8 @@ def authors_score(returns) -> float:
 
 
 def summarize(out: Path, quiet: bool = False) -> None:
-    """Rebuild the summaries from the runs on disk (out/<env>/<learner>/seed<k>/, cross.json): summary.csv (a row per
-    env and learner: summary_row), summary.md (summary_table), and per environment <env>.csv and <env>.png, each
-    learner's training return per iteration, mean and std over seeds (the paper's Figure 3)."""
+    """The summaries from the runs on disk (stored_runs): summary.csv (summary_row), summary.md (summary_table), and per
+    environment <env>.csv and <env>.png: each learner's training return per iteration, mean and std over seeds."""
     runs = stored_runs(out, quiet)
     machines = collections.Counter(dispatch(r) for found in runs.values() for r, _ in found)
     machines.pop(None, None)  # runs made before machines were recorded
@@ -2493,23 +2435,9 @@ def summary_row(out: Path, env: str, learner: str, found: list) -> dict:
     return row | dict(paper_mean=paper[0], paper_std=paper[1])
 
 
-SUMMARY_KEY = """
-Each cell: pooled / authors' statistic [paper]. pooled: the mean over all seeds' greedy episodes, each agent
-with its own command (the number to quote). authors' statistic: as the authors' scripts computed Table 4: on
-CartPole the median of the seeds' means; elsewhere the median of the best of all (agent, command) pairs by
-their composite score, a selection that favours the reporter. ✓: at or above the paper. [-]: the paper
-has no value there.
-
-At or above the paper: pooled {pooled} of {compared} cells, authors' statistic {authors} of {compared}.
-
-| env | learner | seeds | pooled mean +- std | authors' statistic | paper (Table 4) |
-|---|---|---|---|---|---|"""
-
-
 def summary_table(rows: list[dict]) -> str:
-    """summary.md: a grid of the cells (pooled / authors' statistic [paper], a check mark where ours is at or above
-    the paper's); SUMMARY_KEY, what they mean and how many cells reach the paper by each statistic; then one row per
-    cell with the details (stds, the selected pair)."""
+    """summary.md: a grid of the cells (pooled / authors' statistic [paper], ✓ where ours is at or above the paper's),
+    SUMMARY_KEY (what they mean, how many reach the paper), then a row per cell with the details (stds, the pair)."""
     reach, compared, cell, details = collections.Counter(), 0, {}, []
     for r in rows:
         marks = {}
@@ -2608,8 +2536,7 @@ def build_parser() -> argparse.ArgumentParser:
         "collect 15 episodes with epsilon = 0.2, or sampling the network's softmax), then 100 greedy\nepisodes.",
     )
     for f in dataclasses.fields(Settings):  # one flag per setting, its help text from the field
-        several = f.name in ("env", "learner")  # several values make a grid
-        kind = f.type.split(" |")[0]  # "int | None" -> "int"
+        several, kind = f.name in ("env", "learner"), f.type.split(" |")[0]  # several: a grid; "int | None" -> "int"
         parser.add_argument(
             "--" + f.name.replace("_", "-"),
             default=[f.default] if several else f.default,
@@ -2637,10 +2564,8 @@ def build_parser() -> argparse.ArgumentParser:
     rules += " its return (within 5%%) and obedience (error <= agent's + 5%% of it); with --out, DIR/rules.txt, .csv"
     parser.add_argument("--rules", type=depths, metavar="DEPTH[,DEPTH...]", help=rules)
     where = "from which starts does it fail? The agent (and the rules --rules chose) played from a grid of 625 starts "
-    where += (
-        "over the reset box and over one 4x wider (CartPole, Acrobot); with --out, DIR/map.csv and map.png. A grid "
-    )
-    where += "is evidence, not a proof: a failing start can lie between its points"
+    where += "over the reset box and over one 4x wider (CartPole, Acrobot); with --out, DIR/map.csv and map.png. "
+    where += "A grid is evidence, not a proof: a failing start can lie between its points"
     parser.add_argument("--map", action="store_true", help=where)
     grid_about = "Several --env or --learner values, 'all' learners, or --seeds run every combination, each in "
     grid_about += "DIR/<env>/<learner>/seed<k>/, then write DIR/summary.csv, summary.md, <env>.csv, <env>.png."
@@ -2697,7 +2622,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UdrlError("--learner all means the paper's six: give it alone, or name the learners to run")
         learners = PAPER_LEARNERS if every else list(dict.fromkeys(map(learner_name, args.learner)))
         values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)}
-        settings = named_as_registered(Settings(**{**values, "env": args.env[0], "learner": learners[0]}))
+        settings = Settings(**{**values, "env": args.env[0], "learner": learners[0]})
+        resolved(settings)  # a bad setting fails here, before any environment is made
         for env_id in args.env:
             make_env(env_id, settings.max_steps).close()  # fail early, before any training, on a bad env
         if len(args.env) == 1 and len(learners) == 1 and args.seeds is None:
@@ -2730,15 +2656,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def load_command(args: argparse.Namespace, parser: argparse.ArgumentParser, held: contextlib.ExitStack) -> int:
-    """main's --load: one file evaluated (evaluate_saved), or several graded (grade); a flag that would change one's
-    agent is refused: its evaluation takes only --seed, --eval-episodes, --eval-rule and --eval-command from here."""
-    kept = "eval_command eval_episodes eval_rule seed load out explain quiet rules map".split()
-    changed = [k for k, v in vars(args).items() if v != parser.get_default(k) and k != "max_agent_mb"]
-    given = ["--" + k.replace("_", "-") for k in changed if k not in kept]  # would change the agent
+    """main's --load: evaluate_saved for one file, grade for several; a flag that would change the agent is refused."""
+    kept = "eval_command eval_episodes eval_rule seed load out explain quiet rules map max_agent_mb".split()
+    given = ["--" + k.replace("_", "-") for k, v in vars(args).items() if k not in kept and v != parser.get_default(k)]
     if given:
         raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
-    own = dict(seed=args.seed, eval_episodes=args.eval_episodes, eval_rule=args.eval_rule)
-    grader = Settings(**own, eval_command=args.eval_command).check()
+    grader = Settings(**{k: getattr(args, k) for k in ("seed", "eval_episodes", "eval_rule", "eval_command")}).check()
     hold_out(args.out, held)
     if len(args.load) > 1 or args.load[0].is_dir():
         if args.explain or args.rules or args.map:
