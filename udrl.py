@@ -25,10 +25,10 @@ The module reads in the order of the paper's Algorithm 1 (Appendix), then what s
    12. Why did it act?               per-state importance, and does the agent obey its command
    13. The policy in a few rules     any agent distilled into one small decision tree (DAgger)
    14. Where does it fail            the agent and its rules played from every start of a grid (--map)
-   14. Saving and loading            one file per trained agent
-   15. One run, start to finish      train, evaluate, report, write the run's files
-   16. The comparison               the paper's grid, and the authors' cross-evaluation (Table 4)
-   17. The command line              python udrl.py --env CartPole-v1 --learner rf (--help: the flags)
+   15. Saving and loading            one file per trained agent
+   16. One run, start to finish      train, evaluate, report, write the run's files
+   17. The comparison               the paper's grid, and the authors' cross-evaluation (Table 4)
+   18. The command line              python udrl.py --env CartPole-v1 --learner rf (--help: the flags)
 """
 
 from __future__ import annotations
@@ -1555,7 +1555,7 @@ def map_and_report(agent: Agent, tree, out: Path | None, quiet: bool) -> list[st
 
 
 # =========================================================================================
-# 14. Saving and loading
+# 15. Saving and loading
 # =========================================================================================
 
 AGENT_FORMAT = "udrl-agent-4"  # 4: JSON and plain arrays, f refit when loaded (3 held a skops model: refused)
@@ -1838,7 +1838,7 @@ def network_from(network: dict, files: dict, n_inputs: int, n_actions: int, refu
 
 
 # =========================================================================================
-# 15. One run, start to finish
+# 16. One run, start to finish
 # =========================================================================================
 
 
@@ -2092,7 +2092,7 @@ def report(result: dict) -> str:
 
 
 # =========================================================================================
-# 16. The comparison: the paper's grid of environments x learners x seeds
+# 17. The comparison: the paper's grid of environments x learners x seeds
 # =========================================================================================
 
 
@@ -2491,7 +2491,7 @@ def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
 
 
 # =========================================================================================
-# 17. The command line
+# 18. The command line
 # =========================================================================================
 
 
