@@ -1494,7 +1494,9 @@ def command_entries(rules: tuple, names: list[str]) -> list[str]:
 def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 5) -> list[str]:
     """A GIF of the episode greedy_episodes(agent, its evaluation command, 1, seed) plays: every
     `every`-th frame, under it the command as it stands (d_r counting down, d_h), the rule of
-    `tree` (distill) that decides there, and the agent's action where it differs. Returns the captions."""
+    `tree` (distill) that decides there, and the agent's action where it differs; above it, how
+    the episode ends (at the time limit, or earlier and at which step). Sized for a slide: the
+    frames at the environment's own 600 px, text at 12 pt (17 px). Returns the captions."""
     import textwrap
 
     from matplotlib.animation import FuncAnimation, PillowWriter
@@ -1502,6 +1504,7 @@ def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 
 
     s, command = agent.settings, evaluation_command(agent)
     env = gym.wrappers.RenderCollection(make_env(s.env, s.max_steps, render_mode="rgb_array"))
+    limit = env.spec.max_episode_steps
     rng = np.random.default_rng(seed)
     env.action_space.seed(int(rng.integers(2**31)))  # as make_envs seeds it
     (episode,), _ = collect_episodes([env], agent.policy, one_command(command, 1), 0.0, rng, scales=s.scales)
@@ -1517,11 +1520,20 @@ def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 
         rule = " and ".join(condition(names, *c) for c in tightest) or "always"
         differs = "" if action == episode.actions[t] else f" (the agent: {actions[episode.actions[t]]})"
         captions.append(f"step {t + 1} of {len(episode)}: d_r = {X[t, -2]:.0f}, d_h = {X[t, -1]:.0f}\n")
-        captions[-1] += textwrap.fill(f"{rule}: {actions[action]}{differs}", 64)
-    inches = 4.8 * frames.shape[1] / frames.shape[2]  # the frame's height at 4.8 inches wide; the text below
-    fig = Figure(figsize=(4.8, inches + 0.9), dpi=80)
-    ax = fig.add_axes((0.0, 0.9 / (inches + 0.9), 1.0, inches / (inches + 0.9)), frameon=False, xticks=[], yticks=[])
-    image, text = ax.imshow(frames[0]), fig.text(0.5, 0.03, "", ha="center", fontsize=8, family="monospace")
+        captions[-1] += textwrap.fill(f"{rule}: {actions[action]}{differs}", 54)
+    ends = "the time limit" if len(episode) == limit else f"ended before the time limit, {limit}"
+    title = f"{s.env}, {s.learner} seed {s.seed}, command ({command[0]:g}, {command[1]:g})\n"
+    title += f"{len(episode)} steps, return {episode.total_return:g}: {ends}"
+    dpi, width = 100, frames.shape[2] / 100  # one pixel of the frame to one of the GIF; text 12 pt = 17 px
+    lines = 0.21 * max(caption.count("\n") + 1 for caption in captions)  # inches per line of 12-pt text
+    top, bottom = 0.5, lines + 0.15  # the title's two lines above the frame, the caption's below
+    height = frames.shape[1] / dpi + top + bottom
+    fig = Figure(figsize=(width, height), dpi=dpi)
+    ax = fig.add_axes((0.0, bottom / height, 1.0, (height - top - bottom) / height), frameon=False)
+    ax.set(xticks=[], yticks=[])
+    fig.text(0.5, 1 - 0.06 / height, title, ha="center", va="top", fontsize=12)
+    image = ax.imshow(frames[0], interpolation="nearest")
+    text = fig.text(0.02, (bottom - 0.08) / height, "", va="top", fontsize=12, family="monospace")
     draw = lambda k: (image.set_data(frames[k * every]), text.set_text(captions[k]))  # noqa: E731
     FuncAnimation(fig, draw, frames=len(captions)).save(path, writer=PillowWriter(fps=8))
     return captions
@@ -2651,23 +2663,26 @@ def moving_average(values: np.ndarray, window: int) -> np.ndarray:
 
 def plot_curves(env: str, curves: dict, path: Path, smooth: int = 10) -> None:
     """Training return per iteration, mean over seeds (a moving average over `smooth`
-    iterations), with a band of +- one std over seeds: the paper's Figure 3."""
+    iterations), with a band of +- one std over seeds: the paper's Figure 3. Sized for a slide:
+    1280 x 720 px, its smallest text 12 pt (27 px)."""
     from matplotlib.figure import Figure  # a bare Figure: no pyplot state, no backend switched
 
-    fig = Figure(figsize=(6, 4))
+    fig = Figure(figsize=(8, 4.5), dpi=160)  # 1280 x 720 px, a 16:9 slide's width
     ax = fig.subplots()
     for name, c in curves.items():
         mean, std, x = c.mean(axis=0), c.std(axis=0), np.arange(1, c.shape[1] + 1)
         (line,) = ax.plot(x, moving_average(mean, smooth), label=f"{name} ({len(c)} seed{'s' * (len(c) > 1)})")
         band = [moving_average(mean + sign * std, smooth) for sign in (-1, 1)]  # smoothed as the line is
         ax.fill_between(x, *band, color=line.get_color(), alpha=0.12, linewidth=0)
-    ax.set(title=f"{env}: training return, mean over seeds", xlabel="iteration")
-    ax.set_ylabel(f"return ({smooth}-iteration moving average)")
+    ax.set_title(f"{env}: training return, mean over seeds", fontsize=14)
+    ax.set_xlabel("iteration", fontsize=12)
+    ax.set_ylabel(f"return ({smooth}-iteration moving average)", fontsize=12)
+    ax.tick_params(labelsize=12)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=12, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)  # beside the curves
     fig.tight_layout()
     png = io.BytesIO()
-    fig.savefig(png, format="png", dpi=120)
+    fig.savefig(png, format="png")
     write_atomically(path, png.getvalue())
 
 
