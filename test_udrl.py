@@ -2518,7 +2518,9 @@ def test_the_tutorials_text_gives_only_the_durations_that_its_committed_run_prin
     outputs = [o for c in notebook["cells"] if c["cell_type"] == "code" for o in c["outputs"]]
     printed = "".join("".join(o.get("text", "")) for o in outputs)  # a stream's text is stored as a list of lines
     durations = r"\b(\d+|one|two|three|four|five|six|seven|eight|nine|ten)\s*(seconds?|minutes?|hours?|min)\b|\d+m\d+s"
-    said = re.sub(r"(notebook ran|solution ran) in (\d+m\d+s|\d+s)", "", markdown_of_the_tutorial())
+    estimates = r"an estimate: about \d+ min;"  # each exercise's working time, labelled as an estimate
+    assert len(re.findall(estimates, markdown_of_the_tutorial())) == 10
+    said = re.sub(rf"(notebook ran|solution ran) in (\d+m\d+s|\d+s)|{estimates}", "", markdown_of_the_tutorial())
     assert re.findall(durations, said, flags=re.IGNORECASE) == []  # none typed but those below
     (total,) = re.findall(r"the notebook ran in (\d+m\d+s)", printed)
     assert f"the notebook ran in {total} on a\n2-core machine" in markdown_of_the_tutorial()
@@ -2936,3 +2938,204 @@ def test_benchmark_rules_distilled_from_rf_on_cartpole_and_acrobot():
             f"obedience error {chosen['obedience_error']:.1f} (agent {chosen['agent_obedience_error']:.1f}), "
             f"keeps both: {udrl.keeps_return(chosen) and udrl.keeps_command(chosen)}"
         )
+
+
+# --- The class kit: the students' copy, slide-size figures, the handout, the quoted numbers ---------------
+
+SLIDE_PX = 1280  # a 16:9 slide's width at 96 px per inch (13.33 in): every figure fits it
+SMALLEST_TEXT_PX = 16  # 12 pt at 96 px per inch
+
+
+def tutorial_cells() -> list[dict]:
+    return json.loads(read(HERE / "tutorial.ipynb"))["cells"]
+
+
+def tags(cell: dict) -> list[str]:
+    return cell.get("metadata", {}).get("tags", [])
+
+
+def image_size(data: bytes) -> tuple[int, int]:
+    """(width, height) of a PNG or a GIF, from its header."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    assert data[:3] == b"GIF", data[:8]
+    return int.from_bytes(data[6:8], "little"), int.from_bytes(data[8:10], "little")
+
+
+def students_copy(tmp_path: Path) -> tuple[str, dict]:
+    """The README's command for the students' copy, run on a copy of the tutorial: the command and what it wrote."""
+    import shlex
+
+    (command,) = re.findall(r"`(jupyter nbconvert tutorial\.ipynb [^`]+)`", read(HERE / "README.md"))
+    (tmp_path / "tutorial.ipynb").write_bytes((HERE / "tutorial.ipynb").read_bytes())
+    args = shlex.split(command)[2:]  # `jupyter nbconvert ...` is `python -m nbconvert ...`
+    done = subprocess.run(
+        [sys.executable, "-m", "nbconvert", *args], cwd=tmp_path, capture_output=True, encoding="utf-8", timeout=120
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    return command, json.loads(read(tmp_path / "tutorial-student.ipynb"))
+
+
+@TUTORIAL
+def test_the_students_copy_is_the_tutorial_without_its_solutions_each_exercise_with_a_hint_and_an_empty_cell(tmp_path):
+    pytest.importorskip("nbconvert", reason="the class extra: pip install '.[class]'")
+    command, student = students_copy(tmp_path)
+    assert " ".join(command.split()) in " ".join("".join(tutorial_cells()[0]["source"]).split())  # its top says it
+    cells = tutorial_cells()
+    solutions = [c for c in cells if "solution" in tags(c)]
+    assert len(solutions) == 20 and {c["cell_type"] for c in solutions} == {"code", "markdown"}
+    kept = [(c["cell_type"], "".join(c["source"])) for c in cells if "solution" not in tags(c)]
+    assert [(c["cell_type"], "".join(c["source"])) for c in student["cells"]] == kept  # cell for cell, in order
+    assert not [c for c in student["cells"] if "solution" in tags(c) or 'timed("exercise' in "".join(c["source"])]
+    exercises = [k for k, c in enumerate(student["cells"]) if "exercise" in tags(c)]
+    assert len(exercises) == 10
+    for n, k in enumerate(exercises, 1):
+        text, hint, answer = ("".join(c["source"]) for c in student["cells"][k : k + 3])
+        assert re.match(rf"{n}\. \*\*", text) and text.count("\n") >= 1
+        assert re.search(r"\(your working time, an estimate: about \d+ min; its solution ran in \w+\)", text)
+        assert hint.startswith("**Hint.** ") and "hint" in tags(student["cells"][k + 1])
+        assert student["cells"][k + 2]["cell_type"] == "code" and answer == ""
+    assert not [c for c in cells[: cells.index(next(c for c in cells if "exercise" in tags(c)))] if tags(c)]
+
+
+@TUTORIAL
+def test_the_students_copy_runs_up_to_its_first_exercise_with_a_quick_budget(tmp_path, monkeypatch):
+    import nbclient
+    import nbformat
+
+    pytest.importorskip("nbconvert", reason="the class extra: pip install '.[class]'")
+    _, student = students_copy(tmp_path)
+    first = next(k for k, c in enumerate(student["cells"]) if "exercise" in tags(c))
+    notebook = nbformat.reads(json.dumps({**student, "cells": student["cells"][:first]}), as_version=4)
+    monkeypatch.setenv("UDRL_TUTORIAL_QUICK", "1")
+    nbclient.NotebookClient(
+        notebook, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(HERE)}}
+    ).execute()
+    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    assert sum("image/gif" in o.get("data", {}) for o in outputs) == 1  # the lesson ran to its last section
+
+
+def test_the_hosted_start_does_nothing_in_a_checkout_and_says_in_one_line_what_a_hosted_notebook_needs(
+    tmp_path, monkeypatch
+):
+    import types
+
+    (cell,) = [c for c in tutorial_cells() if c["cell_type"] == "code"][:1]
+    code = "".join(cell["source"])
+    assert "REPOSITORY" in code and "requirements.txt" in code
+    monkeypatch.setattr(subprocess, "run", lambda *a, **k: pytest.fail(f"ran {a}"))
+    monkeypatch.chdir(HERE)
+    exec(compile(code, "tutorial.ipynb", "exec"), {})  # a checkout: nothing run, nothing changed
+    assert Path.cwd() == HERE
+    monkeypatch.setitem(sys.modules, "google.colab", types.ModuleType("google.colab"))  # a hosted notebook
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as stopped:
+        exec(compile(code, "tutorial.ipynb", "exec"), {})
+    assert "set REPOSITORY" in str(stopped.value) and "\n" not in str(stopped.value)
+
+
+def test_the_committed_figures_fit_a_slide_and_their_code_writes_no_text_below_12_pt(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+    from matplotlib.text import Text
+    from PIL import Image
+
+    pngs = sorted((HERE / "results").rglob("*.png"))
+    assert len(pngs) >= 12 and {Image.open(p).size for p in pngs} == {(SLIDE_PX, 720)}
+    gif = Image.open(HERE / "results" / "agents" / "CartPole-v1-rf-seed44" / "watch.gif")
+    assert 600 <= gif.size[0] <= SLIDE_PX
+    drawn = []
+    save = Figure.savefig
+    monkeypatch.setattr(Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), save(fig, *a, **k))[1])
+    udrl.plot_curves("CartPole-v0", {"rf": np.array([[1.0, 2.0, 3.0]] * 2)}, tmp_path / "c.png")
+    agent = hand_written_agent(balance, buffer=random_buffer())
+    agent.settings.max_steps = 6
+    udrl.watch_it_decide(agent, udrl.distill(agent, depth=2, rounds=1, episodes_per_round=2), tmp_path / "w.gif")
+    for fig in {id(f): f for f in drawn}.values():
+        width = fig.get_figwidth() * fig.dpi
+        texts = [t for t in fig.findobj(Text) if t.get_text().strip() and t.get_visible()]
+        assert width <= SLIDE_PX and texts
+        assert min(t.get_fontsize() * fig.dpi / 72 for t in texts) >= SMALLEST_TEXT_PX
+
+
+@TUTORIAL
+def test_every_figure_the_tutorial_shows_fits_a_slide_with_its_text_at_12_pt_or_more():
+    import base64
+
+    cells = tutorial_cells()
+    shown = [
+        image_size(base64.b64decode(o["data"][kind]))
+        for c in cells
+        if c["cell_type"] == "code"
+        for o in c["outputs"]
+        for kind in ("image/png", "image/gif")
+        if kind in o.get("data", {})
+    ]
+    assert len(shown) >= 12 and all(500 <= w <= SLIDE_PX for w, _ in shown), shown
+    code = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "code")
+    assert re.search(r'"font\.size": (\d+)', code) and int(re.search(r'"font\.size": (\d+)', code)[1]) >= 12
+    assert int(re.search(r'"legend\.fontsize": (\d+)', code)[1]) >= 12 and '"figure.dpi": 100' in code
+    assert all(int(size) >= 12 for size in re.findall(r"fontsize=(\d+)", code))  # no smaller text anywhere
+    assert not re.search(r"fontsize=[\"']", code) and not re.search(r"Image\([^)]*width=", code)
+
+
+def test_the_readme_and_results_readme_stay_within_their_budgets_and_the_handout_on_one_page():
+    assert len(read(HERE / "README.md")) <= 12_000 and len(read(HERE / "results" / "README.md")) <= 30_000
+    handout = read(HERE / "docs" / "handout.md")
+    assert len(handout) <= 4_000 and len(handout.splitlines()) <= 55
+    assert max(len(line) for line in handout.splitlines()) <= 100
+    accepted = set(re.findall(r"(?<![\w-])(--[a-z][a-z-]*)", udrl.build_parser().format_help()))
+    commands = re.findall(r"`python udrl\.py ([^`]+)`", handout)
+    assert len(commands) == 2 and set(re.findall(r"--[a-z][a-z-]*", " ".join(commands))) <= accepted
+    assert "jupyter notebook tutorial-student.ipynb" in handout
+
+
+def test_the_training_returns_that_results_readme_quotes_are_the_committed_curves_last_50_iterations():
+    text = " ".join(read(HERE / "results" / "README.md").split())
+    quoted = text.split("**Training curves against the paper's reading of its Figure 3**")[1]
+    for env, part in (("CartPole-v0", quoted.split("CartPole-v0 ")[1]), ("Acrobot-v1", quoted.split("Acrobot-v1 ")[1])):
+        with open(HERE / "results" / f"{env}.csv", newline="", encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+        said = re.findall(r"\b(nn|rf|et|adaboost|gb|knn) (-?\d+\.\d)\b", part.split("(")[0])
+        assert len(said) >= 3
+        for learner, value in said:
+            assert f"{np.mean([float(r[f'{learner}_mean']) for r in rows[-50:]]):.1f}" == value, (env, learner)
+
+
+@TUTORIAL
+def test_the_importances_that_results_readme_quotes_are_the_ones_the_tutorial_printed_for_the_committed_agent():
+    printed = "".join("".join(o.get("text", "")) for c in tutorial_cells() for o in c.get("outputs", []))
+    by_path = dict(re.findall(r"(\w+) (\d\.\d{4})", printed.split("over the episode: ")[1].split("\n")[0]))
+    shuffled = printed.split("accuracy drop when shuffled: ")[1].split("\n")[0]
+    by_permutation = dict(re.findall(r"(\w+) (\d\.\d{4}) ±", shuffled))
+    assert len(by_path) == len(by_permutation) == 6
+    text = " ".join(read(HERE / "results" / "README.md").split()).split("## The importances and obedience")[1]
+    assert "--load results/agents/CartPole-v0-rf-seed42/agent.zip --explain" in text
+    per_state, permutation = text.split("By permutation: ")
+    assert dict(re.findall(r"(\w+) (\d\.\d{4})", per_state.split("Per state")[1])) == by_path
+    assert dict(re.findall(r"(\w+) (\d\.\d{4})", permutation.split(". ")[0])) == by_permutation
+    paragraph = markdown_of_the_tutorial().split("**Two importances, two questions.**")[1].split("\n\n")[0]
+    quoted = re.findall(r"\d\.\d{4}", paragraph)
+    assert len(quoted) >= 8 and set(quoted) <= {*by_path.values(), *by_permutation.values()}
+
+
+@TUTORIAL
+def test_the_readme_says_where_the_animations_episode_ends_as_the_tutorial_printed_it():
+    printed = "".join("".join(o.get("text", "")) for c in tutorial_cells() for o in c.get("outputs", []))
+    (steps,) = re.findall(r"the episode lasts (\d+) steps", printed)
+    assert f"fails at step {steps} of 500: the cart leaves the track" in " ".join(read(HERE / "README.md").split())
+    assert re.search(r"at its last step the cart is at x = -?2\.\d+ \(the track ends at ±2\.4\)", printed)
+    assert re.search(r"the rules read: [^;]*; never: x, x_dot", printed)
+
+
+@TUTORIAL
+def test_the_authors_statistic_has_one_wording_and_the_papers_d_t_is_mapped_to_d_h():
+    key = " ".join(udrl.SUMMARY_KEY.split())
+    wording = key.split("authors' statistic: ")[1].split(". ✓")[0]  # as the authors' scripts computed Table 4: ...
+    assert wording.startswith("as the authors' scripts computed Table 4: on CartPole the median of the seeds' means")
+    readme = " ".join(read(HERE / "README.md").split())
+    assert f"**the authors' statistic** ({wording})" in readme
+    tutorial = " ".join(markdown_of_the_tutorial().split())
+    assert "composite score" not in tutorial and "key under the table" in tutorial  # summary.md's key says it
+    assert "The paper writes the desired horizon `d_t`; here it is `d_h`." in readme
+    assert "The paper writes the desired horizon $d_t$; udrl writes it $d_h$" in tutorial
