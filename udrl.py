@@ -106,7 +106,7 @@ class Settings:
 
     env: str = setting("CartPole-v0", "Gymnasium environment id(s), discrete actions; the paper's is v0", metavar="ID")
     learner: str = setting("rf", "behaviour function(s): a name below, or 'all' (the paper's six)", metavar="NAME")
-    seed: int = setting(42, "one seed (0 or more) makes the run exactly reproducible; with --load, the evaluation's")
+    seed: int = setting(42, "0 or more: one seed gives one run on the same kind of machine; --load: the evaluation's")
     iterations: int = setting(500, "refit / sample / collect rounds; the paper's '500 training episodes'")
     episodes_per_iter: int = setting(15, "exploratory episodes collected (in lockstep) per iteration")
     warm_up: int | None = setting(None, "random episodes before the first fit (default 50; 260 for nn, as the authors)")
