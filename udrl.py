@@ -1358,7 +1358,9 @@ def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 
     image = ax.imshow(frames[0], interpolation="nearest")
     text = fig.text(0.02, (bottom - 0.08) / height, "", va="top", fontsize=12, family="monospace")
     draw = lambda k: (image.set_data(frames[k * every]), text.set_text(captions[k]))  # noqa: E731
-    FuncAnimation(fig, draw, frames=len(captions)).save(path, writer=PillowWriter(fps=8))
+    with tempfile.TemporaryDirectory() as folder:  # matplotlib's writer takes a name: then write_files, as for all
+        FuncAnimation(fig, draw, frames=len(captions)).save(Path(folder, "watch.gif"), writer=PillowWriter(fps=8))
+        write_files({Path(path): Path(folder, "watch.gif").read_bytes()})
     return captions
 
 
