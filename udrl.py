@@ -1589,8 +1589,7 @@ def agent_bytes(agent: Agent) -> bytes:
         joined["actions"] = joined["actions"].astype(np.min_scalar_type(int(joined["actions"].max())))  # uint8
         joined["lengths"] = np.array([len(e) for e in episodes], dtype=np.int64)
         arrays.update({f"buffer/{k}.npy": joined[k] for k in ("lengths", "states", "actions", "rewards")})
-    packed = io.BytesIO()
-    with zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED) as z:
+    with zipfile.ZipFile(packed := io.BytesIO(), "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("agent.json", json.dumps(meta, default=lambda number: number.item()))  # numpy's scalars
         for name, array in arrays.items():
             with z.open(name, "w") as member:
@@ -1599,16 +1598,14 @@ def agent_bytes(agent: Agent) -> bytes:
 
 
 def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> Agent:
-    """Read a file of save_agent's as a file from anyone's: nothing in it imported or run, all checked first (at most
-    `limit_mb` inflated; a problem is one line, UdrlError), then f fitted again: the learner registered under its name
-    on its table as train fitted it, or the network given its weights. `quiet`: no note that scikit-learn differs."""
+    """Read a file of save_agent's as anyone's: nothing in it imported or run, all checked first (at most `limit_mb` MB
+    inflated; a problem: one line, UdrlError), then f fitted again on its table, or the network given its weights."""
     path = Path(path)
     refused = lambda problem: UdrlError(f"--load: {shown(path, 200)}: {problem}; nothing in it was run")  # noqa: E731
     files = agent_members(path, int(limit_mb * 2**20), refused)
     meta = checked_meta(files.pop("agent.json", None), refused)
     s, fit = meta["settings"], meta.get("refit")
-    with warnings.catch_warnings(), imports_not_from(path.parent):
-        warnings.simplefilter("ignore")  # a library's warning about the file's values: a refusal is the one line
+    with warnings.catch_warnings(action="ignore"), imports_not_from(path.parent):  # no warnings: a refusal is one line
         try:  # the environment's own modules, installed ones
             with contextlib.closing(make_env(s.env)) as env:
                 n_state, n_actions = gym.spaces.flatdim(env.observation_space), int(env.action_space.n)
@@ -1622,12 +1619,25 @@ def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LI
             raise refused(f"it holds no behaviour function that udrl can rebuild for its learner {s.learner!r}")
         agent = Agent(s, history=meta["history"], episode_commands=[tuple(c) for c in meta["commands"]])
         agent.seconds, agent.env_steps = meta["seconds"], meta["env_steps"]
-        try:
-            collected = resolved(s).warm_up + len(agent.episode_commands)  # the episodes training played, at most
+        try:  # what its buffer can hold: the episodes training played, at most
+            episodes = min(s.buffer_size, resolved(s).warm_up + len(agent.episode_commands), AGENT_EPISODES * limit_mb)
         except UdrlError as e:
             raise refused(str(e)) from None
-        episodes = min(s.buffer_size, collected, AGENT_EPISODES * limit_mb)  # what its buffer can hold
-        agent.buffer = buffer_from(files, s, (n_state, n_actions, steps, episodes), refused)
+        if any(name.startswith("buffer/") for name in files):  # the replay buffer again, best episode first
+            lengths = array_from(files, "buffer/lengths.npy", "iu", (None,), refused, np.int64)
+            if not (len(lengths) <= episodes and np.all((1 <= lengths) & (lengths <= steps))):
+                raise refused("its buffer holds more episodes, or longer ones, than its settings allow")
+            total = sum(lengths.tolist())  # Python's integers: no sum wraps around
+            states = array_from(files, "buffer/states.npy", "f", (total, n_state), refused, np.float32)
+            actions = array_from(files, "buffer/actions.npy", "iu", (total,), refused, np.int64)
+            rewards = array_from(files, "buffer/rewards.npy", "f", (total,), refused, np.float64)
+            if not (
+                np.isfinite(states).all() and np.all((0 <= actions) & (actions < n_actions) & (abs(rewards) <= 1e9))
+            ):
+                raise refused("its buffer holds states, actions or rewards that the environment cannot give")
+            agent.buffer, ends = ReplayBuffer(s.buffer_size), np.cumsum(lengths)
+            for start, end in zip(ends - lengths, ends, strict=True):
+                agent.buffer.episodes.append(Episode(states[start:end], actions[start:end], rewards[start:end]))
         if fit is None:
             agent.model = network_from(meta["network"], files, n_state + 2, n_actions, refused)
         else:  # a refit's table: a row per buffered episode (segments 'all': per segment), X finite, y actions
@@ -1656,8 +1666,7 @@ def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LI
 
 @contextlib.contextmanager
 def imports_not_from(folder: Path):
-    """While a file is loaded, sys.path without the folder that holds it (nor the working directory, if it is that
-    folder): a student's jax.py or notes.py beside the submission cannot stand in for a module that loading imports."""
+    """sys.path without `folder` (nor "" if it is the working directory): a student's jax.py there is not imported."""
     saved = sys.path[:]
     sys.path[:] = [p for p in saved if Path(p or ".").resolve() != folder.resolve()]
     try:
@@ -1673,8 +1682,7 @@ def shown(text, limit: int = 80) -> str:
 
 
 def agent_members(path: Path, limit: int, refused) -> dict:
-    """An agent file's members (name -> bytes), at most `limit` bytes read and inflated; each check refuses before more
-    is read (a FIFO opened, not read; the zip's directory counted before zipfile parses it), each member read once."""
+    """An agent file's members (name -> bytes): at most `limit` bytes read and inflated, checked before more is read."""
     try:  # non-blocking: a FIFO opens at once, and is then refused unread
         handle = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
     except OSError as e:
@@ -1728,8 +1736,7 @@ def json_number(text: str):
 
 
 def checked_meta(data: bytes | None, refused) -> dict:
-    """agent.json, read and checked: save_agent's keys and only those, numbers finite and of their kind (json_number),
-    settings as a run checks them, an environment Gymnasium has registered (a "module:" prefix would import it)."""
+    """agent.json, read and checked: save_agent's keys only, each value of its kind and range, settings a run's."""
     try:  # NaN and Infinity through json_number too: refused
         meta = json.loads(data, parse_constant=json_number, parse_int=json_number, parse_float=json_number)
     except (TypeError, ValueError, RecursionError):
@@ -1737,12 +1744,10 @@ def checked_meta(data: bytes | None, refused) -> dict:
     if not isinstance(meta, dict) or meta.get("format") != AGENT_FORMAT:
         raise refused(f"it is not a saved udrl agent of this version (expected an {AGENT_FILE} written by --out)")
     keys, s = {"format", "versions", "settings", "history", "commands", "seconds", "env_steps"}, meta.get("settings")
-    if not (
-        keys <= set(meta) <= keys | {"refit", "network"} and isinstance(s, dict) and s.keys() == vars(Settings()).keys()
-    ):
+    if not (keys <= set(meta) <= keys | {"refit", "network"} and type(s) is dict and set(s) == set(vars(Settings()))):
         raise refused("its agent.json does not hold what save_agent writes")
     numeric = lambda v: type(v) in (int, float)  # noqa: E731 (a bool is not a number here)
-    if not (isinstance(s["env"], str) and s["env"] in gym.registry and ":" not in s["env"]):
+    if not (isinstance(s["env"], str) and s["env"] in gym.registry and ":" not in s["env"]):  # "m:Env" imports m
         raise refused(f"its environment {shown(s['env'])!r} is not one Gymnasium has registered (register yours first)")
     try:
         settings = Settings(**s).check()
@@ -1752,28 +1757,26 @@ def checked_meta(data: bytes | None, refused) -> dict:
             raise ValueError("a command scale above 1000")
     except (TypeError, ValueError, UdrlError) as e:
         raise refused(f"its settings are not a run's ({shown(e) or 'a value of the wrong type'})") from None
-    history, commands, versions = meta["history"], meta["commands"], meta["versions"]
+    history, commands, versions, seconds = meta["history"], meta["commands"], meta["versions"], meta["seconds"]
     ok = isinstance(history, list) and all(isinstance(r, dict) and list(r) == CURVE_COLUMNS for r in history)
     ok = ok and all(numeric(v) for r in history for v in r.values())
     ok = ok and [r["iteration"] for r in history] == list(range(1, min(len(history), settings.iterations) + 1))
     ok = ok and isinstance(commands, list) and len(commands) == len(history) * settings.episodes_per_iter
     ok = ok and all(isinstance(c, list) and len(c) == 2 and all(map(numeric, c)) and c[1] >= 1 for c in commands)
     ok = ok and all(abs(d_r) <= 1e12 and d_h <= 1e9 for d_r, d_h in commands)  # as rewards are bounded
-    ok = ok and isinstance(meta["seconds"], dict) and set(meta["seconds"]) <= {"fit", "act", "env"}
-    ok = ok and all(map(numeric, meta["seconds"].values())) and type(meta["env_steps"]) is int
+    ok = ok and type(seconds) is dict and set(seconds) <= {"fit", "act", "env"} and all(map(numeric, seconds.values()))
     ok = ok and isinstance(versions, dict) and isinstance(versions.get("scikit-learn"), str)
     ok = ok and all(v is None or (isinstance(v, str) and re.fullmatch(r"[\w.+-]{1,40}", v)) for v in versions.values())
     refit, network = meta.get("refit", {}), meta.get("network", {})
     ok = ok and isinstance(refit, dict) and set(refit) <= {"random_state"} and isinstance(network, dict)
     ok = ok and (not refit or (type(refit["random_state"]) is int and 0 <= refit["random_state"] < 2**31))
-    if not (ok and set(network) <= {"params", "classes", "n_features_in"}):
+    if not (ok and set(network) <= {"params", "classes", "n_features_in"} and type(meta["env_steps"]) is int):
         raise refused("its agent.json holds a value of the wrong kind or out of range")
     return {**meta, "settings": settings}
 
 
 def array_from(files: dict, name: str, kinds: str, shape: tuple, refused, dtype) -> np.ndarray:
-    """Member `name`, a .npy, as an array of `dtype`, read once: its own dtype of numpy's `kinds` ("f": floats, "iu":
-    integers; never objects), `shape` (None: any length there), and the bytes after its header exactly that many."""
+    """Member `name`, a .npy of numpy's dtype `kinds` ("f", "iu"; no objects) and `shape` (None: any), as `dtype`."""
     data, f = files.get(name), np.lib.format
     try:
         stream = io.BytesIO(data)
@@ -1787,26 +1790,6 @@ def array_from(files: dict, name: str, kinds: str, shape: tuple, refused, dtype)
     except Exception:  # numpy's own header parser fails in many ways on a crafted header
         raise refused(f"its {name} is missing, or not an array of the shape and kind udrl writes there") from None
     return array.astype(dtype, order="C")
-
-
-def buffer_from(files: dict, settings: Settings, shape: tuple, refused) -> ReplayBuffer:
-    """The replay buffer again (None if none), checked against `shape` (n_state, n_actions, steps, episodes)."""
-    n_state, n_actions, steps, episodes = shape
-    if not any(name.startswith("buffer/") for name in files):
-        return None
-    lengths = array_from(files, "buffer/lengths.npy", "iu", (None,), refused, np.int64)
-    if not (len(lengths) <= episodes and np.all((1 <= lengths) & (lengths <= steps))):
-        raise refused("its buffer holds more episodes, or longer ones, than its settings allow")
-    total = sum(lengths.tolist())  # Python's integers: no sum wraps around
-    states = array_from(files, "buffer/states.npy", "f", (total, n_state), refused, np.float32)
-    actions = array_from(files, "buffer/actions.npy", "iu", (total,), refused, np.int64)
-    rewards = array_from(files, "buffer/rewards.npy", "f", (total,), refused, np.float64)
-    if not (np.isfinite(states).all() and np.all((0 <= actions) & (actions < n_actions) & (abs(rewards) <= 1e9))):
-        raise refused("its buffer holds states, actions or rewards that the environment cannot give")
-    buffer, ends = ReplayBuffer(settings.buffer_size), np.cumsum(lengths)
-    for start, end in zip(ends - lengths, ends, strict=True):
-        buffer.episodes.append(Episode(states[start:end], actions[start:end], rewards[start:end]))  # sorted, best first
-    return buffer
 
 
 def network_from(network: dict, files: dict, n_inputs: int, n_actions: int, refused) -> TorchBehaviour:
@@ -1826,14 +1809,12 @@ def network_from(network: dict, files: dict, n_inputs: int, n_actions: int, refu
         shapes = {f"network/{key}.npy": (key, tuple(v.shape)) for key, v in model.net_.state_dict().items()}
         if set(shapes) != {name for name in files if name.startswith("network/")}:
             raise ValueError
-        weights = {key: array_from(files, name, "f", size, refused, np.float32) for name, (key, size) in shapes.items()}
-        if not all(np.isfinite(w).all() for w in weights.values()):
-            raise ValueError
-        model.net_.load_state_dict({key: torch.from_numpy(w) for key, w in weights.items()})
-    except UdrlError:
-        raise
     except Exception as e:  # a missing key, a parameter of the wrong kind: many kinds
         raise refused(f"its network is malformed ({type(e).__name__})") from None
+    weights = {key: array_from(files, name, "f", size, refused, np.float32) for name, (key, size) in shapes.items()}
+    if not all(np.isfinite(w).all() for w in weights.values()):
+        raise refused("its network is malformed (a weight that is not finite)")
+    model.net_.load_state_dict({key: torch.from_numpy(w) for key, w in weights.items()})
     return model
 
 
