@@ -1613,7 +1613,8 @@ def agent_bytes(agent: Agent) -> bytes:
 
 def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LIMIT_MB) -> Agent:
     """Read a file of save_agent's as anyone's: nothing in it imported or run, all checked first (at most `limit_mb` MB
-    inflated; a problem: one line, UdrlError), then f fitted again on its table, or the network given its weights."""
+    inflated; a problem: one line, UdrlError), then f fitted again on its table, or the network given its weights.
+    Over 60 lines on purpose: every bound a hostile file meets, in the order it is read, to audit in one place."""
     path = Path(path)
     refused = lambda problem: UdrlError(f"--load: {shown(path, 200)}: {problem}; nothing in it was run")  # noqa: E731
     files = agent_members(path, int(limit_mb * 2**20), refused)
