@@ -13,6 +13,7 @@ import math
 import os
 import pickle
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -57,12 +58,41 @@ def episode(rewards, actions=None, n_features=2):
     return udrl.Episode(states, actions, np.array(rewards, dtype=float))
 
 
+# What several tests read is made once per test run. With parallel workers (pytest-xdist: one process per core),
+# the first process to need it makes it in the run's temporary folder, which the workers share, while any other
+# that needs it waits on a lock; from then on each process reads it there.
+SHARED = []  # the run's shared temporary folder, once the session has started (shared_folder below)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def shared_folder(tmp_path_factory, worker_id) -> Path:
+    base = tmp_path_factory.getbasetemp()  # this process's; its parent is the run's, common to its workers
+    SHARED[:] = [base if worker_id == "master" else base.parent]
+    return SHARED[0]
+
+
+def made_once(name: str, make) -> Path:
+    """The run's shared file or folder `name`, made by make(path) by the first test process that asks for it."""
+    path, made = SHARED[0] / name, SHARED[0] / f"{name}.made"
+    with FileLock(SHARED[0] / f"{name}.lock"):
+        if not made.exists():  # a make() that failed left no mark: the next one to ask tries again
+            make(path)
+            made.touch()
+    return path
+
+
 @functools.cache
 def random_episodes(env_id: str, n: int, seed: int) -> tuple:
-    """n episodes of random play, made once per test process (Acrobot's take seconds)."""
-    rng = np.random.default_rng(seed)
-    episodes, _ = udrl.collect_episodes(udrl.make_envs(env_id, n, rng), None, None, 1.0, rng)
-    return tuple(episodes)
+    """n episodes of random play, made once per test run (Acrobot's take seconds), kept as arrays (.npz)."""
+
+    def make(path):
+        rng = np.random.default_rng(seed)
+        episodes, _ = udrl.collect_episodes(udrl.make_envs(env_id, n, rng), None, None, 1.0, rng)
+        columns = ("states", "actions", "rewards")
+        np.savez(path, **{f"{k}.{c}": getattr(e, c) for k, e in enumerate(episodes) for c in columns})
+
+    with np.load(made_once(f"random-{env_id}-{n}-seed{seed}.npz", make)) as arrays:
+        return tuple(udrl.Episode(*(arrays[f"{k}.{c}"] for c in ("states", "actions", "rewards"))) for k in range(n))
 
 
 def random_buffer(env_id="CartPole-v0", n=60, seed=0):
@@ -102,6 +132,59 @@ def run_cli(*args, timeout=120, env=None):
         cwd=HERE,
         env=env,
     )
+
+
+# --- Made once per test run, for the tests that read them (see made_once) ------------------
+
+
+@pytest.fixture(scope="session")
+def trained_cartpole():
+    """rf after 30 iterations on CartPole-v0 (seed 3), with its 50-episode evaluation. Trained once per test run (see
+    made_once), saved, and loaded by each process that needs it, which gives the same agent."""
+    settings = udrl.Settings(env="CartPole-v0", iterations=30, eval_episodes=50, seed=3)
+    agent = udrl.load_agent(
+        made_once("trained_cartpole.zip", lambda path: udrl.save_agent(udrl.train(udrl.Agent(settings)), path))
+    )
+    return agent, udrl.evaluate(agent, udrl.evaluation_command(agent), 50, seed=4)
+
+
+# What a student registers, at run time, before a grid: a homework learner as a tuple, and a built-in name registered
+# again (knn as a 1-NN). The grid below runs them beside rf in worker processes, for three tests further on.
+WORKER_GRID = ["rf", "knn", "homework"]
+
+
+def register_homework_learners(monkeypatch) -> None:
+    from sklearn.neighbors import KNeighborsClassifier
+
+    monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))  # as the README registers one
+    monkeypatch.setitem(udrl.LEARNERS, "knn", (functools.partial(KNeighborsClassifier, n_neighbors=1), "1-NN"))
+
+
+@pytest.fixture(scope="session")
+def worker_grid() -> Path:
+    """The folder of a grid of WORKER_GRID on CartPole-v0, seeds 1 and 2, tiny(iterations=2), run by 2 worker
+    processes (jobs=2) with the homework learners registered. Run once per test run; a test that resumes it, copies it.
+    """
+
+    def make(out):
+        with pytest.MonkeyPatch.context() as monkeypatch:
+            register_homework_learners(monkeypatch)
+            udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], WORKER_GRID, [1, 2], out, jobs=2, quiet=True)
+
+    return made_once("worker_grid", make)
+
+
+@pytest.fixture(scope="session")
+def lab_grid_reference():
+    """LAB_GRID's folder as a grid run here writes it, one run at a time and uninterrupted: what a
+    grid on a cluster, or one killed and started again, must match. Run once per test run (see
+    made_once); a test asks for it at its end (request.getfixturevalue), when another test may
+    have run it already."""
+
+    def make(out):
+        assert run_main(*LAB_GRID, "--out", str(out), "--quiet").returncode == 0
+
+    return made_once("lab_grid_reference", make)
 
 
 # --- 1. Settings -------------------------------------------------------------------------
@@ -299,7 +382,7 @@ def test_sampled_actions_follow_the_probabilities_and_map_columns_through_classe
 
 @pytest.mark.parametrize("name", list(udrl.LEARNERS))
 def test_every_learner_fits_on_a_udrl_table_and_acts_with_a_valid_action(name):
-    buffer = random_buffer("Acrobot-v1", n=20)
+    buffer = random_buffer("Acrobot-v1", n=40)
     settings = udrl.Settings(env="Acrobot-v1", learner=name, nn_steps=3)
     rng = np.random.default_rng(0)
     model = udrl.new_learner(name, 3, 0)
@@ -309,8 +392,8 @@ def test_every_learner_fits_on_a_udrl_table_and_acts_with_a_valid_action(name):
         model = udrl.fit_table(model, *udrl.training_table(buffer.episodes, settings.scales, rng))
     X, _ = udrl.training_table(buffer.episodes, settings.scales, rng)
     actions = udrl.greedy_actions(udrl.acting_policy(model), X)
-    assert actions.shape == (20,) and set(actions) <= {0, 1, 2}
-    assert model.predict_proba(X).sum(axis=1) == pytest.approx(np.ones(20))
+    assert actions.shape == (40,) and set(actions) <= {0, 1, 2}
+    assert model.predict_proba(X).sum(axis=1) == pytest.approx(np.ones(40))
 
 
 @pytest.mark.parametrize("name", ["gb", "rf", "knn"])
@@ -721,8 +804,14 @@ def read_result(folder: Path) -> dict:
 
 @functools.cache
 def real_agent(learner: str, env: str = "CartPole-v0") -> bytes:
-    """A small agent.zip of this learner, as bytes: what the crafted files start from."""
-    return udrl.agent_bytes(udrl.train(udrl.Agent(tiny(learner=learner, env=env, iterations=2, max_steps=60))))
+    """A small agent.zip of this learner, as bytes: what the crafted files start from (made once per test run)."""
+
+    def make(path):
+        path.write_bytes(
+            udrl.agent_bytes(udrl.train(udrl.Agent(tiny(learner=learner, env=env, iterations=2, max_steps=60))))
+        )
+
+    return made_once(f"real-{learner}-{env}.zip", make).read_bytes()
 
 
 def members(zip_bytes: bytes) -> dict:
@@ -1214,25 +1303,6 @@ def test_train_runs_with_one_thread_and_leaves_the_threads_as_they_were():
     assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
 
 
-@pytest.fixture(scope="session")
-def trained_cartpole(tmp_path_factory, worker_id):
-    """rf after 30 iterations on CartPole-v0 (seed 3), with its 50-episode evaluation. Trained once
-    per test run: with parallel workers (pytest-xdist) the first saves it in the run's shared
-    temporary folder and the others load it, which gives the same agent."""
-    settings = udrl.Settings(env="CartPole-v0", iterations=30, eval_episodes=50, seed=3)
-    if worker_id == "master":  # one process: no one to share with
-        agent = udrl.train(udrl.Agent(settings))
-    else:
-        shared = tmp_path_factory.getbasetemp().parent  # this run's, common to its workers
-        with FileLock(shared / "trained_cartpole.lock"):
-            if (shared / "trained_cartpole.zip").exists():
-                agent = udrl.load_agent(shared / "trained_cartpole.zip")
-            else:
-                agent = udrl.train(udrl.Agent(settings))
-                udrl.save_agent(agent, shared / "trained_cartpole.zip")
-    return agent, udrl.evaluate(agent, udrl.evaluation_command(agent), 50, seed=4)
-
-
 def test_rf_learns_cartpole_well_above_random_play(trained_cartpole):
     """Random play scores about 22 on CartPole-v0; 30 iterations of the protocol pass 100.
     (Measured: seed 3 scores 138.9; at this budget other seeds range from 29 to 139.)"""
@@ -1314,7 +1384,7 @@ def test_the_curves_moving_average_is_defined_from_the_first_iteration():
 
 @pytest.mark.parametrize("ensemble", [RandomForestClassifier, ExtraTreesClassifier, GradientBoostingClassifier])
 def test_path_importance_averaged_over_a_trees_training_samples_is_its_unnormalised_mdi(ensemble):
-    buffer = random_buffer("Acrobot-v1", n=60)
+    buffer = random_buffer("Acrobot-v1", n=40)
     X, y = udrl.training_table(buffer.episodes, (0.02, 0.02), np.random.default_rng(0))
     model = ensemble(n_estimators=20, random_state=0).fit(X, y)
     for k, tree in enumerate(udrl.ensemble_trees(model)):
@@ -1923,8 +1993,6 @@ def test_a_single_decision_tree_gives_per_state_importance():
 
 
 def test_pip_install_installs_the_module_and_a_udrl_command_and_nothing_else(tmp_path):
-    import shutil
-
     source = tmp_path / "source"  # a copy: building writes build/ and *.egg-info beside the sources
     shutil.copytree(HERE, source, ignore=shutil.ignore_patterns(".venv*", ".git", "results", "*.ipynb", "__pycache__"))
     done = subprocess.run(
@@ -2025,29 +2093,38 @@ def test_help_names_every_flag_and_the_learners():
 # --- 13. The comparison grid -------------------------------------------------------------
 
 
-def test_the_grid_runs_every_combination_and_skips_runs_already_on_disk(tmp_path):
-    base = tiny(iterations=2)
-    udrl.run_grid(base, ["CartPole-v0"], ["rf", "knn"], [1, 2], tmp_path, jobs=2, quiet=True)
-    results = sorted(tmp_path.glob("*/*/seed*/result.json"))
-    assert [str(p.relative_to(tmp_path).parent) for p in results] == [
+def test_the_grid_runs_every_combination_and_skips_runs_already_on_disk(worker_grid, tmp_path, monkeypatch):
+    results = sorted(worker_grid.glob("*/*/seed*/result.json"))
+    assert [p.relative_to(worker_grid).parent.as_posix() for p in results] == [
+        "CartPole-v0/homework/seed1",
+        "CartPole-v0/homework/seed2",
         "CartPole-v0/knn/seed1",
         "CartPole-v0/knn/seed2",
         "CartPole-v0/rf/seed1",
         "CartPole-v0/rf/seed2",
     ]
     assert all((p.parent / name).exists() for p in results for name in ("agent.zip", "curve.csv", "commands.csv"))
-    assert not list(tmp_path.glob("*/*/cross.json"))  # CartPole: one command for every seed
-    kept = {p: p.stat().st_mtime_ns for p in results}
+    assert not list(worker_grid.glob("*/*/cross.json"))  # CartPole: one command for every seed
+    shutil.copytree(worker_grid, tmp_path, dirs_exist_ok=True)  # a copy to resume: others read the grid too
+    kept = {p: p.stat().st_mtime_ns for p in sorted(tmp_path.glob("*/*/seed*/result.json"))}
     (tmp_path / "CartPole-v0/rf/seed2/result.json").unlink()  # as if interrupted during that run
-    udrl.run_grid(base, ["CartPole-v0"], ["rf", "knn"], [1, 2], tmp_path, jobs=1, quiet=True)
+    register_homework_learners(monkeypatch)
+    udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], WORKER_GRID, [1, 2], tmp_path, jobs=1, quiet=True)
     again = {p: p.stat().st_mtime_ns for p in sorted(tmp_path.glob("*/*/seed*/result.json"))}
+    assert len(kept) == 6
     assert [p for p in again if again[p] != kept.get(p)] == [tmp_path / "CartPole-v0/rf/seed2/result.json"]
 
 
-def test_a_learner_registered_at_run_time_as_a_tuple_runs_in_the_grids_worker_processes(tmp_path, monkeypatch):
-    monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))  # as the README registers one
-    udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["homework"], [1, 2], tmp_path, jobs=2, quiet=True)
-    assert sorted(p.parent.name for p in tmp_path.glob("CartPole-v0/homework/seed*/result.json")) == ["seed1", "seed2"]
+def test_a_learner_registered_at_run_time_as_a_tuple_runs_in_the_grids_worker_processes(worker_grid, monkeypatch):
+    runs = sorted(worker_grid.glob("CartPole-v0/homework/seed*/result.json"))
+    assert [p.parent.name for p in runs] == ["seed1", "seed2"]
+    register_homework_learners(monkeypatch)
+    for run in runs:  # trained as registered, a HomeworkTree, for its two iterations
+        agent = udrl.load_agent(run.parent / "agent.zip")
+        assert type(agent.model) is HomeworkTree and len(agent.history) == 2
+    with open(worker_grid / "summary.csv", newline="", encoding="utf-8") as f:
+        rows = {row["learner"]: row for row in csv.DictReader(f)}
+    assert (rows["homework"]["env"], rows["homework"]["seeds"]) == ("CartPole-v0", "1 2")
 
 
 def test_a_homework_learners_cell_is_cross_evaluated_and_summarized_with_no_flag(tmp_path, monkeypatch):
@@ -2260,21 +2337,6 @@ def same_runs(a: Path, b: Path) -> None:
 # cut at 60 steps: what is tested is the grid, not Acrobot)
 LAB_GRID = ["--env", "Acrobot-v1", "--learner", "rf", "knn", "--seeds", "2", *TINY_FLAGS[2:], "--iterations", "4"]
 LAB_GRID += ["--max-steps", "60"]
-
-
-@pytest.fixture(scope="session")
-def lab_grid_reference(tmp_path_factory, worker_id):
-    """LAB_GRID's folder as a grid run here writes it, one run at a time and uninterrupted: what a
-    grid on a cluster, or one killed and started again, must match. Run once per test run, in
-    the temporary folder its parallel workers share (as trained_cartpole is); a test asks for it
-    at its end (request.getfixturevalue), when another test may have run it already."""
-    shared = tmp_path_factory.getbasetemp()
-    shared = shared if worker_id == "master" else shared.parent
-    out = shared / "lab_grid_reference"
-    with FileLock(shared / "lab_grid_reference.lock"):
-        if not (out / "summary.md").exists():  # the grid's last file
-            assert run_main(*LAB_GRID, "--out", str(out), "--quiet").returncode == 0
-    return out
 
 
 def test_the_lab_path_runs_on_processes_started_outside_the_checkout_survives_a_killed_worker_and_resumes(
@@ -2669,14 +2731,11 @@ def test_update_registers_each_learner_as_an_assignment_does(monkeypatch):
     assert isinstance(udrl.LEARNERS["stump"], udrl.Learner)
 
 
-def test_a_built_in_name_registered_again_is_what_every_grid_worker_trains(tmp_path, monkeypatch):
-    from sklearn.neighbors import KNeighborsClassifier
-
-    monkeypatch.setitem(udrl.LEARNERS, "knn", (functools.partial(KNeighborsClassifier, n_neighbors=1), "1-NN"))
-    udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=2, quiet=True)
+def test_a_built_in_name_registered_again_is_what_every_grid_worker_trains(worker_grid, monkeypatch):
+    register_homework_learners(monkeypatch)  # knn: a 1-NN
     for seed in (1, 2):
         alone = udrl.train(udrl.Agent(tiny(iterations=2, learner="knn", seed=seed)))  # the 1-NN, here
-        with open(tmp_path / f"CartPole-v0/knn/seed{seed}/curve.csv", newline="", encoding="utf-8") as f:
+        with open(worker_grid / f"CartPole-v0/knn/seed{seed}/curve.csv", newline="", encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
         assert [float(r["return_mean"]) for r in rows] == [r["return_mean"] for r in alone.history]
 
