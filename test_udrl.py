@@ -6,12 +6,14 @@ import contextlib
 import csv
 import dataclasses
 import errno
+import faulthandler
 import functools
 import io
 import json
 import math
 import os
 import pickle
+import random
 import re
 import shutil
 import signal
@@ -1178,18 +1180,13 @@ def test_the_grade_is_the_graders_seed_command_episodes_and_time_limit_not_the_f
         )
 
 
-FUZZ = r"""
-import faulthandler, io, random, sys, zipfile
-from pathlib import Path
-sys.path.insert(0, sys.argv[1])
-udrl = __import__(sys.argv[5])
-
-folder, cases, inside = Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-for real_path in sorted(folder.glob("real-*.zip")):
-    real, rng = real_path.read_bytes(), random.Random(real_path.name)
+def damaged_copies(real: bytes, seed: str, cases: int, inside: int):
+    """`cases` copies of the zip `real` damaged as a whole, then `inside` with one member damaged and zipped again,
+    drawn from random.Random(seed): a deterministic count of cases (the same every run), not as many as fit a time."""
+    rng = random.Random(seed)
     with zipfile.ZipFile(io.BytesIO(real)) as z:
         files = {name: z.read(name) for name in z.namelist()}
-    for case in range(cases + inside):  # cases of the zip itself, then `inside` of its members
+    for case in range(cases + inside):
         kind = case % 2 if case < cases else 2 + case % 2
         if kind == 0:  # the file cut short
             data = real[: rng.randrange(len(real))]
@@ -1210,36 +1207,27 @@ for real_path in sorted(folder.glob("real-*.zip")):
                 for n, d in files.items():
                     z.writestr(n, bytes(member) if n == name else d)
             data = packed.getvalue()
-        path = folder / "fuzzed.zip"
-        path.write_bytes(bytes(data))
-        faulthandler.dump_traceback_later(30, exit=True)  # a hang ends the process, with where it was
-        print(f"{real_path.name} case {case}", flush=True)
-        try:
-            agent = udrl.load_agent(path, quiet=True)
-        except udrl.UdrlError as e:
-            assert "\n" not in str(e) and "\x1b" not in str(e), str(e)
-            print("  refused", flush=True)
-        else:
-            udrl.evaluate(agent, (200.0, 200.0), 1, 0)  # what loaded, acts
-            print("  loaded", flush=True)
-        faulthandler.cancel_dump_traceback_later()
-print("done")
-"""
+        yield bytes(data)
 
 
 def test_a_few_hundred_damaged_copies_of_each_learners_file_end_in_a_refusal_or_a_working_agent(tmp_path):
+    outcomes, path = collections.Counter(), tmp_path / "fuzzed.zip"
     for learner in udrl.PAPER_LEARNERS:
-        (tmp_path / f"real-{learner}.zip").write_bytes(real_agent(learner))
-    script = tmp_path / "fuzz.py"
-    script.write_text(FUZZ, encoding="utf-8")
-    done = subprocess.run(
-        [sys.executable, str(script), str(UDRL_PY.parent), str(tmp_path), "40", "20", MODULE],
-        capture_output=True,
-        encoding="utf-8",
-    )
-    last = done.stdout.strip().splitlines()[-2:]
-    assert done.returncode == 0 and done.stdout.endswith("done\n"), (done.returncode, last, done.stderr[-2000:])
-    outcomes = collections.Counter(line.strip() for line in done.stdout.splitlines() if line.startswith("  "))
+        for case, data in enumerate(damaged_copies(real_agent(learner), f"real-{learner}.zip", 40, 20)):
+            path.write_bytes(data)
+            faulthandler.dump_traceback_later(30, exit=True)  # a hang ends the test process, with where it was
+            try:
+                agent = udrl.load_agent(path, quiet=True)
+            except udrl.UdrlError as e:
+                assert "\n" not in str(e) and "\x1b" not in str(e), (learner, case, str(e))
+                outcomes["refused"] += 1
+            except Exception as e:
+                raise AssertionError(f"{learner}'s damaged copy {case}: {type(e).__name__}, not a refusal") from e
+            else:
+                udrl.evaluate(agent, (200.0, 200.0), 1, 0)  # what loaded, acts
+                outcomes["loaded"] += 1
+            finally:
+                faulthandler.cancel_dump_traceback_later()
     assert outcomes["refused"] + outcomes["loaded"] == 6 * 60 and outcomes["refused"] > 6 * 40, outcomes
 
 
