@@ -754,17 +754,22 @@ def test_predict_only_learners_agents_complete_an_acrobot_grids_cross_evaluation
         assert [(row["env"], row["learner"]) for row in csv.DictReader(f)] == [("Acrobot-v1", "ridge")]
 
 
-def test_an_edited_copy_of_udrl_runs_itself_alone_in_its_folder_its_grid_workers_too(tmp_path):
+def test_an_edited_copy_of_udrl_runs_itself_alone_in_its_folder_its_grid_workers_too(tmp_path, monkeypatch):
+    import importlib.util
+
     source = read(UDRL_PY)
     edited = source.replace('iterations: int = setting(500, "', 'iterations: int = setting(2, "')
     assert edited != source
     (tmp_path / "udrl_mine.py").write_text(edited, encoding="utf-8")
+    spec = importlib.util.spec_from_file_location("udrl_mine", tmp_path / "udrl_mine.py")  # its help, read here
+    mine = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "udrl_mine", mine)
+    spec.loader.exec_module(mine)
+    assert "'500 training episodes' (default: 2)" in " ".join(mine.build_parser().format_help().split())
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    run = [sys.executable, "udrl_mine.py"]
-    helped = subprocess.run([*run, "--help"], capture_output=True, encoding="utf-8", cwd=tmp_path, env=env)
-    assert helped.returncode == 0 and "'500 training episodes' (default: 2)" in " ".join(helped.stdout.split())
     flags = ["--learner", "rf", "knn", *TINY_FLAGS[2:], "--jobs", "2", "--out", "grid", "--quiet"]
-    done = subprocess.run([*run, *flags], capture_output=True, encoding="utf-8", cwd=tmp_path, env=env, timeout=120)
+    run = [sys.executable, "udrl_mine.py", *flags]  # the program, run alone in its folder
+    done = subprocess.run(run, capture_output=True, encoding="utf-8", cwd=tmp_path, env=env, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     curves = sorted(tmp_path.glob("grid/CartPole-v0/*/seed42/curve.csv"))
     assert [len(read(p).splitlines()) for p in curves] == [3, 3]  # the copy's default: 2 iterations
