@@ -1959,9 +1959,11 @@ def test_a_learner_without_probabilities_explains_and_distils_but_cannot_sample_
     )
 
 
-@parametrize_with_checks([udrl.TorchBehaviour(max_iter=20), udrl.SAMMERAdaBoost()])
+@parametrize_with_checks([udrl.TorchBehaviour(max_iter=20), udrl.SAMMERAdaBoost(n_estimators=10)])
 def test_udrls_own_classifiers_pass_scikit_learns_estimator_checks(estimator, check):
-    check(estimator)  # max_iter=20: enough for the checks' easy tables, in a few seconds in all
+    # enough for the checks' easy tables, in a few seconds in all: max_iter=20 (at 10 the network is 0.84 accurate on
+    # their blobs, just above the 0.83 they ask) and 10 stumps (as accurate there as 50, in a fifth of the time)
+    check(estimator)
 
 
 def test_the_network_learns_its_classes_from_y_unless_told_the_number_of_actions():
