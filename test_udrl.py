@@ -189,6 +189,30 @@ def lab_grid_reference():
     return made_once("lab_grid_reference", make)
 
 
+# --- The slowest test first ----------------------------------------------------------------
+# Each parallel worker starts at the head of its share of the tests and, its share done, takes tests from the tail of
+# another's: started first, the longest test (the tutorial's smoke run) ends while the other worker still has tests.
+
+
+@TUTORIAL
+def test_the_tutorial_runs_top_to_bottom_with_a_quick_budget(monkeypatch):
+    import nbclient
+    import nbformat
+
+    monkeypatch.setenv("UDRL_TUTORIAL_QUICK", "1")  # the kernel inherits it: tiny budgets
+    notebook = nbformat.read(HERE / "tutorial.ipynb", as_version=4)
+    nbclient.NotebookClient(
+        notebook, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(HERE)}}
+    ).execute()
+    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    text = "".join(o.get("text", "") for o in outputs)
+    assert "f(s0, 2, 1), f(s0, 1, 1), f(s0, 1, 2), f(s1, -1, 1) = a1, a2, a1, a3" in text
+    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 9
+    assert sum("image/gif" in o.get("data", {}) for o in outputs) == 1  # watch it decide
+    assert [int(n) for n in re.findall(r"\(exercise (\d+): \w+\)", text)] == list(range(1, 11))  # every solution ran
+
+
 # --- 1. Settings -------------------------------------------------------------------------
 
 
@@ -2678,25 +2702,6 @@ def test_the_algorithms_sections_use_no_name_before_it_is_defined():
         if isinstance(node, ast.Name) and isinstance(node.ctx, ast.Load) and defined.get(node.id, 0) > top.lineno
     )
     assert ahead == []
-
-
-@TUTORIAL
-def test_the_tutorial_runs_top_to_bottom_with_a_quick_budget(monkeypatch):
-    import nbclient
-    import nbformat
-
-    monkeypatch.setenv("UDRL_TUTORIAL_QUICK", "1")  # the kernel inherits it: tiny budgets
-    notebook = nbformat.read(HERE / "tutorial.ipynb", as_version=4)
-    nbclient.NotebookClient(
-        notebook, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(HERE)}}
-    ).execute()
-    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
-    assert not [o for o in outputs if o.output_type == "error"]
-    text = "".join(o.get("text", "") for o in outputs)
-    assert "f(s0, 2, 1), f(s0, 1, 1), f(s0, 1, 2), f(s1, -1, 1) = a1, a2, a1, a3" in text
-    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 9
-    assert sum("image/gif" in o.get("data", {}) for o in outputs) == 1  # watch it decide
-    assert [int(n) for n in re.findall(r"\(exercise (\d+): \w+\)", text)] == list(range(1, 11))  # every solution ran
 
 
 # --- What a homework meets ---------------------------------------------------------------
