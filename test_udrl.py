@@ -3,6 +3,7 @@
 import ast
 import collections
 import contextlib
+import copy
 import csv
 import dataclasses
 import errno
@@ -148,6 +149,21 @@ def trained_cartpole():
         made_once("trained_cartpole.zip", lambda path: udrl.save_agent(udrl.train(udrl.Agent(settings)), path))
     )
     return agent, udrl.evaluate(agent, udrl.evaluation_command(agent), 50, seed=4)
+
+
+@pytest.fixture(scope="session")
+def trained():
+    """trained(**changes): udrl.train(udrl.Agent(tiny(**changes))), with the learners as udrl registers them, trained
+    once per test process for each settings; each test gets a copy of its own, to change as it likes."""
+    agents = {}
+
+    def agent(**changes) -> udrl.Agent:
+        settings = tiny(**changes)
+        if repr(settings) not in agents:
+            agents[repr(settings)] = udrl.train(udrl.Agent(settings))
+        return copy.deepcopy(agents[repr(settings)])
+
+    return agent
 
 
 # What a student registers, at run time, before a grid: a homework learner as a tuple, and a built-in name registered
@@ -575,15 +591,16 @@ def strip_times(history):
 
 @pytest.mark.parametrize("name", ["rf", "nn"])
 def test_the_same_seed_gives_an_identical_curve_and_evaluation(name):
-    runs = [udrl.run_one(tiny(learner=name, seed=7), None, quiet=True) for _ in range(2)]
     agents = [udrl.train(udrl.Agent(tiny(learner=name, seed=7))) for _ in range(2)]
     assert strip_times(agents[0].history) == strip_times(agents[1].history)
-    assert runs[0]["eval_returns"] == runs[1]["eval_returns"]
+    seed = udrl.evaluation_seed(agents[0].settings)  # as run_one evaluates them
+    runs = [udrl.evaluate(agent, udrl.evaluation_command(agent), 5, seed).tolist() for agent in agents]
+    assert runs[0] == runs[1]
 
 
 @pytest.mark.parametrize("name", ["rf", "et", "adaboost", "adaboost-samme", "nn"])
-def test_acting_with_the_fitted_model_itself_gives_the_same_curve_as_the_faster_policy(name):
-    fast = udrl.train(udrl.Agent(tiny(learner=name)))
+def test_acting_with_the_fitted_model_itself_gives_the_same_curve_as_the_faster_policy(name, trained):
+    fast = trained(learner=name)
     itself = udrl.train(udrl.Agent(tiny(learner=name, acting="model")))
     assert type(fast.policy) is not type(fast.model) and itself.policy is itself.model
     assert strip_times(fast.history) == strip_times(itself.history)
@@ -616,8 +633,8 @@ def test_history_records_one_row_per_iteration_with_growing_step_counts():
     assert agent.env_steps == steps[-1]
 
 
-def test_each_exploratory_episode_gets_its_own_return_and_all_share_the_horizon():
-    agent = udrl.train(udrl.Agent(tiny(iterations=2)))
+def test_each_exploratory_episode_gets_its_own_return_and_all_share_the_horizon(trained):
+    agent = trained(iterations=2)
     assert len(agent.episode_commands) == 2 * 4  # iterations x episodes_per_iter
     for row, start in zip(agent.history, (0, 4), strict=True):
         d_r = [c[0] for c in agent.episode_commands[start : start + 4]]
@@ -691,8 +708,8 @@ def test_the_authors_selection_picks_the_pair_with_the_best_composite_score():
     assert udrl.authors_score([10.0, 10.0]) == pytest.approx(0.5 * 10 + 0.1 * 10 + 2)  # s = 0: median not negative
 
 
-def test_a_saved_agent_loads_and_evaluates_exactly_as_before(tmp_path):
-    agent = udrl.train(udrl.Agent(tiny()))
+def test_a_saved_agent_loads_and_evaluates_exactly_as_before(tmp_path, trained):
+    agent = trained()
     udrl.save_agent(agent, str(tmp_path / "agent.zip"))  # a path as a str or a Path
     loaded = udrl.load_agent(str(tmp_path / "agent.zip"))
     assert loaded.settings == agent.settings
@@ -710,11 +727,13 @@ def predict_only(name: str):
 
 @pytest.mark.parametrize("name", [*udrl.LEARNERS, "ridge", "linear-svc"])
 def test_every_learners_agent_is_data_and_loads_refit_to_exactly_its_saved_f_plays_sweeps_and_distils(
-    name, tmp_path, monkeypatch
+    name, tmp_path, monkeypatch, trained
 ):
     if name in ("ridge", "linear-svc"):
         monkeypatch.setitem(udrl.LEARNERS, name, (predict_only(name), "predict-only"))
-    agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=2)))
+        agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=2)))
+    else:
+        agent = trained(learner=name, iterations=2)
     udrl.save_agent(agent, tmp_path / "agent.zip")
     loaded = udrl.load_agent(tmp_path / "agent.zip")
     names = zipfile.ZipFile(tmp_path / "agent.zip").namelist()
@@ -739,8 +758,8 @@ def test_every_learners_agent_is_data_and_loads_refit_to_exactly_its_saved_f_pla
         assert udrl.merged_rules(trees[0]) == udrl.merged_rules(trees[1])
 
 
-def test_a_file_holds_no_pickle_and_is_read_without_one(tmp_path, monkeypatch):
-    udrl.save_agent(udrl.train(udrl.Agent(tiny(iterations=1))), tmp_path / "agent.zip")
+def test_a_file_holds_no_pickle_and_is_read_without_one(tmp_path, monkeypatch, trained):
+    udrl.save_agent(trained(iterations=1), tmp_path / "agent.zip")
     for name, data in members((tmp_path / "agent.zip").read_bytes()).items():
         if name.endswith(".npy"):
             assert np.load(io.BytesIO(data), allow_pickle=False).dtype.kind in "fiu"
@@ -1461,8 +1480,8 @@ def test_permutation_importance_credits_only_the_input_that_decides_the_action()
 
 
 @pytest.mark.parametrize("name", list(udrl.LEARNERS))
-def test_permutation_importance_gives_one_value_per_input_for_every_learner(name):
-    agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=2)))
+def test_permutation_importance_gives_one_value_per_input_for_every_learner(name, trained):
+    agent = trained(learner=name, iterations=2)
     mean, std = udrl.permutation_importances(agent, episodes=3, repeats=2)
     assert mean.shape == std.shape == (6,)
     assert np.all(np.isfinite(mean)) and np.all(std >= 0)
@@ -1593,8 +1612,8 @@ def test_the_rules_return_is_evaluate_of_the_tree_with_the_agents_command_and_co
 
 
 @pytest.mark.parametrize("name", ["nn", "knn", "gb"])
-def test_every_learner_can_be_distilled_it_needs_only_the_agents_actions(name):
-    agent = udrl.train(udrl.Agent(tiny(learner=name)))
+def test_every_learner_can_be_distilled_it_needs_only_the_agents_actions(name, trained):
+    agent = trained(learner=name)
     tree = udrl.distill(agent, depth=2, rounds=2, episodes_per_round=6)
     assert tree.get_depth() <= 2 and set(tree.classes_) <= {0, 1}
 
@@ -1641,8 +1660,8 @@ def test_the_chosen_depth_also_obeys_within_5_percent_of_the_agents_return_else_
     assert udrl.chosen_index(rows) == 1  # none obeys: of those that keep the return, the one nearest
 
 
-def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path):
-    udrl.save_agent(udrl.train(udrl.Agent(tiny())), tmp_path / "agent.zip")
+def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path, trained):
+    udrl.save_agent(trained(), tmp_path / "agent.zip")
     done = run_main("--load", str(tmp_path / "agent.zip"), "--rules", "2,1", "--out", str(tmp_path / "rules"))
     assert done.returncode == 0, done.stderr
     with open(tmp_path / "rules" / "rules.csv", newline="", encoding="utf-8") as f:
@@ -2000,8 +2019,8 @@ def test_the_network_learns_its_classes_from_y_unless_told_the_number_of_actions
     assert given.classes_.tolist() == [0, 1, 2] and given.predict_proba(X).shape == (6, 3)
 
 
-def test_a_single_decision_tree_gives_per_state_importance():
-    agent = udrl.train(udrl.Agent(tiny()))
+def test_a_single_decision_tree_gives_per_state_importance(trained):
+    agent = trained()
     X, y = udrl.training_table(agent.buffer.episodes, agent.settings.scales, np.random.default_rng(0))
     tree = DecisionTreeClassifier(random_state=0).fit(X, y)
     mean, std = udrl.path_importance(tree, X)
@@ -2452,8 +2471,8 @@ def test_a_grid_needs_out_and_summarize_needs_runs(tmp_path):
 # --- What a homework meets: the tooling's edge cases -------------------------------------
 
 
-def test_load_with_rules_distils_with_the_evaluations_episodes_not_the_files(tmp_path):
-    udrl.save_agent(udrl.train(udrl.Agent(tiny(eval_episodes=5))), tmp_path / "agent.zip")
+def test_load_with_rules_distils_with_the_evaluations_episodes_not_the_files(tmp_path, trained):
+    udrl.save_agent(trained(eval_episodes=5), tmp_path / "agent.zip")
     done = run_main(
         "--load", str(tmp_path / "agent.zip"), "--eval-episodes", "3", "--rules", "1", "--out", str(tmp_path)
     )
@@ -2521,10 +2540,10 @@ def test_run_one_asked_to_explain_without_a_folder_says_so_before_training(monke
         udrl.run_one(tiny(), None, quiet=True, explained=True)
 
 
-def test_all_beside_other_learners_and_run_flags_beside_load_are_refused_in_one_line(tmp_path):
+def test_all_beside_other_learners_and_run_flags_beside_load_are_refused_in_one_line(tmp_path, trained):
     done = run_main("--learner", "all", "rf")
     assert done.returncode == 2 and "--learner all means the paper's six: give it alone" in done.stderr
-    udrl.save_agent(udrl.train(udrl.Agent(tiny())), tmp_path / "agent.zip")
+    udrl.save_agent(trained(), tmp_path / "agent.zip")
     done = run_main("--load", str(tmp_path / "agent.zip"), "--acting", "model", "--max-steps", "10")
     assert done.returncode == 2 and done.stderr.count("\n") == 1
     assert "--acting, --max-steps cannot change it" in done.stderr
@@ -2764,8 +2783,8 @@ def test_a_second_run_into_the_same_out_leaves_none_of_the_first_runs_rules_or_i
 
 
 @pytest.mark.parametrize("name", ["rf", "et", "adaboost", "adaboost-samme", "nn"])
-def test_the_fast_path_and_the_models_own_predict_proba_agree_on_nan_and_infinite_inputs(name):
-    agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=1)))
+def test_the_fast_path_and_the_models_own_predict_proba_agree_on_nan_and_infinite_inputs(name, trained):
+    agent = trained(learner=name, iterations=1)
     X = np.random.default_rng(0).normal(size=(6, 6))
     X[0, 2], X[3, 5] = np.nan, np.inf
     fast = udrl.acting_policy(agent.model)
