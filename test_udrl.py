@@ -16,6 +16,7 @@ import os
 import pickle
 import random
 import re
+import runpy
 import shutil
 import signal
 import subprocess
@@ -116,7 +117,7 @@ def tiny(**changes):
 def run_main(*args):
     """The command line run in this process, as `python udrl.py ARGS` would run it but without
     starting an interpreter (a second each): its exit status, stdout and stderr. A traceback
-    would be an exception here, and fail the test. (run_cli starts the real program.)"""
+    would be an exception here, and fail the test."""
     out, err = io.StringIO(), io.StringIO()
     with contextlib.chdir(HERE), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
@@ -124,17 +125,6 @@ def run_main(*args):
         except SystemExit as e:  # argparse: a usage mistake, or --help
             status = e.code
     return subprocess.CompletedProcess(args, status, out.getvalue(), err.getvalue())
-
-
-def run_cli(*args, timeout=120, env=None):
-    return subprocess.run(
-        [sys.executable, str(UDRL_PY), *args],
-        capture_output=True,
-        encoding="utf-8",
-        timeout=timeout,
-        cwd=HERE,
-        env=env,
-    )
 
 
 # --- Made once per test run, for the tests that read them (see made_once) ------------------
@@ -1723,11 +1713,15 @@ def test_bad_input_gives_one_line_naming_the_problem_and_exit_status_2(case):
     assert message in done.stderr
 
 
-def test_the_program_itself_refuses_in_one_line_with_exit_status_2():
-    flags, message = BAD_INPUTS["unknown env"]  # the others run in-process (run_main), as main() does here
-    done = run_cli(*flags)
-    assert done.returncode == 2 and done.stdout == ""
-    assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr and message in done.stderr
+def test_the_program_itself_refuses_in_one_line_with_exit_status_2(monkeypatch, capsys):
+    flags, message = BAD_INPUTS["unknown env"]  # the others call main() (run_main); this one runs the file
+    monkeypatch.setattr(sys, "argv", [str(UDRL_PY), *flags])
+    monkeypatch.chdir(HERE)
+    with pytest.raises(SystemExit) as exited:  # as `python udrl.py FLAGS` runs it, in this interpreter
+        runpy.run_path(str(UDRL_PY), run_name="__main__")
+    out, err = capsys.readouterr()
+    assert exited.value.code == 2 and out == ""
+    assert err.count("\n") == 1 and "Traceback" not in err and message in err
 
 
 SETTINGS_MISTAKES = {
