@@ -114,6 +114,10 @@ def tiny(**changes):
     return udrl.Settings(**values)
 
 
+# Flags for a run of a few seconds on the command line (smaller than tiny's)
+TINY_FLAGS = ["--iterations", "2", "--episodes-per-iter", "3", "--warm-up", "8", "--eval-episodes", "3"]
+
+
 def run_main(*args):
     """The command line run in this process, as `python udrl.py ARGS` would run it but without
     starting an interpreter (a second each): its exit status, stdout and stderr. A traceback
@@ -180,6 +184,20 @@ def worker_grid() -> Path:
             udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], WORKER_GRID, [1, 2], out, jobs=2, quiet=True)
 
     return made_once("worker_grid", make)
+
+
+EXPLAINED_RUN = ["--env", "CartPole-v0", *TINY_FLAGS, "--explain", "--rules", "1"]  # every file a run writes
+
+
+@pytest.fixture(scope="session")
+def explained_run() -> Path:
+    """The folder that `udrl.py EXPLAINED_RUN --out DIR` writes, run here once per test run; a test that adds to it
+    copies it."""
+
+    def make(out):
+        assert run_main(*EXPLAINED_RUN, "--out", str(out)).returncode == 0
+
+    return made_once("explained_run", make)
 
 
 @pytest.fixture(scope="session")
@@ -1669,8 +1687,6 @@ def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path, trai
 
 # --- 14. The command line ----------------------------------------------------------------
 
-TINY_FLAGS = ["--iterations", "2", "--episodes-per-iter", "3", "--warm-up", "8", "--eval-episodes", "3"]
-
 
 @pytest.mark.parametrize("name", list(udrl.LEARNERS))
 def test_the_command_line_trains_writes_its_files_and_loads_them_for_each_learner(name, tmp_path):
@@ -1923,10 +1939,10 @@ def comparable(path: Path):
 
 
 def test_without_fcntl_and_in_an_ascii_locale_as_on_windows_a_run_a_grid_and_summarize_write_what_they_write_here(
-    tmp_path,
+    tmp_path, explained_run
 ):
     def commands(out):  # a run with everything that writes text, a grid, its summary
-        run = ["--env", "CartPole-v0", *TINY_FLAGS, "--out", str(out / "run"), "--explain", "--rules", "1"]
+        run = [*EXPLAINED_RUN, "--out", str(out / "run")]
         grid = [*PORTABLE_GRID, "--jobs", "1", "--out", str(out / "grid")]  # one process: all of it without fcntl
         return run, grid, ["--summarize", str(out / "grid")]
 
@@ -1947,7 +1963,8 @@ def test_without_fcntl_and_in_an_ascii_locale_as_on_windows_a_run_a_grid_and_sum
         timeout=120,
     )
     assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
-    assert all(run_main(*args).returncode == 0 for args in commands(tmp_path / "here"))  # this interpreter, as it is
+    shutil.copytree(explained_run, tmp_path / "here" / "run")  # the run, in this interpreter as it is
+    assert all(run_main(*args).returncode == 0 for args in commands(tmp_path / "here")[1:])  # the grid, its summary
     written = {}
     for name in ("windows", "here"):
         files = [p for p in sorted((tmp_path / name).rglob("*")) if p.is_file() and p.name != ".lock"]  # holds nothing
@@ -2769,9 +2786,9 @@ def test_the_suite_runs_against_a_renamed_copy_named_in_one_place_and_skips_the_
     assert done.returncode == 0 and "3 passed, 1 skipped" in done.stdout, done.stdout[-2000:]
 
 
-def test_a_second_run_into_the_same_out_leaves_none_of_the_first_runs_rules_or_importances(tmp_path):
-    first = run_main("--env", "CartPole-v0", *TINY_FLAGS, "--out", str(tmp_path), "--explain", "--rules", "1")
-    assert first.returncode == 0 and (tmp_path / "rules.txt").exists() and (tmp_path / "importance.csv").exists()
+def test_a_second_run_into_the_same_out_leaves_none_of_the_first_runs_rules_or_importances(tmp_path, explained_run):
+    shutil.copytree(explained_run, tmp_path, dirs_exist_ok=True)  # the first run's files
+    assert (tmp_path / "rules.txt").exists() and (tmp_path / "importance.csv").exists()
     assert run_main("--env", "CartPole-v0", *TINY_FLAGS, "--seed", "7", "--out", str(tmp_path)).returncode == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["agent.zip", "commands.csv", "curve.csv", "result.json"]
 
