@@ -75,6 +75,14 @@ def shared_folder(tmp_path_factory, worker_id) -> Path:
     return SHARED[0]
 
 
+@pytest.fixture(scope="session", autouse=True)
+def one_thread_per_process():
+    """One BLAS and OpenMP thread in each test process, torch's too (udrl.limit_threads), as a grid's workers run: the
+    parallel workers, one per core, and the programs they start do not fight over the cores."""
+    with udrl.limit_threads():
+        yield
+
+
 def made_once(name: str, make) -> Path:
     """The run's shared file or folder `name`, made by make(path) by the first test process that asks for it."""
     path, made = SHARED[0] / name, SHARED[0] / f"{name}.made"
@@ -1338,13 +1346,14 @@ def test_collect_episodes_with_a_policy_needs_the_scales_by_name():
 
 
 def test_train_runs_with_one_thread_and_leaves_the_threads_as_they_were():
-    from threadpoolctl import threadpool_info
+    from threadpoolctl import threadpool_info, threadpool_limits
 
     seen = []
-    before = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
-    udrl.train(udrl.Agent(tiny(learner="nn")), progress=lambda agent: seen.append(threadpool_info()))
-    assert seen and all(i["num_threads"] == 1 for found in seen for i in found)  # BLAS and OpenMP, torch's too
-    assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
+    with threadpool_limits(2):  # a test process has one (one_thread_per_process): two, to see them put back
+        before = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
+        udrl.train(udrl.Agent(tiny(learner="nn")), progress=lambda agent: seen.append(threadpool_info()))
+        assert seen and all(i["num_threads"] == 1 for found in seen for i in found)  # BLAS and OpenMP, torch's too
+        assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
 
 
 def test_rf_learns_cartpole_well_above_random_play(trained_cartpole):
@@ -2810,13 +2819,14 @@ def test_the_fast_path_and_the_models_own_predict_proba_agree_on_nan_and_infinit
 
 
 def test_main_called_from_a_script_puts_its_threads_and_omp_num_threads_back(monkeypatch):
-    from threadpoolctl import threadpool_info
+    from threadpoolctl import threadpool_info, threadpool_limits
 
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    before = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
-    assert run_main("--env", "CartPole-v0", *TINY_FLAGS, "--quiet").returncode == 0
-    assert "OMP_NUM_THREADS" not in os.environ
-    assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # a script's, not a test process's (one_thread_per_process)
+    with threadpool_limits(2):
+        before = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
+        assert run_main("--env", "CartPole-v0", *TINY_FLAGS, "--quiet").returncode == 0
+        assert "OMP_NUM_THREADS" not in os.environ
+        assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
 
 
 def test_a_learner_no_worker_can_import_runs_its_grid_here_and_says_so_in_one_line(tmp_path, monkeypatch, capsys):
