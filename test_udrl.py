@@ -144,13 +144,18 @@ def run_main(*args):
 
 @pytest.fixture(scope="session")
 def trained_cartpole():
-    """rf after 30 iterations on CartPole-v0 (seed 3), with its 50-episode evaluation. Trained once per test run (see
-    made_once), saved, and loaded by each process that needs it, which gives the same agent."""
-    settings = udrl.Settings(env="CartPole-v0", iterations=30, eval_episodes=50, seed=3)
-    agent = udrl.load_agent(
-        made_once("trained_cartpole.zip", lambda path: udrl.save_agent(udrl.train(udrl.Agent(settings)), path))
-    )
-    return agent, udrl.evaluate(agent, udrl.evaluation_command(agent), 50, seed=4)
+    """rf after 30 iterations on CartPole-v0 (seed 3), with its 50-episode evaluation. Trained and evaluated once per
+    test run (see made_once), saved, and loaded by each process that needs it, which gives the same agent."""
+
+    def make(folder):
+        agent = udrl.train(udrl.Agent(udrl.Settings(env="CartPole-v0", iterations=30, eval_episodes=50, seed=3)))
+        returns = udrl.evaluate(agent, udrl.evaluation_command(agent), 50, seed=4)
+        folder.mkdir()
+        udrl.save_agent(agent, folder / "agent.zip")
+        (folder / "returns.json").write_text(json.dumps(returns.tolist()), encoding="utf-8")
+
+    folder = made_once("trained_cartpole", make)
+    return udrl.load_agent(folder / "agent.zip"), np.array(json.loads(read(folder / "returns.json")))
 
 
 @pytest.fixture(scope="session")
