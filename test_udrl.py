@@ -150,7 +150,7 @@ def trained_cartpole():
     def make(folder):
         agent = udrl.train(udrl.Agent(udrl.Settings(env="CartPole-v0", iterations=30, eval_episodes=50, seed=3)))
         returns = udrl.evaluate(agent, udrl.evaluation_command(agent), 50, seed=4)
-        folder.mkdir()
+        folder.mkdir(exist_ok=True)  # from a make() that failed, maybe
         udrl.save_agent(agent, folder / "agent.zip")
         (folder / "returns.json").write_text(json.dumps(returns.tolist()), encoding="utf-8")
 
