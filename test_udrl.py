@@ -62,6 +62,14 @@ def episode(rewards, actions=None, n_features=2):
     return udrl.Episode(states, actions, np.array(rewards, dtype=float))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def one_thread_per_process():
+    """One BLAS and OpenMP thread in each test process, torch's too (udrl.limit_threads), as a grid's workers run: the
+    parallel workers, one per core, and the programs they start do not fight over the cores."""
+    with udrl.limit_threads():
+        yield
+
+
 # What several tests read is made once per test run. With parallel workers (pytest-xdist: one process per core),
 # the first process to need it makes it in the run's temporary folder, which the workers share, while any other
 # that needs it waits on a lock; from then on each process reads it there.
@@ -73,14 +81,6 @@ def shared_folder(tmp_path_factory, worker_id) -> Path:
     base = tmp_path_factory.getbasetemp()  # this process's; its parent is the run's, common to its workers
     SHARED[:] = [base if worker_id == "master" else base.parent]
     return SHARED[0]
-
-
-@pytest.fixture(scope="session", autouse=True)
-def one_thread_per_process():
-    """One BLAS and OpenMP thread in each test process, torch's too (udrl.limit_threads), as a grid's workers run: the
-    parallel workers, one per core, and the programs they start do not fight over the cores."""
-    with udrl.limit_threads():
-        yield
 
 
 def made_once(name: str, make) -> Path:
