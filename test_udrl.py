@@ -3,16 +3,21 @@
 import ast
 import collections
 import contextlib
+import copy
 import csv
 import dataclasses
 import errno
+import faulthandler
 import functools
 import io
 import json
 import math
 import os
 import pickle
+import random
 import re
+import runpy
+import shutil
 import signal
 import subprocess
 import sys
@@ -57,12 +62,49 @@ def episode(rewards, actions=None, n_features=2):
     return udrl.Episode(states, actions, np.array(rewards, dtype=float))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def one_thread_per_process():
+    """One BLAS and OpenMP thread in each test process, torch's too (udrl.limit_threads), as a grid's workers run: the
+    parallel workers, one per core, and the programs they start do not fight over the cores."""
+    with udrl.limit_threads():
+        yield
+
+
+# What several tests read is made once per test run. With parallel workers (pytest-xdist: one process per core),
+# the first process to need it makes it in the run's temporary folder, which the workers share, while any other
+# that needs it waits on a lock; from then on each process reads it there.
+SHARED = []  # the run's shared temporary folder, once the session has started (shared_folder below)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def shared_folder(tmp_path_factory, worker_id) -> Path:
+    base = tmp_path_factory.getbasetemp()  # this process's; its parent is the run's, common to its workers
+    SHARED[:] = [base if worker_id == "master" else base.parent]
+    return SHARED[0]
+
+
+def made_once(name: str, make) -> Path:
+    """The run's shared file or folder `name`, made by make(path) by the first test process that asks for it."""
+    path, made = SHARED[0] / name, SHARED[0] / f"{name}.made"
+    with FileLock(SHARED[0] / f"{name}.lock"):
+        if not made.exists():  # a make() that failed left no mark: the next one to ask tries again
+            make(path)
+            made.touch()
+    return path
+
+
 @functools.cache
 def random_episodes(env_id: str, n: int, seed: int) -> tuple:
-    """n episodes of random play, made once per test process (Acrobot's take seconds)."""
-    rng = np.random.default_rng(seed)
-    episodes, _ = udrl.collect_episodes(udrl.make_envs(env_id, n, rng), None, None, 1.0, rng)
-    return tuple(episodes)
+    """n episodes of random play, made once per test run (Acrobot's take seconds), kept as arrays (.npz)."""
+
+    def make(path):
+        rng = np.random.default_rng(seed)
+        episodes, _ = udrl.collect_episodes(udrl.make_envs(env_id, n, rng), None, None, 1.0, rng)
+        columns = ("states", "actions", "rewards")
+        np.savez(path, **{f"{k}.{c}": getattr(e, c) for k, e in enumerate(episodes) for c in columns})
+
+    with np.load(made_once(f"random-{env_id}-{n}-seed{seed}.npz", make)) as arrays:
+        return tuple(udrl.Episode(*(arrays[f"{k}.{c}"] for c in ("states", "actions", "rewards"))) for k in range(n))
 
 
 def random_buffer(env_id="CartPole-v0", n=60, seed=0):
@@ -80,10 +122,14 @@ def tiny(**changes):
     return udrl.Settings(**values)
 
 
+# Flags for a run of a few seconds on the command line (smaller than tiny's)
+TINY_FLAGS = ["--iterations", "2", "--episodes-per-iter", "3", "--warm-up", "8", "--eval-episodes", "3"]
+
+
 def run_main(*args):
     """The command line run in this process, as `python udrl.py ARGS` would run it but without
     starting an interpreter (a second each): its exit status, stdout and stderr. A traceback
-    would be an exception here, and fail the test. (run_cli starts the real program.)"""
+    would be an exception here, and fail the test."""
     out, err = io.StringIO(), io.StringIO()
     with contextlib.chdir(HERE), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
@@ -93,15 +139,115 @@ def run_main(*args):
     return subprocess.CompletedProcess(args, status, out.getvalue(), err.getvalue())
 
 
-def run_cli(*args, timeout=120, env=None):
-    return subprocess.run(
-        [sys.executable, str(UDRL_PY), *args],
-        capture_output=True,
-        encoding="utf-8",
-        timeout=timeout,
-        cwd=HERE,
-        env=env,
-    )
+# --- Made once per test run, for the tests that read them (see made_once) ------------------
+
+
+@pytest.fixture(scope="session")
+def trained_cartpole():
+    """rf after 30 iterations on CartPole-v0 (seed 3), with its 50-episode evaluation. Trained and evaluated once per
+    test run (see made_once), saved, and loaded by each process that needs it, which gives the same agent."""
+
+    def make(folder):
+        agent = udrl.train(udrl.Agent(udrl.Settings(env="CartPole-v0", iterations=30, eval_episodes=50, seed=3)))
+        returns = udrl.evaluate(agent, udrl.evaluation_command(agent), 50, seed=4)
+        folder.mkdir(exist_ok=True)  # from a make() that failed, maybe
+        udrl.save_agent(agent, folder / "agent.zip")
+        (folder / "returns.json").write_text(json.dumps(returns.tolist()), encoding="utf-8")
+
+    folder = made_once("trained_cartpole", make)
+    return udrl.load_agent(folder / "agent.zip"), np.array(json.loads(read(folder / "returns.json")))
+
+
+@pytest.fixture(scope="session")
+def trained():
+    """trained(**changes): udrl.train(udrl.Agent(tiny(**changes))), with the learners as udrl registers them, trained
+    once per test process for each settings; each test gets a copy of its own, to change as it likes."""
+    agents = {}
+
+    def agent(**changes) -> udrl.Agent:
+        settings = tiny(**changes)
+        if repr(settings) not in agents:
+            agents[repr(settings)] = udrl.train(udrl.Agent(settings))
+        return copy.deepcopy(agents[repr(settings)])
+
+    return agent
+
+
+# What a student registers, at run time, before a grid: a homework learner as a tuple, and a built-in name registered
+# again (knn as a 1-NN). The grid below runs them beside rf in worker processes, for three tests further on.
+WORKER_GRID = ["rf", "knn", "homework"]
+
+
+def register_homework_learners(monkeypatch) -> None:
+    from sklearn.neighbors import KNeighborsClassifier
+
+    monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))  # as the README registers one
+    monkeypatch.setitem(udrl.LEARNERS, "knn", (functools.partial(KNeighborsClassifier, n_neighbors=1), "1-NN"))
+
+
+@pytest.fixture(scope="session")
+def worker_grid() -> Path:
+    """The folder of a grid of WORKER_GRID on CartPole-v0, seeds 1 and 2, tiny(iterations=2), run by 2 worker
+    processes (jobs=2) with the homework learners registered. Run once per test run; a test that resumes it, copies it.
+    """
+
+    def make(out):
+        with pytest.MonkeyPatch.context() as monkeypatch:
+            register_homework_learners(monkeypatch)
+            udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], WORKER_GRID, [1, 2], out, jobs=2, quiet=True)
+
+    return made_once("worker_grid", make)
+
+
+EXPLAINED_RUN = ["--env", "CartPole-v0", *TINY_FLAGS, "--explain", "--rules", "1"]  # every file a run writes
+
+
+@pytest.fixture(scope="session")
+def explained_run() -> Path:
+    """The folder that `udrl.py EXPLAINED_RUN --out DIR` writes, run here once per test run; a test that adds to it
+    copies it."""
+
+    def make(out):
+        assert run_main(*EXPLAINED_RUN, "--out", str(out)).returncode == 0
+
+    return made_once("explained_run", make)
+
+
+@pytest.fixture(scope="session")
+def lab_grid_reference():
+    """LAB_GRID's folder as a grid run here writes it, one run at a time and uninterrupted: what a
+    grid on a cluster, or one killed and started again, must match. Run once per test run (see
+    made_once); a test asks for it at its end (request.getfixturevalue), when another test may
+    have run it already."""
+
+    def make(out):
+        assert run_main(*LAB_GRID, "--out", str(out), "--quiet").returncode == 0
+
+    return made_once("lab_grid_reference", make)
+
+
+# --- The slowest test first ----------------------------------------------------------------
+# Each parallel worker starts at the head of its share of the tests and, its share done, takes tests from the tail of
+# another's: started first, the longest test (the tutorial's smoke run) ends while the other worker still has tests.
+
+
+@TUTORIAL
+def test_the_tutorial_runs_top_to_bottom_with_a_quick_budget(monkeypatch):
+    import nbclient
+    import nbformat
+
+    monkeypatch.setenv("UDRL_TUTORIAL_QUICK", "1")  # the kernel inherits it: tiny budgets
+    notebook = nbformat.read(HERE / "tutorial.ipynb", as_version=4)
+    nbclient.NotebookClient(
+        notebook, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(HERE)}}
+    ).execute()
+    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    text = "".join(o.get("text", "") for o in outputs)
+    assert "f(s0, 2, 1), f(s0, 1, 1), f(s0, 1, 2), f(s1, -1, 1) = a1, a2, a1, a3" in text
+    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 9
+    assert sum("image/gif" in o.get("data", {}) for o in outputs) == 1  # watch it decide
+    assert [int(n) for n in re.findall(r"\(exercise (\d+): \w+\)", text)] == list(range(1, 11))  # every solution ran
 
 
 # --- 1. Settings -------------------------------------------------------------------------
@@ -299,7 +445,7 @@ def test_sampled_actions_follow_the_probabilities_and_map_columns_through_classe
 
 @pytest.mark.parametrize("name", list(udrl.LEARNERS))
 def test_every_learner_fits_on_a_udrl_table_and_acts_with_a_valid_action(name):
-    buffer = random_buffer("Acrobot-v1", n=20)
+    buffer = random_buffer("Acrobot-v1", n=40)
     settings = udrl.Settings(env="Acrobot-v1", learner=name, nn_steps=3)
     rng = np.random.default_rng(0)
     model = udrl.new_learner(name, 3, 0)
@@ -309,8 +455,8 @@ def test_every_learner_fits_on_a_udrl_table_and_acts_with_a_valid_action(name):
         model = udrl.fit_table(model, *udrl.training_table(buffer.episodes, settings.scales, rng))
     X, _ = udrl.training_table(buffer.episodes, settings.scales, rng)
     actions = udrl.greedy_actions(udrl.acting_policy(model), X)
-    assert actions.shape == (20,) and set(actions) <= {0, 1, 2}
-    assert model.predict_proba(X).sum(axis=1) == pytest.approx(np.ones(20))
+    assert actions.shape == (40,) and set(actions) <= {0, 1, 2}
+    assert model.predict_proba(X).sum(axis=1) == pytest.approx(np.ones(40))
 
 
 @pytest.mark.parametrize("name", ["gb", "rf", "knn"])
@@ -466,15 +612,16 @@ def strip_times(history):
 
 @pytest.mark.parametrize("name", ["rf", "nn"])
 def test_the_same_seed_gives_an_identical_curve_and_evaluation(name):
-    runs = [udrl.run_one(tiny(learner=name, seed=7), None, quiet=True) for _ in range(2)]
     agents = [udrl.train(udrl.Agent(tiny(learner=name, seed=7))) for _ in range(2)]
     assert strip_times(agents[0].history) == strip_times(agents[1].history)
-    assert runs[0]["eval_returns"] == runs[1]["eval_returns"]
+    seed = udrl.evaluation_seed(agents[0].settings)  # as run_one evaluates them
+    runs = [udrl.evaluate(agent, udrl.evaluation_command(agent), 5, seed).tolist() for agent in agents]
+    assert runs[0] == runs[1]
 
 
 @pytest.mark.parametrize("name", ["rf", "et", "adaboost", "adaboost-samme", "nn"])
-def test_acting_with_the_fitted_model_itself_gives_the_same_curve_as_the_faster_policy(name):
-    fast = udrl.train(udrl.Agent(tiny(learner=name)))
+def test_acting_with_the_fitted_model_itself_gives_the_same_curve_as_the_faster_policy(name, trained):
+    fast = trained(learner=name)
     itself = udrl.train(udrl.Agent(tiny(learner=name, acting="model")))
     assert type(fast.policy) is not type(fast.model) and itself.policy is itself.model
     assert strip_times(fast.history) == strip_times(itself.history)
@@ -507,8 +654,8 @@ def test_history_records_one_row_per_iteration_with_growing_step_counts():
     assert agent.env_steps == steps[-1]
 
 
-def test_each_exploratory_episode_gets_its_own_return_and_all_share_the_horizon():
-    agent = udrl.train(udrl.Agent(tiny(iterations=2)))
+def test_each_exploratory_episode_gets_its_own_return_and_all_share_the_horizon(trained):
+    agent = trained(iterations=2)
     assert len(agent.episode_commands) == 2 * 4  # iterations x episodes_per_iter
     for row, start in zip(agent.history, (0, 4), strict=True):
         d_r = [c[0] for c in agent.episode_commands[start : start + 4]]
@@ -582,8 +729,8 @@ def test_the_authors_selection_picks_the_pair_with_the_best_composite_score():
     assert udrl.authors_score([10.0, 10.0]) == pytest.approx(0.5 * 10 + 0.1 * 10 + 2)  # s = 0: median not negative
 
 
-def test_a_saved_agent_loads_and_evaluates_exactly_as_before(tmp_path):
-    agent = udrl.train(udrl.Agent(tiny()))
+def test_a_saved_agent_loads_and_evaluates_exactly_as_before(tmp_path, trained):
+    agent = trained()
     udrl.save_agent(agent, str(tmp_path / "agent.zip"))  # a path as a str or a Path
     loaded = udrl.load_agent(str(tmp_path / "agent.zip"))
     assert loaded.settings == agent.settings
@@ -601,11 +748,13 @@ def predict_only(name: str):
 
 @pytest.mark.parametrize("name", [*udrl.LEARNERS, "ridge", "linear-svc"])
 def test_every_learners_agent_is_data_and_loads_refit_to_exactly_its_saved_f_plays_sweeps_and_distils(
-    name, tmp_path, monkeypatch
+    name, tmp_path, monkeypatch, trained
 ):
     if name in ("ridge", "linear-svc"):
         monkeypatch.setitem(udrl.LEARNERS, name, (predict_only(name), "predict-only"))
-    agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=2)))
+        agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=2)))
+    else:
+        agent = trained(learner=name, iterations=2)
     udrl.save_agent(agent, tmp_path / "agent.zip")
     loaded = udrl.load_agent(tmp_path / "agent.zip")
     names = zipfile.ZipFile(tmp_path / "agent.zip").namelist()
@@ -630,8 +779,8 @@ def test_every_learners_agent_is_data_and_loads_refit_to_exactly_its_saved_f_pla
         assert udrl.merged_rules(trees[0]) == udrl.merged_rules(trees[1])
 
 
-def test_a_file_holds_no_pickle_and_is_read_without_one(tmp_path, monkeypatch):
-    udrl.save_agent(udrl.train(udrl.Agent(tiny(iterations=1))), tmp_path / "agent.zip")
+def test_a_file_holds_no_pickle_and_is_read_without_one(tmp_path, monkeypatch, trained):
+    udrl.save_agent(trained(iterations=1), tmp_path / "agent.zip")
     for name, data in members((tmp_path / "agent.zip").read_bytes()).items():
         if name.endswith(".npy"):
             assert np.load(io.BytesIO(data), allow_pickle=False).dtype.kind in "fiu"
@@ -669,17 +818,22 @@ def test_predict_only_learners_agents_complete_an_acrobot_grids_cross_evaluation
         assert [(row["env"], row["learner"]) for row in csv.DictReader(f)] == [("Acrobot-v1", "ridge")]
 
 
-def test_an_edited_copy_of_udrl_runs_itself_alone_in_its_folder_its_grid_workers_too(tmp_path):
+def test_an_edited_copy_of_udrl_runs_itself_alone_in_its_folder_its_grid_workers_too(tmp_path, monkeypatch):
+    import importlib.util
+
     source = read(UDRL_PY)
     edited = source.replace('iterations: int = setting(500, "', 'iterations: int = setting(2, "')
     assert edited != source
     (tmp_path / "udrl_mine.py").write_text(edited, encoding="utf-8")
+    spec = importlib.util.spec_from_file_location("udrl_mine", tmp_path / "udrl_mine.py")  # its help, read here
+    mine = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "udrl_mine", mine)
+    spec.loader.exec_module(mine)
+    assert "'500 training episodes' (default: 2)" in " ".join(mine.build_parser().format_help().split())
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    run = [sys.executable, "udrl_mine.py"]
-    helped = subprocess.run([*run, "--help"], capture_output=True, encoding="utf-8", cwd=tmp_path, env=env)
-    assert helped.returncode == 0 and "'500 training episodes' (default: 2)" in " ".join(helped.stdout.split())
     flags = ["--learner", "rf", "knn", *TINY_FLAGS[2:], "--jobs", "2", "--out", "grid", "--quiet"]
-    done = subprocess.run([*run, *flags], capture_output=True, encoding="utf-8", cwd=tmp_path, env=env, timeout=120)
+    run = [sys.executable, "udrl_mine.py", *flags]  # the program, run alone in its folder
+    done = subprocess.run(run, capture_output=True, encoding="utf-8", cwd=tmp_path, env=env, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     curves = sorted(tmp_path.glob("grid/CartPole-v0/*/seed42/curve.csv"))
     assert [len(read(p).splitlines()) for p in curves] == [3, 3]  # the copy's default: 2 iterations
@@ -721,8 +875,14 @@ def read_result(folder: Path) -> dict:
 
 @functools.cache
 def real_agent(learner: str, env: str = "CartPole-v0") -> bytes:
-    """A small agent.zip of this learner, as bytes: what the crafted files start from."""
-    return udrl.agent_bytes(udrl.train(udrl.Agent(tiny(learner=learner, env=env, iterations=2, max_steps=60))))
+    """A small agent.zip of this learner, as bytes: what the crafted files start from (made once per test run)."""
+
+    def make(path):
+        path.write_bytes(
+            udrl.agent_bytes(udrl.train(udrl.Agent(tiny(learner=learner, env=env, iterations=2, max_steps=60))))
+        )
+
+    return made_once(f"real-{learner}-{env}.zip", make).read_bytes()
 
 
 def members(zip_bytes: bytes) -> dict:
@@ -1089,18 +1249,13 @@ def test_the_grade_is_the_graders_seed_command_episodes_and_time_limit_not_the_f
         )
 
 
-FUZZ = r"""
-import faulthandler, io, random, sys, zipfile
-from pathlib import Path
-sys.path.insert(0, sys.argv[1])
-udrl = __import__(sys.argv[5])
-
-folder, cases, inside = Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-for real_path in sorted(folder.glob("real-*.zip")):
-    real, rng = real_path.read_bytes(), random.Random(real_path.name)
+def damaged_copies(real: bytes, seed: str, cases: int, inside: int):
+    """`cases` copies of the zip `real` damaged as a whole, then `inside` with one member damaged and zipped again,
+    drawn from random.Random(seed): a deterministic count of cases (the same every run), not as many as fit a time."""
+    rng = random.Random(seed)
     with zipfile.ZipFile(io.BytesIO(real)) as z:
         files = {name: z.read(name) for name in z.namelist()}
-    for case in range(cases + inside):  # cases of the zip itself, then `inside` of its members
+    for case in range(cases + inside):
         kind = case % 2 if case < cases else 2 + case % 2
         if kind == 0:  # the file cut short
             data = real[: rng.randrange(len(real))]
@@ -1121,36 +1276,27 @@ for real_path in sorted(folder.glob("real-*.zip")):
                 for n, d in files.items():
                     z.writestr(n, bytes(member) if n == name else d)
             data = packed.getvalue()
-        path = folder / "fuzzed.zip"
-        path.write_bytes(bytes(data))
-        faulthandler.dump_traceback_later(30, exit=True)  # a hang ends the process, with where it was
-        print(f"{real_path.name} case {case}", flush=True)
-        try:
-            agent = udrl.load_agent(path, quiet=True)
-        except udrl.UdrlError as e:
-            assert "\n" not in str(e) and "\x1b" not in str(e), str(e)
-            print("  refused", flush=True)
-        else:
-            udrl.evaluate(agent, (200.0, 200.0), 1, 0)  # what loaded, acts
-            print("  loaded", flush=True)
-        faulthandler.cancel_dump_traceback_later()
-print("done")
-"""
+        yield bytes(data)
 
 
 def test_a_few_hundred_damaged_copies_of_each_learners_file_end_in_a_refusal_or_a_working_agent(tmp_path):
+    outcomes, path = collections.Counter(), tmp_path / "fuzzed.zip"
     for learner in udrl.PAPER_LEARNERS:
-        (tmp_path / f"real-{learner}.zip").write_bytes(real_agent(learner))
-    script = tmp_path / "fuzz.py"
-    script.write_text(FUZZ, encoding="utf-8")
-    done = subprocess.run(
-        [sys.executable, str(script), str(UDRL_PY.parent), str(tmp_path), "40", "20", MODULE],
-        capture_output=True,
-        encoding="utf-8",
-    )
-    last = done.stdout.strip().splitlines()[-2:]
-    assert done.returncode == 0 and done.stdout.endswith("done\n"), (done.returncode, last, done.stderr[-2000:])
-    outcomes = collections.Counter(line.strip() for line in done.stdout.splitlines() if line.startswith("  "))
+        for case, data in enumerate(damaged_copies(real_agent(learner), f"real-{learner}.zip", 40, 20)):
+            path.write_bytes(data)
+            faulthandler.dump_traceback_later(30, exit=True)  # a hang ends the test process, with where it was
+            try:
+                agent = udrl.load_agent(path, quiet=True)
+            except udrl.UdrlError as e:
+                assert "\n" not in str(e) and "\x1b" not in str(e), (learner, case, str(e))
+                outcomes["refused"] += 1
+            except Exception as e:
+                raise AssertionError(f"{learner}'s damaged copy {case}: {type(e).__name__}, not a refusal") from e
+            else:
+                udrl.evaluate(agent, (200.0, 200.0), 1, 0)  # what loaded, acts
+                outcomes["loaded"] += 1
+            finally:
+                faulthandler.cancel_dump_traceback_later()
     assert outcomes["refused"] + outcomes["loaded"] == 6 * 60 and outcomes["refused"] > 6 * 40, outcomes
 
 
@@ -1205,32 +1351,14 @@ def test_collect_episodes_with_a_policy_needs_the_scales_by_name():
 
 
 def test_train_runs_with_one_thread_and_leaves_the_threads_as_they_were():
-    from threadpoolctl import threadpool_info
+    from threadpoolctl import threadpool_info, threadpool_limits
 
     seen = []
-    before = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
-    udrl.train(udrl.Agent(tiny(learner="nn")), progress=lambda agent: seen.append(threadpool_info()))
-    assert seen and all(i["num_threads"] == 1 for found in seen for i in found)  # BLAS and OpenMP, torch's too
-    assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
-
-
-@pytest.fixture(scope="session")
-def trained_cartpole(tmp_path_factory, worker_id):
-    """rf after 30 iterations on CartPole-v0 (seed 3), with its 50-episode evaluation. Trained once
-    per test run: with parallel workers (pytest-xdist) the first saves it in the run's shared
-    temporary folder and the others load it, which gives the same agent."""
-    settings = udrl.Settings(env="CartPole-v0", iterations=30, eval_episodes=50, seed=3)
-    if worker_id == "master":  # one process: no one to share with
-        agent = udrl.train(udrl.Agent(settings))
-    else:
-        shared = tmp_path_factory.getbasetemp().parent  # this run's, common to its workers
-        with FileLock(shared / "trained_cartpole.lock"):
-            if (shared / "trained_cartpole.zip").exists():
-                agent = udrl.load_agent(shared / "trained_cartpole.zip")
-            else:
-                agent = udrl.train(udrl.Agent(settings))
-                udrl.save_agent(agent, shared / "trained_cartpole.zip")
-    return agent, udrl.evaluate(agent, udrl.evaluation_command(agent), 50, seed=4)
+    with threadpool_limits(2):  # a test process has one (one_thread_per_process): two, to see them put back
+        before = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
+        udrl.train(udrl.Agent(tiny(learner="nn")), progress=lambda agent: seen.append(threadpool_info()))
+        assert seen and all(i["num_threads"] == 1 for found in seen for i in found)  # BLAS and OpenMP, torch's too
+        assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
 
 
 def test_rf_learns_cartpole_well_above_random_play(trained_cartpole):
@@ -1314,7 +1442,7 @@ def test_the_curves_moving_average_is_defined_from_the_first_iteration():
 
 @pytest.mark.parametrize("ensemble", [RandomForestClassifier, ExtraTreesClassifier, GradientBoostingClassifier])
 def test_path_importance_averaged_over_a_trees_training_samples_is_its_unnormalised_mdi(ensemble):
-    buffer = random_buffer("Acrobot-v1", n=60)
+    buffer = random_buffer("Acrobot-v1", n=40)
     X, y = udrl.training_table(buffer.episodes, (0.02, 0.02), np.random.default_rng(0))
     model = ensemble(n_estimators=20, random_state=0).fit(X, y)
     for k, tree in enumerate(udrl.ensemble_trees(model)):
@@ -1374,8 +1502,8 @@ def test_permutation_importance_credits_only_the_input_that_decides_the_action()
 
 
 @pytest.mark.parametrize("name", list(udrl.LEARNERS))
-def test_permutation_importance_gives_one_value_per_input_for_every_learner(name):
-    agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=2)))
+def test_permutation_importance_gives_one_value_per_input_for_every_learner(name, trained):
+    agent = trained(learner=name, iterations=2)
     mean, std = udrl.permutation_importances(agent, episodes=3, repeats=2)
     assert mean.shape == std.shape == (6,)
     assert np.all(np.isfinite(mean)) and np.all(std >= 0)
@@ -1506,8 +1634,8 @@ def test_the_rules_return_is_evaluate_of_the_tree_with_the_agents_command_and_co
 
 
 @pytest.mark.parametrize("name", ["nn", "knn", "gb"])
-def test_every_learner_can_be_distilled_it_needs_only_the_agents_actions(name):
-    agent = udrl.train(udrl.Agent(tiny(learner=name)))
+def test_every_learner_can_be_distilled_it_needs_only_the_agents_actions(name, trained):
+    agent = trained(learner=name)
     tree = udrl.distill(agent, depth=2, rounds=2, episodes_per_round=6)
     assert tree.get_depth() <= 2 and set(tree.classes_) <= {0, 1}
 
@@ -1554,8 +1682,8 @@ def test_the_chosen_depth_also_obeys_within_5_percent_of_the_agents_return_else_
     assert udrl.chosen_index(rows) == 1  # none obeys: of those that keep the return, the one nearest
 
 
-def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path):
-    udrl.save_agent(udrl.train(udrl.Agent(tiny())), tmp_path / "agent.zip")
+def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path, trained):
+    udrl.save_agent(trained(), tmp_path / "agent.zip")
     done = run_main("--load", str(tmp_path / "agent.zip"), "--rules", "2,1", "--out", str(tmp_path / "rules"))
     assert done.returncode == 0, done.stderr
     with open(tmp_path / "rules" / "rules.csv", newline="", encoding="utf-8") as f:
@@ -1572,8 +1700,6 @@ def test_load_with_rules_and_out_writes_the_rules_and_their_table(tmp_path):
 
 
 # --- 14. The command line ----------------------------------------------------------------
-
-TINY_FLAGS = ["--iterations", "2", "--episodes-per-iter", "3", "--warm-up", "8", "--eval-episodes", "3"]
 
 
 @pytest.mark.parametrize("name", list(udrl.LEARNERS))
@@ -1617,11 +1743,15 @@ def test_bad_input_gives_one_line_naming_the_problem_and_exit_status_2(case):
     assert message in done.stderr
 
 
-def test_the_program_itself_refuses_in_one_line_with_exit_status_2():
-    flags, message = BAD_INPUTS["unknown env"]  # the others run in-process (run_main), as main() does here
-    done = run_cli(*flags)
-    assert done.returncode == 2 and done.stdout == ""
-    assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr and message in done.stderr
+def test_the_program_itself_refuses_in_one_line_with_exit_status_2(monkeypatch, capsys):
+    flags, message = BAD_INPUTS["unknown env"]  # the others call main() (run_main); this one runs the file
+    monkeypatch.setattr(sys, "argv", [str(UDRL_PY), *flags])
+    monkeypatch.chdir(HERE)
+    with pytest.raises(SystemExit) as exited:  # as `python udrl.py FLAGS` runs it, in this interpreter
+        runpy.run_path(str(UDRL_PY), run_name="__main__")
+    out, err = capsys.readouterr()
+    assert exited.value.code == 2 and out == ""
+    assert err.count("\n") == 1 and "Traceback" not in err and message in err
 
 
 SETTINGS_MISTAKES = {
@@ -1823,10 +1953,10 @@ def comparable(path: Path):
 
 
 def test_without_fcntl_and_in_an_ascii_locale_as_on_windows_a_run_a_grid_and_summarize_write_what_they_write_here(
-    tmp_path,
+    tmp_path, explained_run
 ):
     def commands(out):  # a run with everything that writes text, a grid, its summary
-        run = ["--env", "CartPole-v0", *TINY_FLAGS, "--out", str(out / "run"), "--explain", "--rules", "1"]
+        run = [*EXPLAINED_RUN, "--out", str(out / "run")]
         grid = [*PORTABLE_GRID, "--jobs", "1", "--out", str(out / "grid")]  # one process: all of it without fcntl
         return run, grid, ["--summarize", str(out / "grid")]
 
@@ -1847,7 +1977,8 @@ def test_without_fcntl_and_in_an_ascii_locale_as_on_windows_a_run_a_grid_and_sum
         timeout=120,
     )
     assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
-    assert all(run_main(*args).returncode == 0 for args in commands(tmp_path / "here"))  # this interpreter, as it is
+    shutil.copytree(explained_run, tmp_path / "here" / "run")  # the run, in this interpreter as it is
+    assert all(run_main(*args).returncode == 0 for args in commands(tmp_path / "here")[1:])  # the grid, its summary
     written = {}
     for name in ("windows", "here"):
         files = [p for p in sorted((tmp_path / name).rglob("*")) if p.is_file() and p.name != ".lock"]  # holds nothing
@@ -1896,9 +2027,11 @@ def test_a_learner_without_probabilities_explains_and_distils_but_cannot_sample_
     )
 
 
-@parametrize_with_checks([udrl.TorchBehaviour(max_iter=20), udrl.SAMMERAdaBoost()])
+@parametrize_with_checks([udrl.TorchBehaviour(max_iter=20), udrl.SAMMERAdaBoost(n_estimators=10)])
 def test_udrls_own_classifiers_pass_scikit_learns_estimator_checks(estimator, check):
-    check(estimator)  # max_iter=20: enough for the checks' easy tables, in a few seconds in all
+    # enough for the checks' easy tables, in a few seconds in all: max_iter=20 (at 10 the network is 0.84 accurate on
+    # their blobs, just above the 0.83 they ask) and 10 stumps (as accurate there as 50, in a fifth of the time)
+    check(estimator)
 
 
 def test_the_network_learns_its_classes_from_y_unless_told_the_number_of_actions():
@@ -1911,8 +2044,8 @@ def test_the_network_learns_its_classes_from_y_unless_told_the_number_of_actions
     assert given.classes_.tolist() == [0, 1, 2] and given.predict_proba(X).shape == (6, 3)
 
 
-def test_a_single_decision_tree_gives_per_state_importance():
-    agent = udrl.train(udrl.Agent(tiny()))
+def test_a_single_decision_tree_gives_per_state_importance(trained):
+    agent = trained()
     X, y = udrl.training_table(agent.buffer.episodes, agent.settings.scales, np.random.default_rng(0))
     tree = DecisionTreeClassifier(random_state=0).fit(X, y)
     mean, std = udrl.path_importance(tree, X)
@@ -1923,8 +2056,6 @@ def test_a_single_decision_tree_gives_per_state_importance():
 
 
 def test_pip_install_installs_the_module_and_a_udrl_command_and_nothing_else(tmp_path):
-    import shutil
-
     source = tmp_path / "source"  # a copy: building writes build/ and *.egg-info beside the sources
     shutil.copytree(HERE, source, ignore=shutil.ignore_patterns(".venv*", ".git", "results", "*.ipynb", "__pycache__"))
     done = subprocess.run(
@@ -2025,29 +2156,38 @@ def test_help_names_every_flag_and_the_learners():
 # --- 13. The comparison grid -------------------------------------------------------------
 
 
-def test_the_grid_runs_every_combination_and_skips_runs_already_on_disk(tmp_path):
-    base = tiny(iterations=2)
-    udrl.run_grid(base, ["CartPole-v0"], ["rf", "knn"], [1, 2], tmp_path, jobs=2, quiet=True)
-    results = sorted(tmp_path.glob("*/*/seed*/result.json"))
-    assert [str(p.relative_to(tmp_path).parent) for p in results] == [
+def test_the_grid_runs_every_combination_and_skips_runs_already_on_disk(worker_grid, tmp_path, monkeypatch):
+    results = sorted(worker_grid.glob("*/*/seed*/result.json"))
+    assert [p.relative_to(worker_grid).parent.as_posix() for p in results] == [
+        "CartPole-v0/homework/seed1",
+        "CartPole-v0/homework/seed2",
         "CartPole-v0/knn/seed1",
         "CartPole-v0/knn/seed2",
         "CartPole-v0/rf/seed1",
         "CartPole-v0/rf/seed2",
     ]
     assert all((p.parent / name).exists() for p in results for name in ("agent.zip", "curve.csv", "commands.csv"))
-    assert not list(tmp_path.glob("*/*/cross.json"))  # CartPole: one command for every seed
-    kept = {p: p.stat().st_mtime_ns for p in results}
+    assert not list(worker_grid.glob("*/*/cross.json"))  # CartPole: one command for every seed
+    shutil.copytree(worker_grid, tmp_path, dirs_exist_ok=True)  # a copy to resume: others read the grid too
+    kept = {p: p.stat().st_mtime_ns for p in sorted(tmp_path.glob("*/*/seed*/result.json"))}
     (tmp_path / "CartPole-v0/rf/seed2/result.json").unlink()  # as if interrupted during that run
-    udrl.run_grid(base, ["CartPole-v0"], ["rf", "knn"], [1, 2], tmp_path, jobs=1, quiet=True)
+    register_homework_learners(monkeypatch)
+    udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], WORKER_GRID, [1, 2], tmp_path, jobs=1, quiet=True)
     again = {p: p.stat().st_mtime_ns for p in sorted(tmp_path.glob("*/*/seed*/result.json"))}
+    assert len(kept) == 6
     assert [p for p in again if again[p] != kept.get(p)] == [tmp_path / "CartPole-v0/rf/seed2/result.json"]
 
 
-def test_a_learner_registered_at_run_time_as_a_tuple_runs_in_the_grids_worker_processes(tmp_path, monkeypatch):
-    monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))  # as the README registers one
-    udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["homework"], [1, 2], tmp_path, jobs=2, quiet=True)
-    assert sorted(p.parent.name for p in tmp_path.glob("CartPole-v0/homework/seed*/result.json")) == ["seed1", "seed2"]
+def test_a_learner_registered_at_run_time_as_a_tuple_runs_in_the_grids_worker_processes(worker_grid, monkeypatch):
+    runs = sorted(worker_grid.glob("CartPole-v0/homework/seed*/result.json"))
+    assert [p.parent.name for p in runs] == ["seed1", "seed2"]
+    register_homework_learners(monkeypatch)
+    for run in runs:  # trained as registered, a HomeworkTree, for its two iterations
+        agent = udrl.load_agent(run.parent / "agent.zip")
+        assert type(agent.model) is HomeworkTree and len(agent.history) == 2
+    with open(worker_grid / "summary.csv", newline="", encoding="utf-8") as f:
+        rows = {row["learner"]: row for row in csv.DictReader(f)}
+    assert (rows["homework"]["env"], rows["homework"]["seeds"]) == ("CartPole-v0", "1 2")
 
 
 def test_a_homework_learners_cell_is_cross_evaluated_and_summarized_with_no_flag(tmp_path, monkeypatch):
@@ -2262,21 +2402,6 @@ LAB_GRID = ["--env", "Acrobot-v1", "--learner", "rf", "knn", "--seeds", "2", *TI
 LAB_GRID += ["--max-steps", "60"]
 
 
-@pytest.fixture(scope="session")
-def lab_grid_reference(tmp_path_factory, worker_id):
-    """LAB_GRID's folder as a grid run here writes it, one run at a time and uninterrupted: what a
-    grid on a cluster, or one killed and started again, must match. Run once per test run, in
-    the temporary folder its parallel workers share (as trained_cartpole is); a test asks for it
-    at its end (request.getfixturevalue), when another test may have run it already."""
-    shared = tmp_path_factory.getbasetemp()
-    shared = shared if worker_id == "master" else shared.parent
-    out = shared / "lab_grid_reference"
-    with FileLock(shared / "lab_grid_reference.lock"):
-        if not (out / "summary.md").exists():  # the grid's last file
-            assert run_main(*LAB_GRID, "--out", str(out), "--quiet").returncode == 0
-    return out
-
-
 def test_the_lab_path_runs_on_processes_started_outside_the_checkout_survives_a_killed_worker_and_resumes(
     tmp_path, request
 ):
@@ -2371,8 +2496,8 @@ def test_a_grid_needs_out_and_summarize_needs_runs(tmp_path):
 # --- What a homework meets: the tooling's edge cases -------------------------------------
 
 
-def test_load_with_rules_distils_with_the_evaluations_episodes_not_the_files(tmp_path):
-    udrl.save_agent(udrl.train(udrl.Agent(tiny(eval_episodes=5))), tmp_path / "agent.zip")
+def test_load_with_rules_distils_with_the_evaluations_episodes_not_the_files(tmp_path, trained):
+    udrl.save_agent(trained(eval_episodes=5), tmp_path / "agent.zip")
     done = run_main(
         "--load", str(tmp_path / "agent.zip"), "--eval-episodes", "3", "--rules", "1", "--out", str(tmp_path)
     )
@@ -2440,10 +2565,10 @@ def test_run_one_asked_to_explain_without_a_folder_says_so_before_training(monke
         udrl.run_one(tiny(), None, quiet=True, explained=True)
 
 
-def test_all_beside_other_learners_and_run_flags_beside_load_are_refused_in_one_line(tmp_path):
+def test_all_beside_other_learners_and_run_flags_beside_load_are_refused_in_one_line(tmp_path, trained):
     done = run_main("--learner", "all", "rf")
     assert done.returncode == 2 and "--learner all means the paper's six: give it alone" in done.stderr
-    udrl.save_agent(udrl.train(udrl.Agent(tiny())), tmp_path / "agent.zip")
+    udrl.save_agent(trained(), tmp_path / "agent.zip")
     done = run_main("--load", str(tmp_path / "agent.zip"), "--acting", "model", "--max-steps", "10")
     assert done.returncode == 2 and done.stderr.count("\n") == 1
     assert "--acting, --max-steps cannot change it" in done.stderr
@@ -2625,25 +2750,6 @@ def test_the_algorithms_sections_use_no_name_before_it_is_defined():
     assert ahead == []
 
 
-@TUTORIAL
-def test_the_tutorial_runs_top_to_bottom_with_a_quick_budget(monkeypatch):
-    import nbclient
-    import nbformat
-
-    monkeypatch.setenv("UDRL_TUTORIAL_QUICK", "1")  # the kernel inherits it: tiny budgets
-    notebook = nbformat.read(HERE / "tutorial.ipynb", as_version=4)
-    nbclient.NotebookClient(
-        notebook, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(HERE)}}
-    ).execute()
-    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
-    assert not [o for o in outputs if o.output_type == "error"]
-    text = "".join(o.get("text", "") for o in outputs)
-    assert "f(s0, 2, 1), f(s0, 1, 1), f(s0, 1, 2), f(s1, -1, 1) = a1, a2, a1, a3" in text
-    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 9
-    assert sum("image/gif" in o.get("data", {}) for o in outputs) == 1  # watch it decide
-    assert [int(n) for n in re.findall(r"\(exercise (\d+): \w+\)", text)] == list(range(1, 11))  # every solution ran
-
-
 # --- What a homework meets ---------------------------------------------------------------
 
 
@@ -2671,14 +2777,11 @@ def test_update_registers_each_learner_as_an_assignment_does(monkeypatch):
     assert isinstance(udrl.LEARNERS["stump"], udrl.Learner)
 
 
-def test_a_built_in_name_registered_again_is_what_every_grid_worker_trains(tmp_path, monkeypatch):
-    from sklearn.neighbors import KNeighborsClassifier
-
-    monkeypatch.setitem(udrl.LEARNERS, "knn", (functools.partial(KNeighborsClassifier, n_neighbors=1), "1-NN"))
-    udrl.run_grid(tiny(iterations=2), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=2, quiet=True)
+def test_a_built_in_name_registered_again_is_what_every_grid_worker_trains(worker_grid, monkeypatch):
+    register_homework_learners(monkeypatch)  # knn: a 1-NN
     for seed in (1, 2):
         alone = udrl.train(udrl.Agent(tiny(iterations=2, learner="knn", seed=seed)))  # the 1-NN, here
-        with open(tmp_path / f"CartPole-v0/knn/seed{seed}/curve.csv", newline="", encoding="utf-8") as f:
+        with open(worker_grid / f"CartPole-v0/knn/seed{seed}/curve.csv", newline="", encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
         assert [float(r["return_mean"]) for r in rows] == [r["return_mean"] for r in alone.history]
 
@@ -2699,16 +2802,16 @@ def test_the_suite_runs_against_a_renamed_copy_named_in_one_place_and_skips_the_
     assert done.returncode == 0 and "3 passed, 1 skipped" in done.stdout, done.stdout[-2000:]
 
 
-def test_a_second_run_into_the_same_out_leaves_none_of_the_first_runs_rules_or_importances(tmp_path):
-    first = run_main("--env", "CartPole-v0", *TINY_FLAGS, "--out", str(tmp_path), "--explain", "--rules", "1")
-    assert first.returncode == 0 and (tmp_path / "rules.txt").exists() and (tmp_path / "importance.csv").exists()
+def test_a_second_run_into_the_same_out_leaves_none_of_the_first_runs_rules_or_importances(tmp_path, explained_run):
+    shutil.copytree(explained_run, tmp_path, dirs_exist_ok=True)  # the first run's files
+    assert (tmp_path / "rules.txt").exists() and (tmp_path / "importance.csv").exists()
     assert run_main("--env", "CartPole-v0", *TINY_FLAGS, "--seed", "7", "--out", str(tmp_path)).returncode == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["agent.zip", "commands.csv", "curve.csv", "result.json"]
 
 
 @pytest.mark.parametrize("name", ["rf", "et", "adaboost", "adaboost-samme", "nn"])
-def test_the_fast_path_and_the_models_own_predict_proba_agree_on_nan_and_infinite_inputs(name):
-    agent = udrl.train(udrl.Agent(tiny(learner=name, iterations=1)))
+def test_the_fast_path_and_the_models_own_predict_proba_agree_on_nan_and_infinite_inputs(name, trained):
+    agent = trained(learner=name, iterations=1)
     X = np.random.default_rng(0).normal(size=(6, 6))
     X[0, 2], X[3, 5] = np.nan, np.inf
     fast = udrl.acting_policy(agent.model)
@@ -2723,13 +2826,14 @@ def test_the_fast_path_and_the_models_own_predict_proba_agree_on_nan_and_infinit
 
 
 def test_main_called_from_a_script_puts_its_threads_and_omp_num_threads_back(monkeypatch):
-    from threadpoolctl import threadpool_info
+    from threadpoolctl import threadpool_info, threadpool_limits
 
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    before = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
-    assert run_main("--env", "CartPole-v0", *TINY_FLAGS, "--quiet").returncode == 0
-    assert "OMP_NUM_THREADS" not in os.environ
-    assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # a script's, not a test process's (one_thread_per_process)
+    with threadpool_limits(2):
+        before = {i["filepath"]: i["num_threads"] for i in threadpool_info()}
+        assert run_main("--env", "CartPole-v0", *TINY_FLAGS, "--quiet").returncode == 0
+        assert "OMP_NUM_THREADS" not in os.environ
+        assert {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["filepath"] in before} == before
 
 
 def test_a_learner_no_worker_can_import_runs_its_grid_here_and_says_so_in_one_line(tmp_path, monkeypatch, capsys):
