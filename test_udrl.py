@@ -3264,25 +3264,9 @@ def test_the_students_copy_is_the_tutorial_without_its_solutions_each_exercise_w
         assert re.search(r"\(your working time, an estimate: about \d+ min; its solution ran in \w+\)", text)
         assert hint.startswith("**Hint.** ") and "hint" in tags(student["cells"][k + 1])
         assert student["cells"][k + 2]["cell_type"] == "code" and answer == ""
+    # up to its first exercise the students' copy is the tutorial, cell for cell, untagged: the tutorial's quick
+    # run (test_the_tutorial_runs_top_to_bottom_with_a_quick_budget) runs those very cells
     assert not [c for c in cells[: cells.index(next(c for c in cells if "exercise" in tags(c)))] if tags(c)]
-
-
-@TUTORIAL
-def test_the_students_copy_runs_up_to_its_first_exercise_with_a_quick_budget(tmp_path, monkeypatch):
-    import nbclient
-    import nbformat
-
-    pytest.importorskip("nbconvert", reason="the class extra: pip install '.[class]'")
-    _, student = students_copy(tmp_path)
-    first = next(k for k, c in enumerate(student["cells"]) if "exercise" in tags(c))
-    notebook = nbformat.reads(json.dumps({**student, "cells": student["cells"][:first]}), as_version=4)
-    monkeypatch.setenv("UDRL_TUTORIAL_QUICK", "1")
-    nbclient.NotebookClient(
-        notebook, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(HERE)}}
-    ).execute()
-    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
-    assert not [o for o in outputs if o.output_type == "error"]
-    assert sum("image/gif" in o.get("data", {}) for o in outputs) == 1  # the lesson ran to its last section
 
 
 def test_the_hosted_start_does_nothing_in_a_checkout_and_says_in_one_line_what_a_hosted_notebook_needs(
