@@ -3176,7 +3176,10 @@ def test_a_run_or_load_into_an_out_another_run_is_writing_is_one_line_and_a_kill
     assert run_main(*run, "--out", str(out)).returncode == 0
     first = {p.name: p.read_bytes() for p in out.iterdir()}  # the first run's files, as it wrote them
     holder = subprocess.Popen(  # the first run, still writing: it holds out's lock
-        [sys.executable, "-c", HOLD_LOCK, str(out / ".lock")], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", HOLD_LOCK, str(out / ".lock")],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        encoding="utf-8",
     )
     try:
         assert holder.stdout.readline() == "held\n"
