@@ -1922,7 +1922,8 @@ def run_lock(folder: Path):
     """One run at a time writes in `folder`: the block is given True while it holds folder/.lock (removed, then
     released, as the block ends), or False, holding nothing, if another process holds it. The system's lock (flock;
     LockFileEx on Windows) ends with its process: a killed run's file blocks no one. A run that opened the file just
-    before it was removed finds it gone, and tries again, except where that cannot be seen (NFS; Windows: see below)."""
+    before it was removed finds it gone, and tries again, except where that cannot be seen (NFS; on Windows filelock
+    removes the file only after releasing it: two runs starting at that instant could both hold one)."""
     lock = FileLock(folder / ".lock")
     try:
         lock.acquire(timeout=0)
