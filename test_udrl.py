@@ -1712,7 +1712,7 @@ def test_the_command_line_trains_writes_its_files_and_loads_them_for_each_learne
     assert result["settings"]["iterations"] == 2
     for key in ("fit_seconds", "act_seconds", "env_seconds", "eval_seconds", "total_seconds", "env_steps"):
         assert result[key] > 0
-    assert result["machine"] == udrl.machine()  # what decides the vector kernels
+    assert result["machine"] == udrl.machine(network=name == "nn")  # what decides the vector kernels (torch: nn's)
     lines = (tmp_path / "curve.csv").read_text(encoding="utf-8").splitlines()
     assert lines[0] == ",".join(udrl.CURVE_COLUMNS) and len(lines) == 3
     loaded = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2", "--eval-command", "-50", "60")
@@ -2292,17 +2292,20 @@ def test_a_run_records_its_machine_and_summaries_warn_in_one_line_when_machines_
     assert "X86_V2" in recorded["numpy_simd"] or not recorded["numpy_simd"][0].startswith("X86")
     assert recorded["torch_cpu"] in ("DEFAULT", "AVX2", "AVX512", "ZVECTOR", "VSX", "SVE256")
     assert recorded["blas"] and recorded["blas"][0].startswith("openblas")
+    assert udrl.machine(network=False) == recorded | dict(torch_cpu=None)  # a run that never calls torch
     avx2 = dict(numpy_simd=["X86_V2", "X86_V3"], torch_cpu="AVX2", blas=["openblas Haswell"])
     avx512 = dict(numpy_simd=["X86_V2", "X86_V3", "X86_V4"], torch_cpu="AVX512", blas=["openblas SkylakeX"])
     for seed, machine in ((1, avx2), (2, avx2), (3, None)):  # None: a run from before machines were recorded
         fake_run(tmp_path, "CartPole-v0", "nn", seed, [200.0], machine=machine)
+    fake_run(tmp_path, "CartPole-v0", "rf", 1, [200.0], machine=avx2 | dict(torch_cpu=None))  # rf: no torch
     udrl.summarize(tmp_path)
     assert capsys.readouterr().err == ""  # one kind of machine
     fake_run(tmp_path, "CartPole-v0", "nn", 4, [200.0], machine=avx512)
     udrl.summarize(tmp_path)
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "mixes machines that dispatch differently" in err
-    assert "X86_V2 X86_V3 | AVX2 | openblas Haswell: 2 runs" in err and "AVX512 | openblas SkylakeX: 1 run)" in err
+    assert "X86_V2 X86_V3 | AVX2 | openblas Haswell: 2 runs" in err and "AVX512 | openblas SkylakeX: 1 run;" in err
+    assert "X86_V2 X86_V3 | openblas Haswell: 1 run)" in err  # the rf run, without torch
 
 
 def test_the_authors_statistic_is_the_median_of_seed_means_without_a_cross_evaluation(tmp_path):

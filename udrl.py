@@ -1846,21 +1846,23 @@ def library_versions() -> dict:
     return {"python": platform.python_version(), **found}
 
 
-def machine() -> dict:
+def machine(network: bool = True) -> dict:
     """What decides the vector kernels a run's numbers rest on (public APIs): numpy's SIMD extensions (baseline, found),
-    torch's CPU capability, each BLAS and its core type; nn, gb and adaboost runs can differ where these do (README)."""
+    torch's CPU capability, each BLAS and its core type; nn, gb and adaboost runs can differ where these do (README).
+    torch's only for a network (network=True): no other learner calls it, and importing it costs each process seconds;
+    None for the others, and where PyTorch is not installed."""
     simd, torch_cpu = np.show_config(mode="dicts")["SIMD Extensions"], None
     with contextlib.suppress(UdrlError):  # no PyTorch here: None
-        torch_cpu = imported_torch().backends.cpu.get_cpu_capability()
+        torch_cpu = imported_torch().backends.cpu.get_cpu_capability() if network else None
     libraries = [i for i in threadpool_info() if i["user_api"] == "blas"]
     blas = [f"{i['internal_api']} {i.get('architecture') or ''}".strip() for i in libraries]
     return {"numpy_simd": [*simd.get("baseline", []), *simd.get("found", [])], "torch_cpu": torch_cpu, "blas": blas}
 
 
-def dispatch(result: dict) -> str | None:
-    """A run's machine as one string ('X86_V2 X86_V3 | AVX2 | openblas Haswell'), None if not recorded."""
-    m = result.get("machine")
-    return None if m is None else f"{' '.join(m['numpy_simd'])} | {m['torch_cpu']} | {', '.join(m['blas'])}"
+def dispatch(m: dict) -> str:
+    """A run's machine (its result's "machine") as one string: 'X86_V2 X86_V3 | AVX2 | openblas Haswell', without the
+    middle part, torch's, where the run did not call torch."""
+    return " | ".join([" ".join(m["numpy_simd"]), *[m["torch_cpu"]] * bool(m["torch_cpu"]), ", ".join(m["blas"])])
 
 
 def limit_threads() -> contextlib.ExitStack:
@@ -1984,7 +1986,7 @@ def run_one(settings: Settings, out, quiet: bool, save_model=True, explained=Fal
     result.update(env_steps=agent.env_steps, **seconds)
     now = time.perf_counter()
     result.update(eval_seconds=now - start - train_seconds, train_seconds=train_seconds, total_seconds=now - start)
-    result.update(versions=library_versions(), machine=machine())
+    result.update(versions=library_versions(), machine=machine(network=isinstance(agent.model, TorchBehaviour)))
     if not quiet:
         print(report(result), flush=True)  # before the files: a full disk still shows what the run found
     if out is not None:
@@ -2362,9 +2364,11 @@ def summarize(out: Path, quiet: bool = False) -> None:
     """The summaries from the runs on disk (stored_runs): summary.csv (summary_row), summary.md (summary_table), and per
     environment <env>.csv and <env>.png: each learner's training return per iteration, mean and std over seeds."""
     runs = stored_runs(out, quiet)
-    machines = collections.Counter(dispatch(r) for found in runs.values() for r, _ in found)
-    machines.pop(None, None)  # runs made before machines were recorded
-    if len(machines) > 1 and not quiet:
+    recorded = [r["machine"] for found in runs.values() for r, _ in found if r.get("machine")]  # none: older runs
+    numpy_blas = {dispatch(m | dict(torch_cpu=None)) for m in recorded}
+    torch_cpus = {m["torch_cpu"] for m in recorded} - {None}  # None: a run that never called torch
+    if (len(numpy_blas) > 1 or len(torch_cpus) > 1) and not quiet:
+        machines = collections.Counter(dispatch(m) for m in recorded)
         kinds = "; ".join(f"{kind}: {n} run{'s' * (n > 1)}" for kind, n in machines.most_common())
         note = f"note: {out} mixes machines that dispatch differently ({kinds}): nn, gb, adaboost may differ"
         print(note, file=sys.stderr)
