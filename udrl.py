@@ -1325,13 +1325,25 @@ def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 
     from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.figure import Figure  # no pyplot: nothing shown, no backend switched
 
+    class EveryFrame(gym.Wrapper):  # renders the state at reset and after every `every`-th step, and only those
+        def reset(self, **kwargs):
+            found, self.t, self.frames = self.env.reset(**kwargs), 0, []
+            self.frames.append(self.env.render())
+            return found
+
+        def step(self, action):
+            found, self.t = self.env.step(action), self.t + 1
+            if self.t % every == 0:
+                self.frames.append(self.env.render())
+            return found
+
     s, command = agent.settings, evaluation_command(agent)
-    env = gym.wrappers.RenderCollection(make_env(s.env, s.max_steps, render_mode="rgb_array"))
+    env = EveryFrame(make_env(s.env, s.max_steps, render_mode="rgb_array"))
     limit = env.spec.max_episode_steps
     rng = np.random.default_rng(seed)
     env.action_space.seed(int(rng.integers(2**31)))  # as make_envs seeds it
     (episode,), _ = collect_episodes([env], agent.policy, one_command(command, 1), 0.0, rng, scales=s.scales)
-    frames, X, rules = np.array(env.render()), episode_inputs(episode, command, UNSCALED), merged_rules(tree)
+    frames, X, rules = np.array(env.frames), episode_inputs(episode, command, UNSCALED), merged_rules(tree)
     drawn = np.flatnonzero((frames != frames[0, 0, 0]).any(axis=(0, 2, 3)))  # the rows not all background
     frames = frames[:, max(drawn[0] - 40, 0) : drawn[-1] + 40] if len(drawn) else frames
     names, actions = feature_names(s.env, X.shape[1] - 2), action_names(s.env, env.action_space.n)
@@ -1357,7 +1369,7 @@ def watch_it_decide(agent: Agent, tree, path: Path, seed: int = 0, every: int = 
     fig.text(0.5, 1 - 0.06 / height, title, ha="center", va="top", fontsize=12)
     image = ax.imshow(frames[0], interpolation="nearest")
     text = fig.text(0.02, (bottom - 0.08) / height, "", va="top", fontsize=12, family="monospace")
-    draw = lambda k: (image.set_data(frames[k * every]), text.set_text(captions[k]))  # noqa: E731
+    draw = lambda k: (image.set_data(frames[k]), text.set_text(captions[k]))  # noqa: E731
     with tempfile.TemporaryDirectory() as folder:  # matplotlib's writer takes a name: then write_files, as for all
         FuncAnimation(fig, draw, frames=len(captions)).save(Path(folder, "watch.gif"), writer=PillowWriter(fps=8))
         write_files({Path(path): Path(folder, "watch.gif").read_bytes()})
