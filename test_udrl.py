@@ -2433,14 +2433,14 @@ def test_the_lab_path_runs_on_processes_started_outside_the_checkout_survives_a_
 def test_a_cluster_that_cannot_run_the_grid_is_one_line_within_a_bounded_time(tmp_path, monkeypatch):
     from distributed import LocalCluster
 
-    monkeypatch.setattr(udrl, "CLUSTER_TIMEOUT", 2)
+    monkeypatch.setattr(udrl, "CLUSTER_TIMEOUT", 0.5)
     with LocalCluster(n_workers=0, processes=False, dashboard_address=":0") as cluster:  # no worker at all
-        # it returns (measured: after about 2 s, CLUSTER_TIMEOUT) where it used to wait forever
+        # it returns (measured: after about half a second, CLUSTER_TIMEOUT) where it used to wait forever
         done = run_main(
             "--env", "CartPole-v0", "--seeds", "2", "--out", str(tmp_path), "--scheduler", cluster.scheduler_address
         )
     assert done.returncode == 2 and done.stderr.count("\n") == 1
-    assert f"--scheduler: no worker joined the cluster at {cluster.scheduler_address} within 2 s" in done.stderr
+    assert f"--scheduler: no worker joined the cluster at {cluster.scheduler_address} within 0.5 s" in done.stderr
 
 
 def test_a_grid_killed_outright_then_started_again_finishes_as_an_uninterrupted_one(tmp_path, request):
@@ -2483,7 +2483,7 @@ def test_a_full_disk_is_one_line_naming_the_file_and_leaves_the_earlier_run_as_i
 
 
 def test_a_scheduler_that_does_not_answer_is_one_line(tmp_path, monkeypatch):
-    monkeypatch.setattr(udrl, "CLUSTER_TIMEOUT", 2)  # it tries for 10 s at the most: for the test, 2
+    monkeypatch.setattr(udrl, "CLUSTER_TIMEOUT", 0.5)  # it tries for 10 s at the most: for the test, half a second
     done = run_main("--env", "CartPole-v0", "--seeds", "2", "--out", str(tmp_path), "--scheduler", "tcp://127.0.0.1:9")
     assert done.returncode == 2 and done.stderr.count("\n") == 1
     assert "--scheduler: no Dask scheduler answers at 'tcp://127.0.0.1:9'" in done.stderr
