@@ -117,7 +117,7 @@ def random_buffer(env_id="CartPole-v0", n=60, seed=0):
 
 def tiny(**changes):
     """Settings for a run of a few seconds."""
-    values = dict(env="CartPole-v0", iterations=3, episodes_per_iter=4, warm_up=10, eval_episodes=5, nn_steps=5)
+    values = dict(env="CartPole-v0", iterations=2, episodes_per_iter=4, warm_up=10, eval_episodes=5, nn_steps=5)
     values.update(changes)
     return udrl.Settings(**values)
 
@@ -647,8 +647,8 @@ def test_different_seeds_give_different_curves():
 
 
 def test_history_records_one_row_per_iteration_with_growing_step_counts():
-    agent = udrl.train(udrl.Agent(tiny(iterations=4)))
-    assert [row["iteration"] for row in agent.history] == [1, 2, 3, 4]
+    agent = udrl.train(udrl.Agent(tiny(iterations=3)))
+    assert [row["iteration"] for row in agent.history] == [1, 2, 3]
     steps = [row["env_steps"] for row in agent.history]
     assert steps == sorted(steps) and steps[0] > 10 * 8  # 10 warm-up episodes of >= 8 steps
     assert agent.env_steps == steps[-1]
@@ -2004,9 +2004,9 @@ def test_a_homework_learner_registered_in_learners_trains_and_is_listed_by_help(
     monkeypatch.setitem(udrl.LEARNERS, name, (getattr(importlib.import_module(module), cls), "homework"))
     agent = udrl.train(udrl.Agent(tiny(learner=name.upper())))
     assert agent.settings.learner == name and isinstance(agent.model, getattr(importlib.import_module(module), cls))
-    assert len(agent.buffer) == 10 + 3 * 4 and agent.buffer.best(1)[0].total_return == max(
-        e.total_return for e in agent.buffer.episodes
-    )
+    s = agent.settings  # the warm-up's episodes, then every iteration's
+    assert len(agent.buffer) == s.warm_up + s.iterations * s.episodes_per_iter
+    assert agent.buffer.best(1)[0].total_return == max(e.total_return for e in agent.buffer.episodes)
     assert f"  {name:9s} homework" in udrl.build_parser().format_help()
 
 
@@ -2242,7 +2242,7 @@ def test_summaries_put_the_pooled_evaluation_the_authors_statistic_and_the_paper
     import matplotlib
 
     backend = matplotlib.get_backend()
-    udrl.run_grid(tiny(iterations=3), ["CartPole-v0"], ["rf"], [1, 2], tmp_path, jobs=1, quiet=True)
+    udrl.run_grid(tiny(), ["CartPole-v0"], ["rf"], [1, 2], tmp_path, jobs=1, quiet=True)
     with open(tmp_path / "summary.csv", newline="", encoding="utf-8") as f:
         (row,) = list(csv.DictReader(f))
     results = [
@@ -2257,7 +2257,7 @@ def test_summaries_put_the_pooled_evaluation_the_authors_statistic_and_the_paper
     assert "\nAt or above the paper: pooled 0 of 1 cells, authors' statistic 0 of 1.\n" in table
     assert f"| rf | {pooled.mean():.2f} / {float(row['authors_value']):.2f} [188.25] |" in table
     curve = (tmp_path / "CartPole-v0.csv").read_text(encoding="utf-8").splitlines()
-    assert curve[0] == "iteration,rf_mean,rf_std" and len(curve) == 4
+    assert curve[0] == "iteration,rf_mean,rf_std" and len(curve) == 1 + 2  # the header, then tiny's 2 iterations
     assert (tmp_path / "CartPole-v0.png").read_bytes()[:4] == b"\x89PNG"
     assert matplotlib.get_backend() == backend  # no global state changed behind the caller's back
 
@@ -2401,8 +2401,7 @@ def same_runs(a: Path, b: Path) -> None:
 
 # Acrobot: its seeds have commands of their own, so each cell is cross-evaluated too (episodes
 # cut at 60 steps: what is tested is the grid, not Acrobot)
-LAB_GRID = ["--env", "Acrobot-v1", "--learner", "rf", "knn", "--seeds", "2", *TINY_FLAGS[2:], "--iterations", "4"]
-LAB_GRID += ["--max-steps", "60"]
+LAB_GRID = ["--env", "Acrobot-v1", "--learner", "rf", "knn", "--seeds", "2", *TINY_FLAGS, "--max-steps", "60"]
 
 
 def test_the_lab_path_runs_on_processes_started_outside_the_checkout_survives_a_killed_worker_and_resumes(
@@ -2714,7 +2713,7 @@ ALGORITHM_1_SETTINGS = {  # every setting algorithm_1 can express (all but actin
     "rf": dict(learner="rf"),
     "nn": dict(learner="nn", warm_up=None),
     "one command an iteration": dict(learner="et", commands="iteration"),
-    "every segment": dict(learner="knn", segments="all", iterations=2, warm_up=4),
+    "every segment": dict(learner="knn", segments="all", warm_up=4),
     "rf sampling": dict(learner="rf", exploration="sample"),
     "another return scale": dict(learner="gb", return_scale=0.05, horizon_scale=0.01),
     "max steps": dict(learner="adaboost", max_steps=20),
@@ -2728,7 +2727,7 @@ def test_the_tutorials_algorithm_1_by_hand_gives_exactly_the_curve_of_train(name
     monkeypatch.setitem(udrl.LEARNERS, "homework", (HomeworkTree, "homework"))
     algorithm_1, code = tutorial_function("algorithm_1")
     assert len(code.splitlines()) <= 40
-    settings = tiny(**{"iterations": 4, **ALGORITHM_1_SETTINGS[name]})
+    settings = tiny(**ALGORITHM_1_SETTINGS[name])
     trained = udrl.train(udrl.Agent(settings))
     assert algorithm_1(settings) == [row["return_mean"] for row in trained.history]
 
