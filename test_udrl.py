@@ -1546,9 +1546,9 @@ def balance(X):
 
 def test_a_hand_written_controller_distilled_at_depth_2_takes_its_actions_and_matches_its_return():
     agent = hand_written_agent(balance)
-    (row,), (tree,) = udrl.rules_table(agent, [2], episodes=20)
+    (row,), (tree,) = udrl.rules_table(agent, [2], episodes=10, rounds=2, episodes_per_round=5)
     assert isinstance(tree, DecisionTreeClassifier) and tree.max_depth == 2 and tree.get_depth() <= 2
-    # measured: agreement 1.0 on both, 195.95 for the controller and for its tree
+    # measured: agreement 0.998 and 0.9975, 199.4 for the controller and 199.2 for its tree
     assert row["agreement_on_rules_states"] >= 0.99 and row["agreement_on_agent_states"] >= 0.99
     assert abs(row["return_mean"] - row["agent_return_mean"]) <= 0.02 * row["agent_return_mean"]
     assert row["agent_return_mean"] > 150
@@ -1620,7 +1620,7 @@ def test_the_rules_return_is_evaluate_of_the_tree_with_the_agents_command_and_co
     trained_cartpole,
 ):
     agent, _ = trained_cartpole
-    (row,), (tree,) = udrl.rules_table(agent, [3], episodes=10)
+    (row,), (tree,) = udrl.rules_table(agent, [3], episodes=10, rounds=2, episodes_per_round=5)  # any tree will do
     rules = udrl.rules_agent(tree, agent)
     command = udrl.evaluation_command(agent)
     assert row["return_mean"] == round(float(udrl.evaluate(rules, command, 10, agent.settings.seed + 1).mean()), 2)
