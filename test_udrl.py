@@ -128,14 +128,12 @@ TINY_FLAGS = ["--iterations", "2", "--episodes-per-iter", "3", "--warm-up", "8",
 
 def run_main(*args):
     """The command line run in this process, as `python udrl.py ARGS` would run it but without
-    starting an interpreter (a second each): its exit status, stdout and stderr. A traceback
-    would be an exception here, and fail the test."""
+    starting an interpreter (a second each): its exit status, stdout and stderr. A traceback, or
+    a usage mistake that ends in SystemExit instead of main's status, would be an exception here
+    and fail the test."""
     out, err = io.StringIO(), io.StringIO()
     with contextlib.chdir(HERE), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            status = udrl.main(list(args))
-        except SystemExit as e:  # argparse: a usage mistake, or --help
-            status = e.code
+        status = udrl.main(list(args))
     return subprocess.CompletedProcess(args, status, out.getvalue(), err.getvalue())
 
 
@@ -1341,13 +1339,18 @@ def test_a_learner_registered_as_a_tuple_is_a_learner_wherever_it_is_read(monkey
     assert udrl.LEARNERS["tree"].incremental is False and udrl.LEARNERS["tree"].defaults is None
 
 
-def test_collect_episodes_with_a_policy_needs_the_scales_by_name():
+def test_collect_episodes_with_a_policy_needs_its_commands_and_the_scales_by_name():
     rng = np.random.default_rng(0)
     forest = RandomForestClassifier(n_estimators=3, random_state=0).fit(np.zeros((4, 6)), [0, 1, 0, 1])
-    with pytest.raises(TypeError, match="give scales="):
-        udrl.collect_episodes(udrl.make_envs("CartPole-v0", 1, rng), forest, udrl.one_command((1.0, 1.0), 1), 0.0, rng)
+    envs, scales = udrl.make_envs("CartPole-v0", 3, rng), (0.02, 0.02)
+    with pytest.raises(TypeError, match=r"f acts on commands, with scales=\(return_scale, horizon_scale\): give both"):
+        udrl.collect_episodes(envs, forest, udrl.one_command((1.0, 1.0), 3), 0.0, rng)
+    with pytest.raises(TypeError, match="give both"):  # f acts on no command of its own (it used to get 0 and 1)
+        udrl.collect_episodes(envs, forest, None, 0.0, rng, scales=scales)
     with pytest.raises(TypeError):  # not by position
-        udrl.collect_episodes([], forest, None, 0.0, rng, (0.02, 0.02))
+        udrl.collect_episodes([], forest, None, 0.0, rng, scales)
+    with pytest.raises(ValueError, match=r"commands must be \(d_r, d_h\), two arrays of 3 values .+, got \(3, 2\)"):
+        udrl.collect_episodes(envs, forest, [(500.0, 500.0)] * 3, 0.0, rng, scales=scales)  # a pair per episode
 
 
 def test_train_runs_with_one_thread_and_leaves_the_threads_as_they_were():
@@ -1781,6 +1784,7 @@ def test_settings_resolve_learner_aliases_and_case():
     assert udrl.resolved(udrl.Settings(learner="RF")).learner == "rf"
 
 
+AGENT = HERE / "results" / "agents" / "CartPole-v0-rf-seed42" / "agent.zip"  # a committed agent
 CLI_MISTAKES = {
     "negative seed": (["--seed", "-3"], "--seed must be a whole number, 0 or more, got -3"),
     "non-finite command": (["--eval-command", "nan", "inf"], "--eval-command must be two finite numbers"),
@@ -1797,6 +1801,9 @@ CLI_MISTAKES = {
     "rules half a depth": (["--rules", "1,2.5"], "got '1,2.5'"),
     "jobs for one run": (["--jobs", "2"], "--jobs runs a grid's runs side by side: give --seeds N"),
     "rules, quiet, no out": (["--rules", "2", "--quiet"], "--rules with --quiet prints no rules: give --out DIR"),
+    "a flag that does not exist": (["--bogus", "3"], "unrecognized arguments: --bogus 3 (see --help)"),
+    "a negative file limit": (["--load", str(AGENT), "--max-agent-mb", "-1"], "--max-agent-mb: expected a positive"),
+    "a file limit not a number": (["--load", str(AGENT), "--max-agent-mb", "nan"], "positive number of MB, got nan"),
 }
 
 
@@ -1915,6 +1922,24 @@ def test_a_resumed_grid_redoes_a_corrupt_run_and_refuses_other_settings(tmp_path
         udrl.run_grid(tiny(iterations=3), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
 
 
+def test_a_grade_is_not_written_over_a_training_run_and_one_found_in_a_grid_is_taken_as_missing(tmp_path):
+    udrl.run_grid(tiny(), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
+    run = tmp_path / "CartPole-v0" / "knn" / "seed2"
+    trained = json.loads(read(run / "result.json"))
+    done = run_main("--load", str(run / "agent.zip"), "--eval-episodes", "2", "--explain", "--out", str(run))
+    said = f"udrl.py: error: --out {run} holds a training run (its result.json): give the grade another folder\n"
+    assert done.returncode == 2 and done.stderr == said and read_result(run) == trained
+    graded = run_main("--load", str(run / "agent.zip"), "--eval-episodes", "2", "--out", str(tmp_path / "grade"))
+    shutil.copy(tmp_path / "grade" / "result.json", run / "result.json")  # a grade there all the same (by hand)
+    summarized = run_main("--summarize", str(tmp_path))
+    note = f"note: {run / 'result.json'} is not a training run's (it has no settings: a --load's?): taken as missing"
+    assert graded.returncode == summarized.returncode == 0 and summarized.stderr.startswith(note)
+    with open(tmp_path / "summary.csv", newline="", encoding="utf-8") as f:
+        assert [row["seeds"] for row in csv.DictReader(f)] == ["1"]  # the summaries leave it out
+    udrl.run_grid(tiny(), ["CartPole-v0"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)  # a resumed grid runs it
+    assert read_result(run)["eval_returns"] == trained["eval_returns"] and "settings" in read_result(run)
+
+
 def test_files_are_written_to_a_temporary_name_then_renamed_and_no_stale_agent_is_left(tmp_path, monkeypatch):
     renamed, real_replace = [], os.replace
     monkeypatch.setattr(os, "replace", lambda a, b: renamed.append((Path(a).name, Path(b).name)) or real_replace(a, b))
@@ -2008,6 +2033,22 @@ def test_a_homework_learner_registered_in_learners_trains_and_is_listed_by_help(
     assert len(agent.buffer) == s.warm_up + s.iterations * s.episodes_per_iter
     assert agent.buffer.best(1)[0].total_return == max(e.total_return for e in agent.buffer.episodes)
     assert f"  {name:9s} homework" in udrl.build_parser().format_help()
+
+
+def test_a_classifier_registered_itself_or_a_regressor_is_one_line_and_a_name_in_capitals_is_found(monkeypatch):
+    from sklearn.tree import DecisionTreeRegressor
+
+    with pytest.raises(udrl.UdrlError, match=r"give what makes a fresh classifier \(a class, or functools.partial"):
+        udrl.LEARNERS["tree"] = (DecisionTreeClassifier(max_depth=4), "a tree, made once: not a maker")
+    assert "tree" not in udrl.LEARNERS
+    monkeypatch.setitem(udrl.LEARNERS, "MyTree", (functools.partial(DecisionTreeClassifier, max_depth=4), "mine"))
+    assert udrl.learner_name("mytree") == udrl.learner_name("MYTREE") == "MyTree"
+    agent = udrl.train(udrl.Agent(tiny(learner="MyTree")))
+    assert agent.settings.learner == "MyTree" and agent.model.max_depth == 4
+    monkeypatch.setitem(udrl.LEARNERS, "regression", (DecisionTreeRegressor, "a regressor, by mistake"))
+    done = run_main("--learner", "regression", *TINY_FLAGS)
+    said = "udrl.py: error: learner 'regression' is a regressor (DecisionTreeRegressor): f picks actions: a classifier"
+    assert done.returncode == 2 and done.stderr == said + "\n"
 
 
 @pytest.mark.parametrize("name", ["ridge", "linear-svm"])
@@ -2266,7 +2307,7 @@ def fake_run(out, env, learner, seed, returns, command=(200.0, 200.0), machine=N
     run = out / env / learner / f"seed{seed}"
     run.mkdir(parents=True)
     result = dict(env=env, learner=learner, seed=seed, eval_command=list(command), total_seconds=1.0)
-    result.update(eval_returns=returns, eval_mean=float(np.mean(returns)))
+    result.update(eval_returns=returns, eval_mean=float(np.mean(returns)), settings={})  # settings: the defaults
     if machine is not None:
         result["machine"] = machine
     (run / "result.json").write_text(json.dumps(result), encoding="utf-8")

@@ -69,7 +69,7 @@ import scipy.special
 import sklearn
 import sklearn.utils
 from filelock import FileLock, Timeout, UnixFileLock
-from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.base import BaseEstimator, ClassifierMixin, is_regressor
 from sklearn.dummy import DummyClassifier
 from sklearn.ensemble import (
     AdaBoostClassifier,
@@ -243,9 +243,9 @@ class ReplayBuffer:
 def sample_commands(
     buffer: ReplayBuffer, last_few: int, n: int, rng: np.random.Generator, shared: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
-    """SampleCommands(M) of Algorithm 1 for n episodes: among the `last_few` best episodes in the buffer, d_h is their
-    mean length, d_r uniform in [R, R + sigma], the mean and standard deviation of their returns: asking for a little
-    more than the best achieved drives improvement. One rng.uniform: a d_r per episode, or with `shared` one."""
+    """SampleCommands(M) of Algorithm 1 for n episodes: among the `last_few` best episodes in the buffer (one at least),
+    d_h is their mean length, d_r uniform in [R, R + sigma], the mean and standard deviation of their returns: asking
+    for a little more than the best achieved drives improvement. One rng.uniform: a d_r per episode, or one (shared)."""
     best = buffer.best(last_few)
     returns = np.array([e.total_return for e in best])
     d_h = np.full(n, np.mean([len(e) for e in best]))
@@ -430,14 +430,15 @@ def collect_episodes(
     episode, the i-th starting with d_r[i] and d_h[i] of `commands` (sample_commands, one_command), and f acts for all
     the running ones at once (next_actions: epsilon-greedy, or with `sample` drawn from f's probabilities). `policy` is
     anything with predict_proba and classes_ (or predict): f, or its faster equivalent (acting_policy); `policy=None`
-    acts at random (the warm-up; `commands` may then be None). Draws from rng: a reset seed per environment, then at
-    each step next_actions'. Returns the episodes, in the order of envs, and the number of steps taken."""
-    if policy is not None and scales is None:
-        raise TypeError("collect_episodes: give scales=(return_scale, horizon_scale), as f was trained with")
+    acts at random, by each env's action_space (make_envs seeds it), `commands` then may be None. Draws from rng: a
+    reset seed per environment, then at each step next_actions'. Returns the episodes (in envs' order) and the steps."""
+    if policy is not None and (scales is None or commands is None):
+        raise TypeError("collect_episodes: f acts on commands, with scales=(return_scale, horizon_scale): give both")
     n, watch = len(envs), watch or Stopwatch()
-    d_r, d_h = (np.zeros(n), np.ones(n)) if commands is None else (np.array(c, dtype=np.float64) for c in commands)
-    if d_r.shape != (n,) or d_h.shape != (n,):
-        raise ValueError(f"commands must be two arrays of {n} values (one per environment), got {d_r.shape}")
+    commands = np.array([np.zeros(n), np.ones(n)] if commands is None else commands, dtype=np.float64)
+    if commands.shape != (2, n):  # one_command((d_r, d_h), n) gives the same command to all
+        raise ValueError(f"commands must be (d_r, d_h), two arrays of {n} values (one per env), got {commands.shape}")
+    d_r, d_h = commands
     obs = [encode_state(env.observation_space, env.reset(seed=int(rng.integers(2**31)))[0]) for env in envs]
     taken = [[] for _ in range(n)]  # each episode's steps: (s_t, a_t, r_t)
     running, steps = list(range(n)), 0
@@ -477,7 +478,10 @@ class Registry(dict):
     """LEARNERS: name -> Learner; a (make, about, ...) tuple stored in it is made a Learner."""
 
     def __setitem__(self, name: str, learner) -> None:
-        super().__setitem__(name, Learner(*learner))
+        if not callable((learner := Learner(*learner)).make):  # an estimator itself, as DecisionTreeClassifier()
+            hint = "a class, or functools.partial(DecisionTreeClassifier, max_depth=4)"
+            raise UdrlError(f"LEARNERS[{name!r}]: give what makes a fresh classifier ({hint}), not {learner.make!r}")
+        super().__setitem__(name, learner)
 
     def update(self, *others, **learners) -> None:  # each one as LEARNERS[name] = learner
         for name, learner in dict(*others, **learners).items():
@@ -502,15 +506,16 @@ def learner_names() -> list[str]:
 
 def learner_name(name: str) -> str:
     """A learner's registry name, aliases resolved; UdrlError for an unknown one."""
-    name = ALIASES.get(name.lower(), name.lower())
-    if name not in LEARNERS:
+    wanted = ALIASES.get(name.lower(), name.lower())
+    if (found := next((n for n in LEARNERS if n.lower() == wanted), None)) is None:  # "MyTree" as registered
         raise UdrlError(f"unknown learner {name!r}; accepted: {', '.join(learner_names())} (xgboost = gb)")
-    return name
+    return found
 
 
 def new_learner(name: str, n_actions: int, random_state: int):
     """A fresh, unfitted f from the registry, given `random_state` and `n_actions` if it has them (not KNN)."""
-    model = LEARNERS[name].make()
+    if is_regressor(model := LEARNERS[name].make()):  # its predictions are no actions (a tree cut them to whole ones)
+        raise UdrlError(f"learner {name!r} is a regressor ({type(model).__name__}): f picks actions: a classifier")
     wanted = {"random_state": random_state, "n_actions": n_actions}
     return model.set_params(**{key: value for key, value in wanted.items() if key in model.get_params()})
 
@@ -1163,7 +1168,7 @@ def obedience_error(agent: Agent, commands, episodes: int = 20, seed: int = 0) -
 
 def explain(agent: Agent, out: Path) -> str:
     """--explain: each step of a greedy evaluation episode, its state, action and inputs' per-state importance, to
-    out/importance.csv (trees); each input's permutation importance to out/permutation.csv. Returns the rankings."""
+    out/importance.csv (trees), inputs' permutation importance to out/permutation.csv (out exists). Returns rankings."""
     s, command = agent.settings, evaluation_command(agent)
     (episode,) = greedy_episodes(agent, command, 1, evaluation_seed(s) + 1)  # episodes apart from the evaluation's
     X = episode_inputs(episode, command, s.scales)
@@ -2133,14 +2138,19 @@ def grid_run(settings: Settings, out: Path, rules=None, learner=None) -> tuple[S
 
 
 def stored_result(path: Path, quiet: bool = True) -> dict | None:
-    """A run's result.json, None if there is none. The one policy for a corrupt one (not JSON): it is taken as
-    missing, named in one line unless `quiet`: a resumed grid runs it again, the summaries leave it out."""
+    """A run's result.json, None if there is none. The one policy for a damaged one (not JSON, or a --load's grade: no
+    settings): taken as missing, in one line unless `quiet`; a resumed grid runs it again, summaries leave it out."""
     try:
-        return read_json(path)
-    except (FileNotFoundError, ValueError) as e:  # not UTF-8 (UnicodeDecodeError) or not JSON: a ValueError
-        if isinstance(e, ValueError) and not quiet:
-            print(f"note: {path} is corrupt (not JSON): taken as missing (a grid runs it again)", file=sys.stderr)
+        result, why = read_json(path), "not a training run's (it has no settings: a --load's?)"
+    except FileNotFoundError:
         return None
+    except ValueError:  # not UTF-8 (UnicodeDecodeError) or not JSON
+        result, why = None, "corrupt (not JSON)"
+    if isinstance(result, dict) and {"settings", "total_seconds"} <= result.keys():
+        return result
+    if not quiet:
+        print(f"note: {path} is {why}: taken as missing (a grid runs it again)", file=sys.stderr)
+    return None
 
 
 def check_same_settings(result: dict, settings: Settings, path: Path) -> None:
@@ -2615,7 +2625,10 @@ def hold_out(out: Path | None, held: contextlib.ExitStack) -> None:
 def main(argv: list[str] | None = None) -> int:
     """The command line; returns the exit status (2 for a user's mistake, 130 for Ctrl-C)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse: a usage mistake (its line printed) or --help, returned as from any mistake
+        return e.code
     held = limit_threads()  # put back when main returns (a script that calls it keeps its own), and --out's lock
     try:
         if args.rules and args.quiet and args.out is None:
@@ -2677,6 +2690,8 @@ def load_command(args: argparse.Namespace, parser: argparse.ArgumentParser, held
     given = ["--" + k.replace("_", "-") for k, v in vars(args).items() if k not in kept and v != parser.get_default(k)]
     if given:
         raise UdrlError(f"--load evaluates the agent as trained: {', '.join(given)} cannot change it")
+    if not 0 < args.max_agent_mb < math.inf:  # nan too
+        raise UdrlError(f"--max-agent-mb: expected a positive number of MB, got {args.max_agent_mb:g}")
     grader = Settings(**{k: getattr(args, k) for k in ("seed", "eval_episodes", "eval_rule", "eval_command")}).check()
     hold_out(args.out, held)
     if len(args.load) > 1 or args.load[0].is_dir():
@@ -2686,7 +2701,9 @@ def load_command(args: argparse.Namespace, parser: argparse.ArgumentParser, held
         if not found:
             raise UdrlError(f"--load: no agent files (*.zip) in {', '.join(map(str, args.load))}")
         return grade(found, grader, args.out, args.quiet, args.max_agent_mb)
-    if args.out is not None:  # a result.json there is an older one: never left beside a refused file
+    if args.out is not None and stored_result(args.out / "result.json") is not None:  # a run's record: kept
+        raise UdrlError(f"--out {args.out} holds a training run (its result.json): give the grade another folder")
+    if args.out is not None:  # a result.json there is an older grade: never left beside a refused file
         (args.out / "result.json").unlink(missing_ok=True)
     agent, result = evaluate_saved(args.load[0], grader, args.quiet, args.max_agent_mb)
     if args.out is not None:
