@@ -2035,6 +2035,15 @@ def test_a_homework_learner_registered_in_learners_trains_and_is_listed_by_help(
     assert f"  {name:9s} homework" in udrl.build_parser().format_help()
 
 
+def test_scikit_learns_own_incremental_classifier_registered_as_the_readme_says_trains_on_every_action(monkeypatch):
+    from sklearn.linear_model import SGDClassifier
+
+    sgd = functools.partial(SGDClassifier, loss="log_loss")  # its partial_fit needs every class on its first call
+    monkeypatch.setitem(udrl.LEARNERS, "sgd", udrl.Learner(sgd, "logistic regression by SGD", incremental=True))
+    agent = udrl.train(udrl.Agent(tiny(env="Acrobot-v1", learner="sgd", max_steps=30)))
+    assert agent.model.classes_.tolist() == [0, 1, 2] and len(agent.history) == 2
+
+
 def test_a_classifier_registered_itself_or_a_regressor_is_one_line_and_a_name_in_capitals_is_found(monkeypatch):
     from sklearn.tree import DecisionTreeRegressor
 
@@ -3195,14 +3204,15 @@ def test_map_with_load_and_rules_maps_the_chosen_rules_beside_the_agent_and_a_ru
 ):
     monkeypatch.setattr(udrl, "MAP_POINTS", 2)
     rules = constant_agent("CartPole-v0", 1).model  # as if --rules chose it: distilling is tested in its own tests
+    rules.max_depth = 2  # distilled at depth 2, it grew no split: named as rules.txt names it, depth 2
     monkeypatch.setattr(udrl, "distill_and_report", lambda agent, depths, out, quiet: ([], rules))
     path = HERE / "results" / "agents" / "CartPole-v0-rf-seed42" / "agent.zip"
     argv = ["--load", str(path), "--eval-episodes", "2", "--rules", "2", "--map", "--out", str(tmp_path / "load")]
     assert udrl.main(argv) == 0
     printed = capsys.readouterr().out
-    assert "4x box (+-0.2 each input), the depth-0 rules: 0 of 16 starts reach the limit" in printed
+    assert "4x box (+-0.2 each input), the depth-2 rules: 0 of 16 starts reach the limit" in printed
     with (tmp_path / "load" / "map.csv").open(encoding="utf-8") as f:
-        assert {r["policy"] for r in csv.DictReader(f)} == {"the agent", "the depth-0 rules"}
+        assert {r["policy"] for r in csv.DictReader(f)} == {"the agent", "the depth-2 rules"}
     udrl.run_one(tiny(iterations=1, eval_episodes=1), None, quiet=False, mapped=True)  # without --out: no files
     printed = capsys.readouterr().out
     assert "reset box (+-0.05 each input), the agent: " in printed and "rules" not in printed.split("reset box")[-1]

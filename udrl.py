@@ -133,8 +133,8 @@ class Settings:
         "not for nn, which steps on minibatches of trailing segments",
         choices=("trailing", "all"),
     )
-    nn_steps: int = setting(100, "nn only: Adam steps per iteration")
-    nn_batch: int = setting(256, "nn only: episodes per Adam step, one segment each")
+    nn_steps: int = setting(100, "nn (or any incremental f): Adam (partial_fit) steps per iteration")
+    nn_batch: int = setting(256, "nn (or any incremental f): episodes per Adam step, one segment each")
     acting: str = setting(
         "fast",
         "what acts: 'fast' (f's probabilities, computed faster for forests, AdaBoost and nn: the same "
@@ -145,10 +145,9 @@ class Settings:
     eval_episodes: int = setting(100, "greedy episodes in the final evaluation")
     eval_rule: str = setting(
         "script",
-        "how the evaluation command is chosen (not on CartPole: max steps): 'script' (the authors' script, "
-        "behind the paper's Table 3: the most common d_r and, apart, d_h of the last 100 iterations' "
-        "episodes, cut to whole numbers) or 'text' (the paper's text: the most common command of the last "
-        "100 episodes)",
+        "how the evaluation command is chosen (not on CartPole: max steps): 'script' (the authors' script, behind the "
+        "paper's Table 3: the most common d_r and, apart, d_h of the last 100 iterations' episodes, cut to whole "
+        "numbers) or 'text' (the paper's text: the most common command of the last 100 episodes)",
         choices=("script", "text"),
     )
     eval_command: tuple[float, float] | None = setting(None, "use this (d_r, d_h), not --eval-rule", metavar=("R", "H"))
@@ -312,13 +311,14 @@ def fit_table(model, X: np.ndarray, y: np.ndarray):
     return model.fit(X, y)
 
 
-def minibatch_steps(model, episodes: list[Episode], steps: int, batch: int, scales, rng: np.random.Generator):
-    """UpdateBehaviorFunction for an incremental f (the network), returned: `steps` partial_fit steps, weights kept, on
-    `batch` episodes each (all, while fewer kept), drawn without replacement (rng.choice), a trailing segment each."""
+def minibatch_steps(model, episodes: list[Episode], steps: int, batch: int, scales, rng, classes=None):
+    """UpdateBehaviorFunction for an incremental f (the network), returned: `steps` steps partial_fit(X, y, classes),
+    weights kept, on `batch` episodes each (all while fewer; rng.choice, no replacement), a trailing segment each."""
     batch = min(batch, len(episodes))
     for _ in range(steps):
         picked = rng.choice(len(episodes), size=batch, replace=False)
-        model.partial_fit(*behaviour_table([trailing_segment(episodes[i], rng) for i in picked], scales))
+        X, y = behaviour_table([trailing_segment(episodes[i], rng) for i in picked], scales)
+        model.partial_fit(X, y, classes=classes)  # refit: every action, as scikit-learn's needs on its first call
     return model
 
 
@@ -470,7 +470,7 @@ class Learner(NamedTuple):
 
     make: object  # make() gives an unfitted classifier with scikit-learn's API
     about: str  # its line in --help
-    incremental: bool = False  # kept and stepped on (minibatch_steps), or refit anew each iteration (fit_table)
+    incremental: bool = False  # kept, fed partial_fit(X, y, classes) (minibatch_steps), or refit anew (fit_table)
     defaults: dict | None = None  # its values for settings left at None
 
 
@@ -572,7 +572,7 @@ CURVE_COLUMNS = ["iteration", "return_mean", "return_std", "desired_return", "de
 def refit(model, s: Settings, episodes: list[Episode], n_actions: int, rng: np.random.Generator) -> tuple:
     """UpdateBehaviorFunction of Algorithm 1: f and its table (X, y, random_state), the random_state drawn first."""
     if LEARNERS[s.learner].incremental:
-        return minibatch_steps(model, episodes, s.nn_steps, s.nn_batch, s.scales, rng), None
+        return minibatch_steps(model, episodes, s.nn_steps, s.nn_batch, s.scales, rng, np.arange(n_actions)), None
     seed = int(rng.integers(2**31))
     table = (*training_table(episodes, s.scales, rng, s.segments), seed)
     return fit_table(new_learner(s.learner, n_actions, seed), *table[:2]), table
@@ -764,8 +764,7 @@ class TorchBehaviour(ClassifierMixin, BaseEstimator):
         inputs; Srivastava et al. 2019's multiplicative interaction), three 64-unit ReLU layers, a logit per class (two
         inputs or fewer: the state's alone); weights as torch's random numbers stand (partial_fit seeds them)."""
         torch = imported_torch()
-        nn = torch.nn
-        n_command = 2 if self.n_features_in_ > 2 else 0
+        nn, n_command = torch.nn, 2 if self.n_features_in_ > 2 else 0
         embedding = lambda n: nn.Sequential(nn.Linear(n, 64), nn.Sigmoid())  # noqa: E731
         parts = {"state_embedding": embedding(self.n_features_in_ - n_command)}
         parts.update({"command_embedding": embedding(n_command)} if n_command else {})
@@ -1566,7 +1565,8 @@ def map_and_report(agent: Agent, tree, out: Path | None, quiet: bool) -> list[st
     box and policy, printed unless `quiet`; with `out`, out/map.csv (a row per start and policy) and map.png."""
     s, started, maps, lines, policies = agent.settings, time.perf_counter(), {}, [], {"the agent": agent}
     names, width, _, success = start_state(s.env)
-    policies |= {f"the depth-{tree.get_depth()} rules": rules_agent(tree, agent)} if tree is not None else {}
+    depth = tree.max_depth or tree.get_depth() if tree is not None else None  # as --rules names it (rules.txt)
+    policies |= {f"the depth-{depth} rules": rules_agent(tree, agent)} if tree is not None else {}
     for box_name, w in (("reset box", width), ("4x box", 4 * width)):
         for name, policy in policies.items():
             starts, _, ended = maps[box_name, name] = start_map(policy, (np.full(4, -w), np.full(4, w)), MAP_POINTS)
