@@ -819,9 +819,9 @@ def test_predict_only_learners_agents_complete_an_acrobot_grids_cross_evaluation
 def test_an_edited_copy_of_udrl_runs_itself_alone_in_its_folder_its_grid_workers_too(tmp_path, monkeypatch):
     import importlib.util
 
-    source = read(UDRL_PY)
-    edited = source.replace('iterations: int = setting(500, "', 'iterations: int = setting(2, "')
-    assert edited != source
+    source, default = read(UDRL_PY), 'iterations: int = setting(500, "'
+    assert default in source, f"{UDRL_PY.name}'s --iterations default is not 500: this test edits that one line"
+    edited = source.replace(default, 'iterations: int = setting(2, "')
     (tmp_path / "udrl_mine.py").write_text(edited, encoding="utf-8")
     spec = importlib.util.spec_from_file_location("udrl_mine", tmp_path / "udrl_mine.py")  # its help, read here
     mine = importlib.util.module_from_spec(spec)
