@@ -1762,7 +1762,11 @@ SETTINGS_MISTAKES = {
     "buffer_size": (dict(buffer_size=0), "--buffer-size must be a positive whole number, got 0"),
     "iterations": (dict(iterations=2.5), "--iterations must be a positive whole number, got 2.5"),
     "seed": (dict(seed=-1), "--seed must be a whole number, 0 or more, got -1"),
-    "last_few": (dict(last_few=800), "--last-few must be at most --buffer-size (700)"),
+    "last_few": (dict(last_few=800), "--last-few must be at most --buffer-size (700): set the two together, got 800"),
+    "a small buffer": (
+        dict(buffer_size=5),
+        "--last-few must be at most --buffer-size (5): set the two together, got 75",
+    ),
     "epsilon": (dict(epsilon=-0.1), "--epsilon must be a probability between 0 and 1, got -0.1"),
     "commands": (dict(commands="step"), "--commands must be 'episode' or 'iteration', got 'step'"),
     "exploration": (dict(exploration="greedy"), "--exploration must be 'epsilon' or 'sample', got 'greedy'"),

@@ -174,7 +174,7 @@ class Settings:
         if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or self.seed < 0:
             refuse("seed", "a whole number, 0 or more", self.seed)
         if self.last_few > self.buffer_size:
-            refuse("last_few", f"at most --buffer-size ({self.buffer_size}): commands come from it", self.last_few)
+            refuse("last_few", f"at most --buffer-size ({self.buffer_size}): set the two together", self.last_few)
         if not 0.0 <= self.epsilon <= 1.0:
             refuse("epsilon", "a probability between 0 and 1", self.epsilon)
         for name in ("return_scale", "horizon_scale"):
