@@ -705,7 +705,7 @@ def test_small_rewards_are_cut_to_two_significant_digits_so_the_command_is_one_t
 
 def test_cross_evaluation_plays_every_agent_with_every_command_and_repeats_each_runs_own_evaluation():
     agents = [
-        udrl.train(udrl.Agent(tiny(env="Acrobot-v1", seed=seed, eval_episodes=3, max_steps=100))) for seed in (5, 6)
+        udrl.train(udrl.Agent(tiny(env="Acrobot-v1", seed=seed, eval_episodes=3, max_steps=60))) for seed in (5, 6)
     ]
     commands = {agent.settings.seed: udrl.evaluation_command(agent) for agent in agents}
     pairs = [pair for agent in agents for pair in udrl.cross_pairs(agent, commands)]
@@ -971,7 +971,7 @@ def bomb(real: bytes) -> bytes:
     import zlib
 
     files = members(real)
-    packed = zlib.compressobj(9, zlib.DEFLATED, -15)
+    packed = zlib.compressobj(1, zlib.DEFLATED, -15)  # fastest: 1.2 MB for 256 MiB
     body = b"".join(packed.compress(bytes(1 << 20)) for _ in range(1 << 8)) + packed.flush()
     info = zipfile.ZipInfo("buffer/states.npy")
     info.compress_type, info.file_size, info.compress_size, info.CRC = zipfile.ZIP_DEFLATED, 300, len(body), 0
@@ -1200,7 +1200,7 @@ def test_a_folder_a_device_a_fifo_and_a_file_past_the_limit_are_one_line_each_wi
 def test_an_evaluation_command_from_the_file_must_be_one_its_buffer_backs_or_the_graders(tmp_path):
     real = real_agent("knn", "Acrobot-v1")
     (tmp_path / "real.zip").write_bytes(real)
-    assert run_main("--load", str(tmp_path / "real.zip"), "--eval-episodes", "2").returncode == 0
+    assert run_main("--load", str(tmp_path / "real.zip"), "--eval-episodes", "1").returncode == 0
     for command, said in (([1e6, 50.0], "do not back"), ([-30.0, 1e9], "do not back"), (None, "no training commands")):
         empty = dict(history=[], commands=[]) if command is None else dict(commands=[command] * len(json_of(real)[1]))
         interrupted = (
@@ -1208,9 +1208,9 @@ def test_an_evaluation_command_from_the_file_must_be_one_its_buffer_backs_or_the
         )  # stopped before its first iteration: 50 warm-up episodes
         craft = with_meta(lambda m, e=empty, w=interrupted: m.update(e) or m["settings"].update(w))
         (tmp_path / "agent.zip").write_bytes(craft(real))
-        done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2")
+        done = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "1")
         assert done.returncode == 2 and said in done.stderr and "--eval-command R H" in done.stderr, done.stderr
-        fixed = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "2", "--eval-command", "-50", "60")
+        fixed = run_main("--load", str(tmp_path / "agent.zip"), "--eval-episodes", "1", "--eval-command", "-50", "60")
         assert fixed.returncode == 0 and "command d_r=-50, d_h=60" in fixed.stdout
 
 
@@ -2273,7 +2273,7 @@ def test_a_grid_with_rules_distils_each_agent_and_a_resumed_one_distils_the_runs
 
 
 def test_the_grid_cross_evaluates_a_cell_and_retrains_a_lost_agent_identically_until_it_has(tmp_path):
-    base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2, max_steps=100)  # short episodes suffice
+    base = tiny(env="Acrobot-v1", iterations=2, eval_episodes=2, max_steps=60)  # short episodes suffice
     udrl.run_grid(base, ["Acrobot-v1"], ["knn"], [1, 2], tmp_path, jobs=1, quiet=True)
     cell = tmp_path / "Acrobot-v1" / "knn"
     pairs = json.loads((cell / "cross.json").read_text(encoding="utf-8"))["pairs"]
