@@ -69,7 +69,7 @@ import scipy.special
 import sklearn
 import sklearn.utils
 from filelock import FileLock, Timeout, UnixFileLock
-from sklearn.base import BaseEstimator, ClassifierMixin, is_regressor
+from sklearn.base import BaseEstimator, ClassifierMixin, RegressorMixin
 from sklearn.dummy import DummyClassifier
 from sklearn.ensemble import (
     AdaBoostClassifier,
@@ -514,7 +514,7 @@ def learner_name(name: str) -> str:
 
 def new_learner(name: str, n_actions: int, random_state: int):
     """A fresh, unfitted f from the registry, given `random_state` and `n_actions` if it has them (not KNN)."""
-    if is_regressor(model := LEARNERS[name].make()):  # its predictions are no actions (a tree cut them to whole ones)
+    if isinstance(model := LEARNERS[name].make(), RegressorMixin):  # its predictions are no actions
         raise UdrlError(f"learner {name!r} is a regressor ({type(model).__name__}): f picks actions: a classifier")
     wanted = {"random_state": random_state, "n_actions": n_actions}
     return model.set_params(**{key: value for key, value in wanted.items() if key in model.get_params()})
