@@ -862,6 +862,20 @@ def test_a_folder_of_agents_is_graded_one_line_each_a_table_and_grades_csv_and_a
     assert graded["eval_command"] == "200 200" and graded["eval_seed"] == "43"
 
 
+@pytest.mark.skipif(sys.platform != "linux", reason="a file name of bytes that are not UTF-8: Linux's file systems")
+def test_a_folder_graded_into_grades_csv_writes_a_file_named_in_control_codes_or_not_utf_8_escaped(tmp_path):
+    folder = tmp_path / "submissions"
+    folder.mkdir()
+    names = [os.fsdecode(b"bob\xff.zip"), "eve\x1b]0;pwned\x07\x1b[2J.zip"]  # an escape code: a terminal's title
+    for name in names:
+        (folder / name).write_bytes(real_agent("knn"))
+    done = run_main("--load", str(folder), "--eval-episodes", "1", "--out", str(tmp_path / "grades"))
+    with open(tmp_path / "grades" / "grades.csv", newline="", encoding="utf-8") as f:
+        files = [Path(row["file"]).name for row in csv.DictReader(f)]
+    assert done.returncode == 0 and files == ["bob\\udcff.zip", "eve\\x1b]0;pwned\\x07\\x1b[2J.zip"]
+    assert os.listdir(tmp_path / "grades") == ["grades.csv"]  # no temporary left beside it
+
+
 def read_result(folder: Path) -> dict:
     return json.loads(read(folder / "result.json"))
 
@@ -1070,6 +1084,13 @@ CRAFTED = {  # name: (the learner whose file it starts from, the attack, what th
             with_array("table/X.npy", lambda a: np.tile(a, (100, 1)))(real)
         ),
         "its table is not a refit's",
+    ),
+    "all segments and a table of 10,001 rows, minutes to refit": (
+        "rf",
+        lambda real: with_array("table/y.npy", lambda a: np.resize(a, 10_001))(
+            with_array("table/X.npy", lambda a: np.resize(a, (10_001, a.shape[1])))(setting("segments", "all")(real))
+        ),
+        "its table is not a refit's (10001 rows, at most 10000; 2 actions)",  # REFIT_ROWS
     ),
     "a table header claiming 4e12 rows": ("rf", claimed, "table/X.npy is missing, or not"),
     "more episodes than the buffer holds": (

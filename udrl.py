@@ -1046,10 +1046,10 @@ def write_files(files: dict) -> None:
                 f.write(data.encode("utf-8") if isinstance(data, str) else data)
                 f.flush()
                 os.fsync(f.fileno())
-    except OSError as e:
+    except BaseException as e:  # an error writing, or encoding a name: no temporary is left
         for temporary in temporaries.values():
             temporary.unlink(missing_ok=True)
-        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        if getattr(e, "errno", None) in (errno.ENOSPC, errno.EDQUOT):
             raise UdrlError(f"the disk is full: {path} could not be written ({e.strerror}); free some space") from None
         raise
     for path, temporary in temporaries.items():
@@ -1594,6 +1594,7 @@ AGENT_FILE = "agent.zip"
 AGENT_LIMIT_MB = 32  # what --load reads of one file, inflated, at most (--max-agent-mb); the largest committed: 6.0
 AGENT_MEMBERS = 32  # members of an agent file, at most (a network's: 19)
 AGENT_EPISODES, AGENT_ROWS = 2048, 4096  # buffered episodes and table rows per MB that --load reads, at most
+REFIT_ROWS, REFIT_CELLS = 10_000, 500_000  # rows and inputs x rows --load refits: rf 3 s, Taxi's gb 70 s, at most
 MEMBER_NAME = r"agent\.json|buffer/(lengths|states|actions|rewards)\.npy|table/[Xy]\.npy|network/[\w.]{1,64}\.npy"
 REMAKE = "make it again with the command that made it (the same seed makes the same agent)"
 
@@ -1663,9 +1664,8 @@ def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LI
             states = array_from(files, "buffer/states.npy", "f", (total, n_state), refused, np.float32)
             actions = array_from(files, "buffer/actions.npy", "iu", (total,), refused, np.int64)
             rewards = array_from(files, "buffer/rewards.npy", "f", (total,), refused, np.float64)
-            if not (
-                np.isfinite(states).all() and np.all((0 <= actions) & (actions < n_actions) & (abs(rewards) <= 1e9))
-            ):
+            ok = np.isfinite(states).all() and np.all((0 <= actions) & (actions < n_actions) & (abs(rewards) <= 1e9))
+            if not ok:
                 raise refused("its buffer holds states, actions or rewards that the environment cannot give")
             agent.buffer, ends = ReplayBuffer(s.buffer_size), np.cumsum(lengths)
             for start, end in zip(ends - lengths, ends, strict=True):
@@ -1676,7 +1676,7 @@ def load_agent(path: Path | str, quiet: bool = False, limit_mb: float = AGENT_LI
             if agent.buffer is None:
                 raise refused("it holds a refit's table but not the buffer it was drawn from")
             per_episode = steps * (steps + 1) // 2 if s.segments == "all" else 1  # its segments, or one
-            most = min(len(agent.buffer.episodes) * per_episode, AGENT_ROWS * limit_mb)
+            most = min(len(agent.buffer) * per_episode, AGENT_ROWS * limit_mb, REFIT_ROWS, REFIT_CELLS // (n_state + 2))
             X = array_from(files, "table/X.npy", "f", (None, n_state + 2), refused, np.float64)
             y = array_from(files, "table/y.npy", "iu", (len(X),), refused, np.int64)
             if not (1 <= len(X) <= most and np.isfinite(X).all() and np.all((0 <= y) & (y < n_actions))):
@@ -2053,7 +2053,7 @@ def grade(paths: list[Path], grader: Settings, out: Path | None, quiet: bool, li
     rows, say = [], print if not quiet else lambda *args, **kwargs: None  # say: print, or nothing when quiet
     table = ["| file | env | learner | evaluation | command |", "|---|---|---|---|---|"]
     for path in paths:
-        row, name = dict.fromkeys(columns, "") | dict(file=str(path)), shown(path, 200)
+        row, name = dict.fromkeys(columns, "") | dict(file=shown(path, 4096)), shown(path, 200)  # escaped, as printed
         try:
             r = evaluate_saved(path, grader, quiet=True, limit_mb=limit_mb)[1]
             row.update({k: r[k] for k in columns[1:5]}, eval_mean=round(r["eval_mean"], 2))
