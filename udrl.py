@@ -1565,8 +1565,8 @@ def map_and_report(agent: Agent, tree, out: Path | None, quiet: bool) -> list[st
     box and policy, printed unless `quiet`; with `out`, out/map.csv (a row per start and policy) and map.png."""
     s, started, maps, lines, policies = agent.settings, time.perf_counter(), {}, [], {"the agent": agent}
     names, width, _, success = start_state(s.env)
-    depth = tree.max_depth or tree.get_depth() if tree is not None else None  # as --rules names it (rules.txt)
-    policies |= {f"the depth-{depth} rules": rules_agent(tree, agent)} if tree is not None else {}
+    if tree is not None:  # named by the depth --rules gave it, as rules.txt names it
+        policies[f"the depth-{tree.max_depth or tree.get_depth()} rules"] = rules_agent(tree, agent)
     for box_name, w in (("reset box", width), ("4x box", 4 * width)):
         for name, policy in policies.items():
             starts, _, ended = maps[box_name, name] = start_map(policy, (np.full(4, -w), np.full(4, w)), MAP_POINTS)
@@ -2701,9 +2701,9 @@ def load_command(args: argparse.Namespace, parser: argparse.ArgumentParser, held
         if not found:
             raise UdrlError(f"--load: no agent files (*.zip) in {', '.join(map(str, args.load))}")
         return grade(found, grader, args.out, args.quiet, args.max_agent_mb)
-    if args.out is not None and stored_result(args.out / "result.json") is not None:  # a run's record: kept
-        raise UdrlError(f"--out {args.out} holds a training run (its result.json): give the grade another folder")
-    if args.out is not None:  # a result.json there is an older grade: never left beside a refused file
+    if args.out is not None:  # a run's result.json there is kept; an older grade is never left beside a refused file
+        if stored_result(args.out / "result.json") is not None:
+            raise UdrlError(f"--out {args.out} holds a training run (its result.json): give the grade another folder")
         (args.out / "result.json").unlink(missing_ok=True)
     agent, result = evaluate_saved(args.load[0], grader, args.quiet, args.max_agent_mb)
     if args.out is not None:
